@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import time
 import tomllib
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
@@ -194,7 +193,6 @@ def build_samples(
     options = options or {}
     source = get_source(spec.source)
     params = spec.resolve(seed, options)
-    started = time.perf_counter()
     run = source.open(spec.name, params, seed, options, chunk_frames)
     try:
         if source.simulated:
@@ -210,7 +208,6 @@ def build_samples(
         params=dict(params),
         faults=int(getattr(run, "faults", 0)),
         stats=_stats(recordings),
-        build_seconds=round(time.perf_counter() - started, 3),
     )
     if progress:
         progress(len(samples), len(samples))

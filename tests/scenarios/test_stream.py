@@ -1,0 +1,117 @@
+"""Specs, streams, endless variants and the cache."""
+
+import numpy as np
+import pytest
+
+from scenarios.errors import ScenarioError
+from scenarios.spec import parse_spec
+from scenarios.stream import cached_samples, endless_variants, parse_stream
+from scenarios.windows import WindowConfig
+
+CFG = WindowConfig(samples_per_scenario=200)
+
+
+def test_spec_parses_parameters(fake_source):
+    spec = parse_spec("fake:lanes?rate=0.2&mode=b")
+    assert dict(spec.given) == {"rate": 0.2, "mode": "b"}
+    assert str(spec) == "fake:lanes?rate=0.2&mode=b"
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("nosuch:lanes", "unknown source 'nosuch'; valid sources: highway, sumo, interaction"),
+        ("fake:circle", "unknown scenario fake:circle; valid names: lanes"),
+        ("fake:lanes?speeed=3", "unknown parameter 'speeed'; valid parameters: rate, speed, mode"),
+        ("fake:lanes?speed=99", "speed=99.0 out of range [1.0, 40.0]"),
+        ("fake:lanes?speed=fast", "speed='fast' is not a number"),
+        ("fake:lanes?mode=c", "mode='c' not one of a, b"),
+        ("fake:lanes?speed=nan", "not finite"),
+        ("lanes", "expected source:name"),
+    ],
+)
+def test_bad_specs_name_what_is_wrong(fake_source, text, message):
+    with pytest.raises(ScenarioError) as info:
+        parse_spec(text)
+    assert message in str(info.value)
+    assert "\n" not in str(info.value)
+
+
+def test_unset_parameters_vary_by_seed_and_set_ones_hold(fake_source):
+    spec = parse_spec("fake:lanes")
+    assert spec.resolve(1) == spec.resolve(1)
+    assert spec.resolve(1)["rate"] != spec.resolve(2)["rate"]
+    assert 0.05 <= spec.resolve(3)["rate"] <= 0.1
+    assert spec.resolve(1)["speed"] == 10.0
+    assert parse_spec("fake:lanes?rate=0.3").resolve(7)["rate"] == 0.3
+
+
+def test_stream_from_list_and_toml(fake_source, tmp_path):
+    stream = parse_stream("fake:lanes, fake:lanes?speed=5")
+    assert [str(i.spec) for i in stream.items] == ["fake:lanes", "fake:lanes?speed=5.0"]
+    seeds = stream.seeds(0)
+    assert seeds[0] != seeds[1] and seeds == stream.seeds(0)
+    toml = tmp_path / "s.toml"
+    toml.write_text('endless = "cycle"\n[[scenario]]\nspec = "fake:lanes"\nseed = 4\n'
+                    '[[scenario]]\nspec = "fake:lanes?speed=3"\n')
+    parsed = parse_stream(str(toml))
+    assert parsed.endless == "cycle" and parsed.items[0].seed == 4
+    assert parsed.seeds(9)[0] == 4
+
+
+def test_toml_errors_name_file_and_entry(fake_source, tmp_path):
+    toml = tmp_path / "bad.toml"
+    toml.write_text('[[scenario]]\nspec = "fake:lanes?speed=100"\n')
+    with pytest.raises(ScenarioError, match=r"bad.toml: scenario 1: .*out of range"):
+        parse_stream(str(toml))
+    toml.write_text('[[scenario]]\nspecs = "fake:lanes"\n')
+    with pytest.raises(ScenarioError, match="scenario 1: needs a spec"):
+        parse_stream(str(toml))
+    with pytest.raises(ScenarioError, match="stream file not found"):
+        parse_stream(str(tmp_path / "none.toml"))
+
+
+def test_endless_cycle_and_random_give_fresh_seeds(fake_source):
+    stream = parse_stream("fake:lanes,fake:lanes?speed=20")
+    cycle = endless_variants(stream, "cycle", 0)
+    first = [next(cycle) for _ in range(6)]
+    assert [str(s) for s, _ in first] == ["fake:lanes", "fake:lanes?speed=20.0"] * 3
+    assert len({seed for _, seed in first}) == 6
+    rand = [str(s) for s, _ in (next(endless_variants(stream, "random", k)) for k in range(20))]
+    assert set(rand) == {"fake:lanes", "fake:lanes?speed=20.0"}
+
+
+def test_drift_interpolates_between_two_variants(fake_source):
+    stream = parse_stream("fake:lanes?speed=5&rate=0.1,fake:lanes?speed=25&rate=0.1")
+    drift = endless_variants(stream, "drift", 0, drift_steps=4)
+    speeds = [dict(next(drift)[0].given)["speed"] for _ in range(9)]
+    assert speeds == [5.0, 10.0, 15.0, 20.0, 25.0, 20.0, 15.0, 10.0, 5.0]
+    with pytest.raises(ScenarioError, match="drift needs a stream of two variants"):
+        next(endless_variants(parse_stream("fake:lanes"), "drift", 0))
+
+
+def test_cache_hit_rebuild_and_corruption(fake_source, tmp_path):
+    spec = parse_spec("fake:lanes")
+    first, origin = cached_samples(spec, 3, CFG)
+    assert origin == "built" and len(first) == 200
+    again, origin = cached_samples(spec, 3, CFG)
+    assert origin == "cache" and again.to_bytes() == first.to_bytes()
+    entry = next((tmp_path / "cache" / "samples").glob("*.npz"))
+    entry.write_bytes(entry.read_bytes()[:1000])
+    rebuilt, origin = cached_samples(spec, 3, CFG)
+    assert origin == "rebuilt" and rebuilt.to_bytes() == first.to_bytes()
+    _, origin = cached_samples(spec, 3, CFG, rebuild=True)
+    assert origin == "built"
+    other, _ = cached_samples(spec, 4, CFG)
+    assert not np.array_equal(other.dense().positions, first.dense().positions)
+
+
+def test_simulated_run_is_closed_after_building(fake_source, monkeypatch):
+    from tests.scenarios import fake_source as module
+
+    runs = []
+    original = module.FakeSource.open
+    monkeypatch.setattr(module.FakeSource, "open",
+                        lambda self, *a: runs.append(original(self, *a)) or runs[-1])
+    cached_samples(parse_spec("fake:lanes"), 0, CFG, use_cache=False)
+    assert runs and runs[0].closed

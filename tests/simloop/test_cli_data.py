@@ -1,0 +1,70 @@
+"""The data commands as a user runs them: generate, data inspect, scenarios."""
+
+import json
+
+import pytest
+
+from scenarios import spec as spec_module
+from simloop.cli import main
+
+KEYS = {"recordings", "tracks", "frames", "samples", "obs_frames", "fut_frames",
+        "agents_per_sample_mean", "agents_per_sample_max", "seconds", "splits", "track_breaks"}
+
+
+@pytest.fixture(autouse=True)
+def fake(monkeypatch, tmp_path):
+    monkeypatch.setitem(spec_module.SOURCES, "fake", "tests.scenarios.fake_source")
+    monkeypatch.setenv("SIMLOOP_CACHE", str(tmp_path / "cache"))
+
+
+def test_generate_writes_a_file_and_prints_json(tmp_path, capsys):
+    out = tmp_path / "a.npz"
+    assert main(["generate", "fake:lanes,fake:lanes?speed=20", "--samples", "150",
+                 "--seed", "2", "--out", str(out), "--json", "--quiet"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert KEYS <= set(summary)
+    assert summary["samples"] == 300 and summary["obs_frames"] == 20
+    assert sum(summary["splits"].values()) == 300
+    assert main(["data", "inspect", str(out), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["samples"] == 300
+
+
+def test_same_seed_same_bytes_other_seed_differs(tmp_path):
+    paths = [tmp_path / f"{name}.npz" for name in ("a", "b", "c")]
+    for path, seed in zip(paths, (1, 1, 2)):
+        assert main(["generate", "fake:lanes", "--samples", "100", "--seed", str(seed),
+                     "--out", str(path), "--no-cache", "--quiet"]) == 0
+    assert paths[0].read_bytes() == paths[1].read_bytes()
+    assert paths[0].read_bytes() != paths[2].read_bytes()
+
+
+def test_bad_spec_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "x.npz"
+    assert main(["generate", "fake:lanes?speed=500", "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "speed=500.0 out of range" in err
+    assert "Traceback" not in err
+    assert not out.exists() and not list(tmp_path.glob(".x.npz*"))
+
+
+def test_inspect_of_a_missing_or_broken_file(tmp_path, capsys):
+    broken = tmp_path / "broken.npz"
+    broken.write_bytes(b"not a zip")
+    assert main(["data", "inspect", str(broken)]) == 2
+    assert "broken.npz: not a readable sample set" in capsys.readouterr().err
+    assert main(["data", "inspect", str(tmp_path / "none.npz")]) == 2
+    assert "none.npz: cannot read" in capsys.readouterr().err
+
+
+def test_endless_generates_n_variants(tmp_path, capsys):
+    out = tmp_path / "e.npz"
+    assert main(["generate", "fake:lanes", "--endless", "cycle", "--scenarios", "3",
+                 "--samples", "50", "--out", str(out), "--json", "--quiet"]) == 0
+    assert json.loads(capsys.readouterr().out)["samples"] == 150
+
+
+def test_scenarios_lists_parameters_with_defaults_and_ranges(capsys):
+    assert main(["scenarios", "--json"]) == 0
+    listing = json.loads(capsys.readouterr().out)
+    rate = listing["sources"]["fake"]["lanes"]["params"]["rate"]
+    assert rate["default"] == 0.08 and rate["low"] == 0.0 and rate["high"] == 1.0
