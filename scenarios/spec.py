@@ -116,6 +116,9 @@ class Source(Protocol):
     ``open`` yields Tracks: for a simulator an endless iterator of consecutive chunks of one
     continuous run (``chunk_frames`` frames each, track ids stable and never reused, frames
     counting on across episodes); for a recorded data set one Tracks per recording, then stops.
+    A simulator's iterator has ``faults`` (restarts so far) and ``close()``. A recorded source
+    may also offer ``fingerprint(scenario, options) -> str`` (its files' sizes and times), which
+    the cache key includes so edited data is re-read.
     """
 
     name: str
