@@ -1,0 +1,1021 @@
+"""Result reports: markdown tables and PNG plots from the metrics of continual-learning runs.
+
+Inputs are the ``metrics.json`` dicts that ``dgsm.trainer`` writes (one per run); outputs are
+files. Every function here is pure apart from the files it writes: figures are built on their
+own ``Figure`` with the Agg canvas (no pyplot, no global figure state), PNGs are written first
+and the markdown last, each through ``scenarios.cache.write_atomic``, so a crash never leaves a
+half-written file nor a report linking to a plot that does not exist.
+
+Files written (each function into its own ``out_dir``):
+  * ``write_run_report``: ``report.md``, ``error_matrix.png``, ``forgetting_vs_wckld.png``
+    (only when the run measured a weighted CKLD), ``cost_vs_memory.png``;
+  * ``write_forgetting_report`` (Experiment I): ``report.md``, ``forgetting_vs_wckld.png``;
+  * ``write_memory_report`` (Experiment II): ``report.md``, ``memory.png``;
+  * ``write_compare_report`` (Experiment III): ``report.md``, ``compare.png``.
+
+Units: ADE, FDE, minADE, minFDE, forgetting and BWT in metres; times in seconds; CKLD and
+weighted CKLD in nats; memory in samples. Signs: forgetting and BWT are "later error minus
+earlier error", so positive means the error grew (forgotten), negative means it fell.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from scenarios.cache import write_atomic
+from simloop.errors import SimloopError
+
+REPORT_FILE = "report.md"
+ERROR_MATRIX_PNG = "error_matrix.png"
+FORGETTING_PNG = "forgetting_vs_wckld.png"
+COST_PNG = "cost_vs_memory.png"
+MEMORY_PNG = "memory.png"
+COMPARE_PNG = "compare.png"
+
+MATRIX_KEYS = ("ade", "fde", "min_ade", "min_fde")
+AVERAGE_KEYS = ("avg_ade", "avg_fde", "avg_min_ade", "avg_min_fde")
+PER_SCENARIO_KEYS = (
+    "weighted_ckld",
+    "allocation",
+    "divergence_fallback",
+    "memory_samples_used",
+    "train_seconds",
+    "seconds_per_epoch",
+    "cv_ade",
+    "cv_fde",
+)
+REQUIRED_KEYS = (
+    "strategy",
+    "scenarios",
+    *MATRIX_KEYS,
+    *AVERAGE_KEYS,
+    "forgetting",
+    "bwt",
+    *PER_SCENARIO_KEYS,
+    "projections",
+    "qp_failures",
+)
+TRAINED_TESTED = "after training on \\ tested on"
+ERROR_LABELS = {"ade": "ADE", "fde": "FDE", "min_ade": "minADE", "min_fde": "minFDE"}
+
+UNITS_NOTE = (
+    "Units: ADE, FDE, minADE, minFDE, forgetting and BWT in metres (m); times in seconds (s); "
+    "CKLD and weighted CKLD in nats; memory in samples."
+)
+BWT_NOTE = (
+    "BWT = mean over earlier scenarios j of (ADE of j after the last scenario - ADE of j right "
+    "after learning it), m: positive means the error grew (forgetting), negative means later "
+    "learning helped. Forgetting of j = ADE of j after the last scenario - its lowest ADE "
+    "before, m: positive means forgotten."
+)
+
+
+@dataclass(frozen=True)
+class ReportStyle:
+    """How reports look: decimals per unit, figure sizes (inches) and resolution."""
+
+    metre_digits: int = 3
+    nats_digits: int = 3
+    seconds_digits: int = 2
+    percent_digits: int = 1
+    dpi: int = 100
+    figure_width: float = 6.4
+    figure_height: float = 4.8
+    heatmap_cell: float = 0.9
+    panel_height: float = 3.6
+    name_width: int = 22
+    colormap: str = "viridis"
+    palette: str = "tab10"
+
+    def metres(self, value: float | None) -> str:
+        """``value`` in metres as text ("" for null)."""
+        return _fixed(value, self.metre_digits)
+
+    def signed_metres(self, value: float | None) -> str:
+        """A signed difference in metres as text, always with its sign ("" for null)."""
+        return _fixed(value, self.metre_digits, signed=True)
+
+    def nats(self, value: float | None) -> str:
+        """A divergence in nats as text ("" for null)."""
+        return _fixed(value, self.nats_digits)
+
+    def seconds(self, value: float | None) -> str:
+        """A duration in seconds as text ("" for null)."""
+        return _fixed(value, self.seconds_digits)
+
+    def percent(self, value: float | None) -> str:
+        """A signed percentage as text ("" for null)."""
+        return _fixed(value, self.percent_digits, signed=True)
+
+    def ratio(self, value: float | None) -> str:
+        """A ratio as text, e.g. ``0.45x`` ("n/a" for null)."""
+        return "n/a" if value is None else f"{value:.2f}x"
+
+    def short(self, name: str) -> str:
+        """``name`` cut to ``name_width`` characters for plot labels."""
+        return name if len(name) <= self.name_width else name[: self.name_width - 1] + "…"
+
+
+DEFAULT_STYLE = ReportStyle()
+
+
+@dataclass(frozen=True)
+class LineFit:
+    """Least-squares line y = slope * x + intercept and Pearson's r over ``points`` points."""
+
+    slope: float | None
+    intercept: float | None
+    r: float | None
+    points: int
+
+
+def _fixed(value: float | None, digits: int, signed: bool = False) -> str:
+    """Fixed-point text of ``value`` ("" for null)."""
+    if value is None:
+        return ""
+    return f"{value:+.{digits}f}" if signed else f"{value:.{digits}f}"
+
+
+def _is_number(value: object) -> bool:
+    """True for an int or float (bools are not numbers here)."""
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def fit_line(x: Sequence[float], y: Sequence[float]) -> LineFit:
+    """Least-squares line and Pearson correlation of finite (x, y) pairs (None where undefined)."""
+    xs = np.asarray(x, dtype=float)
+    ys = np.asarray(y, dtype=float)
+    keep = np.isfinite(xs) & np.isfinite(ys)
+    xs, ys = xs[keep], ys[keep]
+    if len(xs) < 2:
+        return LineFit(None, None, None, len(xs))
+    dx, dy = xs - xs.mean(), ys - ys.mean()
+    sxx, syy, sxy = float(dx @ dx), float(dy @ dy), float(dx @ dy)
+    if sxx == 0:
+        return LineFit(None, None, None, len(xs))
+    slope = sxy / sxx
+    r = sxy / math.sqrt(sxx * syy) if syy > 0 else None
+    return LineFit(slope, float(ys.mean()) - slope * float(xs.mean()), r, len(xs))
+
+
+def format_table(headers: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
+    """A markdown table (first column left-aligned, the others right-aligned); null is blank."""
+    width = len(headers)
+    if not width:
+        raise SimloopError("format_table: the header has no columns")
+    for number, row in enumerate(rows):
+        if len(row) != width:
+            raise SimloopError(
+                f"format_table: row {number} has {len(row)} cells, the header has {width}"
+            )
+
+    def cell(value: object) -> str:
+        return "" if value is None else str(value).replace("|", "\\|").replace("\n", " ")
+
+    lines = [
+        "| " + " | ".join(cell(h) for h in headers) + " |",
+        "|" + "|".join([":---", *["---:"] * (width - 1)]) + "|",
+    ]
+    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def _plain_table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    """An aligned plain-text table: first column left-justified, the others right-justified."""
+    widths = [max(len(str(r[i])) for r in [headers, *rows]) for i in range(len(headers))]
+
+    def line(cells: Sequence[str]) -> str:
+        first = str(cells[0]).ljust(widths[0])
+        rest = [str(c).rjust(w) for c, w in zip(cells[1:], widths[1:], strict=True)]
+        return "  ".join([first, *rest]).rstrip()
+
+    rule = "-" * (sum(widths) + 2 * (len(widths) - 1))
+    return "\n".join([line(headers), rule, *(line(r) for r in rows)])
+
+
+def _check_metrics(metrics: object, where: str) -> dict:
+    """``metrics`` after checking the keys and shapes a report reads; SimloopError otherwise."""
+    if not isinstance(metrics, Mapping):
+        raise SimloopError(f"{where}: metrics must be a JSON object, not {type(metrics).__name__}")
+    missing = [key for key in REQUIRED_KEYS if key not in metrics]
+    if missing:
+        raise SimloopError(f"{where}: metrics lack the key(s) {', '.join(map(repr, missing))}")
+    names = metrics["scenarios"]
+    if not (isinstance(names, list) and names and all(isinstance(n, str) for n in names)):
+        raise SimloopError(f"{where}: key 'scenarios' must be a non-empty list of names")
+    n = len(names)
+    for key in (*MATRIX_KEYS, *(["ckld"] if metrics.get("ckld") is not None else [])):
+        matrix = metrics[key]
+        if not (
+            isinstance(matrix, list)
+            and len(matrix) == n
+            and all(isinstance(row, list) and len(row) == n for row in matrix)
+        ):
+            raise SimloopError(f"{where}: key {key!r} must be a {n} x {n} matrix (nested lists)")
+        for i, row in enumerate(matrix):
+            for j, value in enumerate(row):
+                if value is not None and not _is_number(value):
+                    raise SimloopError(f"{where}: {key}[{i}][{j}] is {value!r}, not a number")
+    for key in PER_SCENARIO_KEYS:
+        if not (isinstance(metrics[key], list) and len(metrics[key]) == n):
+            raise SimloopError(f"{where}: key {key!r} must hold one entry per scenario ({n})")
+    for key in ("weighted_ckld", "allocation"):
+        for c, entry in enumerate(metrics[key]):
+            past = len(_past_names(names, c))
+            if not (
+                isinstance(entry, list)
+                and len(entry) in (0, past)
+                and all(_is_number(v) for v in entry)
+            ):
+                raise SimloopError(
+                    f"{where}: {key}[{c}] must be a list of {past} numbers (one per earlier "
+                    f"scenario) or empty"
+                )
+    for key in (*AVERAGE_KEYS, "bwt", "projections", "qp_failures"):
+        if not _is_number(metrics[key]):
+            raise SimloopError(f"{where}: key {key!r} is {metrics[key]!r}, not a number")
+    forgetting = metrics["forgetting"]
+    if not (isinstance(forgetting, list) and all(_is_number(v) for v in forgetting)):
+        raise SimloopError(f"{where}: key 'forgetting' must be a list of numbers")
+    if len(forgetting) != _last_row(metrics, where):
+        raise SimloopError(
+            f"{where}: key 'forgetting' has {len(forgetting)} entries, expected one per "
+            f"scenario before the last finished one"
+        )
+    return dict(metrics)
+
+
+def _last_row(metrics: Mapping, where: str) -> int:
+    """Index of the last scenario whose training finished (its diagonal ADE is set)."""
+    done = [i for i, row in enumerate(metrics["ade"]) if row[i] is not None]
+    if not done:
+        raise SimloopError(f"{where}: no scenario has finished (the ADE diagonal is all null)")
+    return done[-1]
+
+
+def load_metrics(path: Path) -> dict:
+    """The metrics dict stored in a run's ``metrics.json``, checked; SimloopError if unusable."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise SimloopError(f"{path}: cannot read metrics ({exc.strerror})") from None
+    try:
+        metrics = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise SimloopError(f"{path}:{exc.lineno}: not valid JSON ({exc.msg})") from None
+    return _check_metrics(metrics, str(path))
+
+
+def _run_label(metrics: Mapping) -> str:
+    """``strategy on a → b → c``."""
+    return f"{metrics['strategy']} on {_stream_label(metrics['scenarios'])}"
+
+
+def _stream_label(names: Sequence[str]) -> str:
+    """The stream's scenario names joined by arrows."""
+    return " → ".join(names)
+
+
+def _past_names(names: Sequence[str], c: int) -> list[str]:
+    """The past scenarios the learner saw at position c, in the trainer's order (first arrival)."""
+    seen = list(dict.fromkeys(names[: c + 1]))
+    return [name for name in seen if name != names[c]]
+
+
+def _lower_matrix(matrix: Sequence[Sequence[float | None]]) -> np.ndarray:
+    """The matrix as floats with NaN for nulls and everything above the diagonal."""
+    values = np.array([[np.nan if v is None else v for v in row] for row in matrix], dtype=float)
+    values[np.triu_indices(len(values), k=1)] = np.nan
+    return values
+
+
+def _figure(style: ReportStyle, width: float, height: float) -> Figure:
+    """A new figure of ``width`` x ``height`` inches on its own Agg canvas."""
+    figure = Figure(figsize=(width, height), dpi=style.dpi, layout="constrained")
+    FigureCanvasAgg(figure)
+    return figure
+
+
+def _save_png(figure: Figure, path: Path, style: ReportStyle) -> str:
+    """Write ``figure`` to ``path`` as PNG atomically; returns the file name for links."""
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=style.dpi)
+    write_atomic(path, buffer.getvalue())
+    return path.name
+
+
+def _write_markdown(path: Path, sections: Sequence[str]) -> Path:
+    """Write the report's sections atomically; returns ``path``."""
+    write_atomic(path, ("\n\n".join(sections).rstrip() + "\n").encode("utf-8"))
+    return path
+
+
+def _image(title: str, file_name: str) -> str:
+    """A markdown image with a relative link."""
+    return f"![{title}]({file_name})"
+
+
+def _scenario_tick(index: int, name: str, style: ReportStyle) -> str:
+    """Tick label ``d<i> <short name>``."""
+    return f"d{index + 1} {style.short(name)}"
+
+
+def _short_label(metrics: Mapping, style: ReportStyle) -> str:
+    """``strategy on a → b`` with each scenario name cut short, for plot titles."""
+    names = [style.short(name) for name in metrics["scenarios"]]
+    return f"{metrics['strategy']} on {_stream_label(names)}"
+
+
+def _annotate_heatmap(ax, values: np.ndarray, image, style: ReportStyle) -> None:
+    """Write each finite cell's value on the heatmap, dark on light cells and light on dark."""
+    for i, j in zip(*np.nonzero(np.isfinite(values)), strict=True):
+        red, green, blue, _ = image.cmap(image.norm(values[i, j]))
+        dark = 0.299 * red + 0.587 * green + 0.114 * blue < 0.5
+        ax.text(
+            j, i, style.metres(values[i, j]), ha="center", va="center", fontsize=8,
+            color="white" if dark else "black",
+        )
+
+
+def _error_matrix_figure(metrics: Mapping, style: ReportStyle) -> Figure:
+    """Annotated heatmaps of the ADE and FDE matrices (blank above the diagonal)."""
+    names = metrics["scenarios"]
+    n = len(names)
+    side = n * style.heatmap_cell + 2.0
+    figure = _figure(style, max(style.figure_width, 2 * side + 1.0), max(3.0, side))
+    colormap = matplotlib.colormaps[style.colormap].with_extremes(bad="white")
+    ticks = [_scenario_tick(i, name, style) for i, name in enumerate(names)]
+    for ax, key in zip(figure.subplots(1, 2), ("ade", "fde"), strict=True):
+        values = _lower_matrix(metrics[key])
+        image = ax.imshow(np.ma.masked_invalid(values), cmap=colormap)
+        _annotate_heatmap(ax, values, image, style)
+        ax.set_xticks(
+            range(n), ticks, fontsize=7, rotation=30, ha="right", rotation_mode="anchor"
+        )
+        ax.set_yticks(range(n), ticks, fontsize=7)
+        ax.set_xlabel("tested on scenario j")
+        ax.set_ylabel("after training on scenario i")
+        ax.set_title(f"{ERROR_LABELS[key]} (m)")
+        figure.colorbar(image, ax=ax, shrink=0.8, label=f"{ERROR_LABELS[key]} (m)")
+    figure.suptitle(f"Test error matrices: {_short_label(metrics, style)}", fontsize=9)
+    return figure
+
+
+def _run_forgetting_points(metrics: Mapping) -> list[tuple[int, float, float]]:
+    """(j, weighted CKLD of the last scenario to j in nats, forgetting of j in m) per earlier j."""
+    names = metrics["scenarios"]
+    last = _last_row(metrics, "metrics")
+    past = _past_names(names, last)
+    measured = metrics["weighted_ckld"][last]
+    if len(measured) != len(past):
+        return []
+    points = []
+    for j, forgetting in enumerate(metrics["forgetting"]):
+        if names[j] in past:
+            points.append((j, float(measured[past.index(names[j])]), float(forgetting)))
+    return points
+
+
+def _run_forgetting_figure(
+    metrics: Mapping, points: list[tuple[int, float, float]], style: ReportStyle
+) -> Figure:
+    """Scatter of each earlier scenario's forgetting against its weighted CKLD to the last one."""
+    names = metrics["scenarios"]
+    last = _last_row(metrics, "metrics")
+    unreliable = bool(metrics["divergence_fallback"][last])
+    figure = _figure(style, style.figure_width, style.figure_height)
+    ax = figure.subplots()
+    x = [p[1] for p in points]
+    y = [p[2] for p in points]
+    label = "unreliable weighted CKLD (too few cases)" if unreliable else "earlier scenario j"
+    ax.scatter(
+        x, y, s=40, facecolors="none" if unreliable else "C0", edgecolors="C0", label=label
+    )
+    for j, wckld, forgetting in points:
+        ax.annotate(
+            f"d{j + 1} {style.short(names[j])}", (wckld, forgetting), fontsize=7,
+            xytext=(4, 4), textcoords="offset points",
+        )
+    ax.axhline(0.0, color="grey", linewidth=0.8)
+    ax.set_xlabel(f"weighted CKLD between d{last + 1} (current) and d_j (nats)")
+    ax.set_ylabel(f"forgetting of d_j after d{last + 1}: ADE increase (m)")
+    ax.set_title(f"Forgetting vs weighted CKLD to the last scenario d{last + 1}", fontsize=10)
+    ax.legend(fontsize=7)
+    return figure
+
+
+def _cost_figure(metrics: Mapping, style: ReportStyle) -> Figure:
+    """Scatter of seconds per epoch against memory samples used, one point per scenario."""
+    names = metrics["scenarios"]
+    figure = _figure(style, style.figure_width, style.figure_height)
+    ax = figure.subplots()
+    memory = [float(m) for m in metrics["memory_samples_used"]]
+    seconds = [float(s) for s in metrics["seconds_per_epoch"]]
+    ax.scatter(memory, seconds, s=40, color="C1")
+    for i, (m, s) in enumerate(zip(memory, seconds, strict=True)):
+        ax.annotate(
+            f"d{i + 1} {style.short(names[i])}", (m, s), fontsize=7, xytext=(4, 4),
+            textcoords="offset points",
+        )
+    ax.set_xlabel("memory samples used while training the scenario (samples)")
+    ax.set_ylabel("training time per epoch (s)")
+    ax.set_title(f"Cost vs memory: {_short_label(metrics, style)}", fontsize=9)
+    ax.set_xlim(left=min(0.0, *memory) - 0.05 * max(1.0, *memory))
+    ax.set_ylim(bottom=0.0, top=max(1e-9, *seconds) * 1.15)
+    return figure
+
+
+def _matrix_table(metrics: Mapping, key: str, fmt, corner: str) -> str:
+    """The c x c matrix ``key`` as a markdown table, blank above the diagonal."""
+    names = metrics["scenarios"]
+    values = metrics[key]
+    headers = [corner, *(f"d{j + 1} {n}" for j, n in enumerate(names))]
+    rows = [
+        [f"d{i + 1} {name}", *(fmt(values[i][j]) if j <= i else "" for j in range(len(names)))]
+        for i, name in enumerate(names)
+    ]
+    return format_table(headers, rows)
+
+
+def _pairs_text(names: Sequence[str], values: Sequence[float], fmt) -> str:
+    """``name: value, ...`` for a per-past-scenario list ("-" when it is empty)."""
+    if not values:
+        return "-"
+    return ", ".join(f"{name}: {fmt(value)}" for name, value in zip(names, values, strict=True))
+
+
+def _per_scenario_rows(metrics: Mapping, style: ReportStyle) -> list[list[str]]:
+    """Per scenario: ADE right after it, ADE at the end, forgetting, baseline, memory, time."""
+    last = _last_row(metrics, "metrics")
+    rows = []
+    for i, name in enumerate(metrics["scenarios"]):
+        forgetting = metrics["forgetting"][i] if i < len(metrics["forgetting"]) else None
+        rows.append([
+            f"d{i + 1} {name}",
+            style.metres(metrics["ade"][i][i]),
+            style.metres(metrics["ade"][last][i]) if i <= last else "",
+            style.signed_metres(forgetting),
+            style.metres(metrics["cv_ade"][i]),
+            style.metres(metrics["cv_fde"][i]),
+            str(metrics["memory_samples_used"][i]),
+            style.seconds(metrics["seconds_per_epoch"][i]),
+            style.seconds(metrics["train_seconds"][i]),
+        ])
+    return rows
+
+
+def _allocation_rows(metrics: Mapping, style: ReportStyle) -> list[list[str]]:
+    """Per scenario: memory per earlier scenario, weighted CKLD to each, fallback flag."""
+    names = metrics["scenarios"]
+    rows = []
+    for c, name in enumerate(names):
+        past = _past_names(names, c)
+        allocation = metrics["allocation"][c]
+        rows.append([
+            f"d{c + 1} {name}",
+            _pairs_text(past, allocation, str),
+            str(int(sum(allocation))),
+            _pairs_text(past, metrics["weighted_ckld"][c], style.nats),
+            "yes: equal allocation" if metrics["divergence_fallback"][c] else "no",
+        ])
+    return rows
+
+
+def _summary_row(metrics: Mapping, style: ReportStyle) -> list[str]:
+    """Averages, BWT, projection counts and total training time of one run."""
+    return [
+        *(style.metres(metrics[key]) for key in AVERAGE_KEYS),
+        style.signed_metres(metrics["bwt"]),
+        str(metrics["projections"]),
+        str(metrics["qp_failures"]),
+        style.seconds(float(sum(metrics["train_seconds"]))),
+    ]
+
+
+SUMMARY_HEADERS = (
+    "avg ADE (m)",
+    "avg FDE (m)",
+    "avg minADE (m)",
+    "avg minFDE (m)",
+    "BWT (m, + = error grew)",
+    "projections",
+    "QP failures",
+    "train (s)",
+)
+
+
+def write_run_report(metrics: dict, out_dir: Path, style: ReportStyle = DEFAULT_STYLE) -> Path:
+    """Write ``out_dir/report.md`` and its PNGs for one run; returns the report's path."""
+    metrics = _check_metrics(metrics, "metrics")
+    out_dir = Path(out_dir)
+    last = _last_row(metrics, "metrics")
+    matrix_png = _save_png(_error_matrix_figure(metrics, style), out_dir / ERROR_MATRIX_PNG, style)
+    points = _run_forgetting_points(metrics)
+    forgetting_png = (
+        _save_png(_run_forgetting_figure(metrics, points, style), out_dir / FORGETTING_PNG, style)
+        if points
+        else None
+    )
+    cost_png = _save_png(_cost_figure(metrics, style), out_dir / COST_PNG, style)
+    stream = "\n".join(f"{i + 1}. d{i + 1}: {n}" for i, n in enumerate(metrics["scenarios"]))
+    sections = [
+        f"# Run report: {_run_label(metrics)}",
+        UNITS_NOTE + " " + BWT_NOTE,
+        f"Stream (in training order):\n\n{stream}",
+        "## Summary\n\nAverages over the scenarios seen, tested after the last scenario "
+        f"(d{last + 1}).\n\n" + format_table(SUMMARY_HEADERS, [_summary_row(metrics, style)]),
+        "## ADE matrix (m)\n\nRow i: after training on scenario i; column j: tested on "
+        "scenario j; blank above the diagonal.\n\n"
+        + _matrix_table(metrics, "ade", style.metres, TRAINED_TESTED),
+        "## FDE matrix (m)\n\n" + _matrix_table(metrics, "fde", style.metres, TRAINED_TESTED),
+        "## Per scenario\n\n"
+        + format_table(
+            [
+                "scenario",
+                "ADE right after it (m)",
+                f"ADE after d{last + 1} (m)",
+                "forgetting (m)",
+                "const.-vel. ADE (m)",
+                "const.-vel. FDE (m)",
+                "memory samples used",
+                "s per epoch",
+                "train (s)",
+            ],
+            _per_scenario_rows(metrics, style),
+        ),
+        "## Memory allocation\n\nMemory samples m_r given to each earlier scenario while "
+        "training the scenario of the row, and the weighted CKLD (nats) to each; with a "
+        "divergence fallback the CKLD was unreliable and memory was split equally.\n\n"
+        + format_table(
+            [
+                "scenario",
+                "memory per earlier scenario (samples)",
+                "total (samples)",
+                "weighted CKLD (nats)",
+                "divergence fallback",
+            ],
+            _allocation_rows(metrics, style),
+        ),
+    ]
+    ckld = metrics.get("ckld")
+    if ckld is not None and any(v is not None for row in ckld for v in row):
+        sections.append(
+            "## CKLD matrix (nats)\n\nRow i: CKLD(p_i || p_j) measured when scenario i arrived, "
+            "column j an earlier scenario.\n\n" + _matrix_table(
+                metrics, "ckld", style.nats, "current scenario \\ earlier scenario"
+            )
+        )
+    plots = [_image("ADE and FDE matrices", matrix_png)]
+    if forgetting_png:
+        plots.append(
+            f"Forgetting of each earlier scenario after the last one, against its weighted CKLD "
+            f"to the last scenario d{last + 1}.\n\n"
+            + _image("forgetting vs weighted CKLD", forgetting_png)
+        )
+    else:
+        plots.append(
+            "No forgetting plot: this run measured no weighted CKLD to the last scenario "
+            f"(strategy {metrics['strategy']!r} or a single scenario)."
+        )
+    plots.append(_image("seconds per epoch vs memory samples", cost_png))
+    sections.append("## Plots\n\n" + "\n\n".join(plots))
+    return _write_markdown(out_dir / REPORT_FILE, sections)
+
+
+def summary_table(metrics: dict, style: ReportStyle = DEFAULT_STYLE) -> str:
+    """A compact plain-text table of one run for the terminal (metres, seconds, samples)."""
+    metrics = _check_metrics(metrics, "metrics")
+    last = _last_row(metrics, "metrics")
+    headers = [
+        "scenario", "ADE m", "FDE m", "minADE m", "minFDE m", "forget m", "memory", "s/epoch"
+    ]
+    rows = []
+    for i, name in enumerate(metrics["scenarios"][: last + 1]):
+        forgetting = metrics["forgetting"][i] if i < last else None
+        rows.append([
+            f"d{i + 1} {name}",
+            *(style.metres(metrics[key][last][i]) for key in MATRIX_KEYS),
+            style.signed_metres(forgetting),
+            str(metrics["memory_samples_used"][i]),
+            style.seconds(metrics["seconds_per_epoch"][i]),
+        ])
+    rows.append(["average", *(style.metres(metrics[key]) for key in AVERAGE_KEYS), "", "", ""])
+    footer = (
+        f"BWT {style.signed_metres(metrics['bwt'])} m (positive = error grew); "
+        f"projections {metrics['projections']}, QP failures {metrics['qp_failures']}; "
+        f"train {style.seconds(float(sum(metrics['train_seconds'])))} s"
+    )
+    title = f"{_run_label(metrics)}: errors after d{last + 1}"
+    return "\n".join([title, _plain_table(headers, rows), footer])
+
+
+def _checked_runs(runs: Sequence[dict], experiment: str) -> list[dict]:
+    """Every run checked, with errors naming ``runs[k]``; SimloopError for an empty list."""
+    if not runs:
+        raise SimloopError(f"{experiment}: no runs given")
+    return [_check_metrics(run, f"{experiment}: runs[{k}]") for k, run in enumerate(runs)]
+
+
+def _mean(values: Sequence[float]) -> float:
+    """Arithmetic mean of a non-empty sequence."""
+    return float(np.mean(np.asarray(values, dtype=float)))
+
+
+def _unique(keys: Sequence[object], experiment: str, what: Callable[[object], str]) -> None:
+    """SimloopError naming the two runs when two share ``key``."""
+    first: dict[object, int] = {}
+    for k, key in enumerate(keys):
+        if key in first:
+            raise SimloopError(
+                f"{experiment}: runs[{first[key]}] and runs[{k}] are both {what(key)}; "
+                f"give one run each"
+            )
+        first[key] = k
+
+
+@dataclass(frozen=True)
+class PairForgetting:
+    """Experiment I, one run: d1 then d_j; errors in metres, weighted CKLD in nats."""
+
+    strategy: str
+    first: str
+    second: str
+    ade_before: float
+    ade_after: float
+    fde_before: float
+    fde_after: float
+    weighted_ckld: float | None
+    reliable: bool
+
+    @property
+    def forgetting_ade(self) -> float:
+        """ADE of d1 after learning d_j minus right after learning d1, metres."""
+        return self.ade_after - self.ade_before
+
+    @property
+    def forgetting_fde(self) -> float:
+        """FDE of d1 after learning d_j minus right after learning d1, metres."""
+        return self.fde_after - self.fde_before
+
+
+def forgetting_pairs(runs: Sequence[dict]) -> list[PairForgetting]:
+    """Experiment I rows: per run, d1's forgetting after d_j (m) and their weighted CKLD (nats).
+
+    d1 and d_j are each run's first two scenarios. A run that measured no weighted CKLD (e.g.
+    vanilla) takes it from another run of the same pair that did; a pair without any stays None.
+    """
+    experiment = "forgetting report"
+    runs = _checked_runs(runs, experiment)
+    for k, run in enumerate(runs):
+        names = run["scenarios"]
+        if len(names) < 2 or names[0] == names[1]:
+            raise SimloopError(
+                f"{experiment}: runs[{k}] ({_run_label(run)}) must start with two different "
+                f"scenarios d1 then d_j"
+            )
+        if run["ade"][1][1] is None:
+            raise SimloopError(f"{experiment}: runs[{k}] ({_run_label(run)}) never finished d_j")
+    _unique(
+        [(r["strategy"], r["scenarios"][0], r["scenarios"][1]) for r in runs],
+        experiment,
+        lambda key: f"{key[0]} on {key[1]} then {key[2]}",
+    )
+    measured: dict[tuple[str, str], tuple[float, bool]] = {}
+    for run in runs:
+        if run["weighted_ckld"][1]:
+            pair = (run["scenarios"][0], run["scenarios"][1])
+            entry = (float(run["weighted_ckld"][1][0]), not run["divergence_fallback"][1])
+            if pair not in measured or (entry[1] and not measured[pair][1]):
+                measured[pair] = entry
+    rows = []
+    for run in runs:
+        pair = (run["scenarios"][0], run["scenarios"][1])
+        own = run["weighted_ckld"][1]
+        wckld, reliable = (
+            (float(own[0]), not run["divergence_fallback"][1]) if own
+            else measured.get(pair, (None, False))
+        )
+        rows.append(PairForgetting(
+            strategy=run["strategy"],
+            first=pair[0],
+            second=pair[1],
+            ade_before=float(run["ade"][0][0]),
+            ade_after=float(run["ade"][1][0]),
+            fde_before=float(run["fde"][0][0]),
+            fde_after=float(run["fde"][1][0]),
+            weighted_ckld=wckld,
+            reliable=reliable,
+        ))
+    return rows
+
+
+def _fitted(rows: Sequence[PairForgetting], key: str) -> LineFit:
+    """Line fit of forgetting (``forgetting_ade`` or ``forgetting_fde``) on reliable CKLDs."""
+    usable = [r for r in rows if r.weighted_ckld is not None and r.reliable]
+    return fit_line([r.weighted_ckld for r in usable], [getattr(r, key) for r in usable])
+
+
+def _in_order(values: Iterable[str]) -> list[str]:
+    """The distinct values in order of first appearance."""
+    return list(dict.fromkeys(values))
+
+
+def _forgetting_figure(rows: Sequence[PairForgetting], style: ReportStyle) -> Figure:
+    """Two panels (ADE, FDE): d1's forgetting vs weighted CKLD, a fitted line per strategy."""
+    figure = _figure(style, 2 * style.figure_width, style.figure_height)
+    colours = matplotlib.colormaps[style.palette]
+    for ax, key, label in zip(
+        figure.subplots(1, 2), ("forgetting_ade", "forgetting_fde"), ("ADE", "FDE"), strict=True
+    ):
+        for number, strategy in enumerate(_in_order(r.strategy for r in rows)):
+            colour = colours(number % colours.N)
+            mine = [r for r in rows if r.strategy == strategy and r.weighted_ckld is not None]
+            fit = _fitted(mine, key)
+            r_text = "n/a" if fit.r is None else f"{fit.r:.3f}"
+            for reliable in (True, False):
+                part = [r for r in mine if r.reliable == reliable]
+                if part:
+                    ax.scatter(
+                        [r.weighted_ckld for r in part], [getattr(r, key) for r in part], s=40,
+                        facecolors=colour if reliable else "none", edgecolors=colour,
+                        label=f"{strategy}: r = {r_text}" if reliable
+                        else f"{strategy}: unreliable CKLD, not fitted",
+                    )
+            for row in mine:
+                ax.annotate(
+                    style.short(row.second), (row.weighted_ckld, getattr(row, key)), fontsize=7,
+                    xytext=(4, 4), textcoords="offset points",
+                )
+            if fit.slope is not None:
+                fitted_x = [r.weighted_ckld for r in mine if r.reliable]
+                xs = np.array([min(fitted_x), max(fitted_x)])
+                ax.plot(xs, fit.slope * xs + fit.intercept, color=colour, linewidth=1.2)
+        ax.axhline(0.0, color="grey", linewidth=0.8)
+        ax.set_xlabel("weighted CKLD between d1 and d_j (nats)")
+        ax.set_ylabel(f"forgetting of d1: {label} after d_j - after d1 (m)")
+        ax.set_title(f"{label} forgetting vs traffic divergence", fontsize=10)
+        ax.legend(fontsize=7)
+    figure.suptitle("Experiment I: forgetting of d1 after learning d_j", fontsize=10)
+    return figure
+
+
+def write_forgetting_report(
+    runs: Sequence[dict], out_dir: Path, style: ReportStyle = DEFAULT_STYLE
+) -> Path:
+    """Write Experiment I (``report.md``, ``forgetting_vs_wckld.png``); returns the report path."""
+    rows = forgetting_pairs(runs)
+    out_dir = Path(out_dir)
+    table = format_table(
+        [
+            "strategy", "d1", "d_j", "weighted CKLD (nats)", "ADE after d1 (m)",
+            "ADE after d_j (m)", "ADE forgetting (m)", "ADE increase (%)", "FDE after d1 (m)",
+            "FDE after d_j (m)", "FDE forgetting (m)", "FDE increase (%)",
+        ],
+        [
+            [
+                r.strategy, r.first, r.second,
+                style.nats(r.weighted_ckld) + ("" if r.reliable or r.weighted_ckld is None
+                                               else " (unreliable)"),
+                style.metres(r.ade_before), style.metres(r.ade_after),
+                style.signed_metres(r.forgetting_ade),
+                style.percent(100 * r.forgetting_ade / r.ade_before if r.ade_before else None),
+                style.metres(r.fde_before), style.metres(r.fde_after),
+                style.signed_metres(r.forgetting_fde),
+                style.percent(100 * r.forgetting_fde / r.fde_before if r.fde_before else None),
+            ]
+            for r in rows
+        ],
+    )
+    fits = []
+    for strategy in _in_order(r.strategy for r in rows):
+        mine = [r for r in rows if r.strategy == strategy]
+        ade, fde = _fitted(mine, "forgetting_ade"), _fitted(mine, "forgetting_fde")
+        fits.append([
+            strategy,
+            str(ade.points),
+            "" if ade.slope is None else f"{ade.slope:+.4f}",
+            "n/a" if ade.r is None else f"{ade.r:.3f}",
+            "" if fde.slope is None else f"{fde.slope:+.4f}",
+            "n/a" if fde.r is None else f"{fde.r:.3f}",
+        ])
+    sections = [
+        "# Experiment I: forgetting against traffic divergence",
+        UNITS_NOTE,
+        "Each run learns d1 then d_j (its first two scenarios). Forgetting of d1 = its test ADE "
+        "(FDE) after learning d_j minus right after learning d1, m; positive means forgotten. "
+        "Weighted CKLD between d_j (current) and d1 (past), nats, measured when d_j arrived; a "
+        "run that measured none (e.g. vanilla) takes it from a run of the same pair that did. "
+        "Unreliable CKLDs (too few cases) are shown but not fitted.",
+        "## Pairs\n\n" + table,
+        "## Fit per strategy\n\nLeast-squares line forgetting = slope x weighted CKLD + "
+        "intercept and Pearson's r over the pairs with a reliable weighted CKLD.\n\n"
+        + format_table(
+            [
+                "strategy", "pairs fitted", "ADE slope (m/nat)", "ADE Pearson r",
+                "FDE slope (m/nat)", "FDE Pearson r",
+            ],
+            fits,
+        ),
+    ]
+    if any(r.weighted_ckld is not None for r in rows):
+        png = _save_png(_forgetting_figure(rows, style), out_dir / FORGETTING_PNG, style)
+        sections.append("## Plot\n\n" + _image("forgetting vs weighted CKLD", png))
+    else:
+        sections.append(
+            "No plot: no run measured a weighted CKLD; add a run with a strategy that measures "
+            "divergence (dgsm) on the same pairs."
+        )
+    return _write_markdown(out_dir / REPORT_FILE, sections)
+
+
+def memory_per_past_task(metrics: Mapping) -> int:
+    """Memory per past scenario of a run, samples: m_max while training its last scenario."""
+    last = _last_row(metrics, "metrics")
+    return int(max(metrics["allocation"][last], default=0))
+
+
+def _streams(runs: Sequence[Mapping]) -> list[tuple[str, ...]]:
+    """The runs' streams (scenario tuples) in order of first appearance."""
+    return list(dict.fromkeys(tuple(r["scenarios"]) for r in runs))
+
+
+def _memory_figure(runs: Sequence[dict], style: ReportStyle) -> Figure:
+    """Two panels (avg ADE, avg FDE) against memory per past task, one line per stream."""
+    figure = _figure(style, 2 * style.figure_width, style.figure_height)
+    for ax, key, label in zip(
+        figure.subplots(1, 2), ("avg_ade", "avg_fde"), ("ADE", "FDE"), strict=True
+    ):
+        for stream in _streams(runs):
+            mine = sorted(
+                (r for r in runs if tuple(r["scenarios"]) == stream), key=memory_per_past_task
+            )
+            ax.plot(
+                [memory_per_past_task(r) for r in mine], [r[key] for r in mine], marker="o",
+                label=f"{len(stream)} scenarios: {style.short(_stream_label(stream))}",
+            )
+        ax.set_xlabel("memory per past scenario (samples)")
+        ax.set_ylabel(f"average {label} over the scenarios seen (m)")
+        ax.set_title(f"Average {label} vs memory", fontsize=10)
+        ax.set_ylim(bottom=0.0)
+        ax.legend(fontsize=7)
+    figure.suptitle("Experiment II: memory per past scenario", fontsize=10)
+    return figure
+
+
+def write_memory_report(
+    runs: Sequence[dict], out_dir: Path, style: ReportStyle = DEFAULT_STYLE
+) -> Path:
+    """Write Experiment II (``report.md``, ``memory.png``); returns the report path.
+
+    A run's memory per past scenario is the largest allocation while training its last
+    scenario, m_max = M_cl // (c - 1) samples (GSM's equal share), 0 without memory.
+    """
+    experiment = "memory report"
+    runs = _checked_runs(runs, experiment)
+    _unique(
+        [(tuple(r["scenarios"]), memory_per_past_task(r)) for r in runs],
+        experiment,
+        lambda key: f"{key[1]} samples per past scenario on {_stream_label(key[0])}",
+    )
+    out_dir = Path(out_dir)
+    png = _save_png(_memory_figure(runs, style), out_dir / MEMORY_PNG, style)
+    sections = [
+        "# Experiment II: memory per past scenario",
+        UNITS_NOTE + " " + BWT_NOTE,
+        "Memory per past scenario = the largest number of memory samples one earlier scenario "
+        "got while the run trained its last scenario (m_max = M_cl // (c - 1), GSM's equal "
+        "share; 0 without memory).",
+    ]
+    for stream in _streams(runs):
+        mine = sorted(
+            (r for r in runs if tuple(r["scenarios"]) == stream), key=memory_per_past_task
+        )
+        sections.append(
+            f"## {_stream_label(stream)}\n\n"
+            + format_table(
+                [
+                    "memory per past scenario (samples)", "strategy", "avg ADE (m)",
+                    "avg FDE (m)", "avg minADE (m)", "avg minFDE (m)", "BWT (m)",
+                    "mean s per epoch",
+                ],
+                [
+                    [
+                        str(memory_per_past_task(r)), r["strategy"],
+                        *(style.metres(r[key]) for key in AVERAGE_KEYS),
+                        style.signed_metres(r["bwt"]),
+                        style.seconds(_mean(r["seconds_per_epoch"])),
+                    ]
+                    for r in mine
+                ],
+            )
+        )
+    sections.append("## Plot\n\n" + _image("average ADE and FDE vs memory", png))
+    return _write_markdown(out_dir / REPORT_FILE, sections)
+
+
+def cost_ratios(runs: Sequence[Mapping]) -> tuple[float | None, float | None]:
+    """D-GSM / GSM ratios of mean seconds per epoch and of memory samples used (None if 0)."""
+    by_name = {r["strategy"]: r for r in runs}
+    dgsm, gsm = by_name["dgsm"], by_name["gsm"]
+    gsm_time = _mean(gsm["seconds_per_epoch"])
+    gsm_memory = float(sum(gsm["memory_samples_used"]))
+    time_ratio = _mean(dgsm["seconds_per_epoch"]) / gsm_time if gsm_time > 0 else None
+    memory_ratio = (
+        float(sum(dgsm["memory_samples_used"])) / gsm_memory if gsm_memory > 0 else None
+    )
+    return time_ratio, memory_ratio
+
+
+def _compare_figure(runs: Sequence[dict], style: ReportStyle) -> Figure:
+    """Per stream: bars of the average errors, seconds per epoch and memory per strategy."""
+    streams = _streams(runs)
+    figure = _figure(style, 2.2 * style.figure_width, style.panel_height * len(streams))
+    grid = figure.subplots(len(streams), 3, squeeze=False, width_ratios=[2, 1, 1])
+    colours = matplotlib.colormaps[style.palette]
+    everyone = _in_order(r["strategy"] for r in runs)
+    for (errors_ax, time_ax, memory_ax), stream in zip(grid, streams, strict=True):
+        mine = [r for r in runs if tuple(r["scenarios"]) == stream]
+        width = 0.8 / len(mine)
+        groups = np.arange(len(AVERAGE_KEYS))
+        for number, run in enumerate(mine):
+            colour = colours(everyone.index(run["strategy"]) % colours.N)
+            bars = errors_ax.bar(
+                groups + (number - (len(mine) - 1) / 2) * width,
+                [run[key] for key in AVERAGE_KEYS], width, color=colour, label=run["strategy"],
+            )
+            errors_ax.bar_label(bars, fmt=f"%.{style.metre_digits - 1}f", fontsize=6)
+        errors_ax.set_xticks(groups, [f"avg {ERROR_LABELS[k[4:]]}" for k in AVERAGE_KEYS])
+        errors_ax.set_ylabel("error (m)")
+        errors_ax.set_title(style.short(_stream_label(stream)), fontsize=9)
+        errors_ax.legend(fontsize=7)
+        strategies = [r["strategy"] for r in mine]
+        bar_colours = [colours(everyone.index(s) % colours.N) for s in strategies]
+        time_ax.bar(strategies, [_mean(r["seconds_per_epoch"]) for r in mine], color=bar_colours)
+        time_ax.set_ylabel("mean time per epoch (s)")
+        time_ax.set_title("training cost", fontsize=9)
+        memory_ax.bar(
+            strategies, [sum(r["memory_samples_used"]) for r in mine], color=bar_colours
+        )
+        memory_ax.set_ylabel("memory samples used, sum (samples)")
+        memory_ax.set_title("memory", fontsize=9)
+        for ax in (time_ax, memory_ax):
+            ax.tick_params(axis="x", labelrotation=30, labelsize=7)
+    figure.suptitle("Experiment III: strategies compared", fontsize=10)
+    return figure
+
+
+def write_compare_report(
+    runs: Sequence[dict], out_dir: Path, style: ReportStyle = DEFAULT_STYLE
+) -> Path:
+    """Write Experiment III (``report.md``, ``compare.png``); returns the report path."""
+    experiment = "compare report"
+    runs = _checked_runs(runs, experiment)
+    _unique(
+        [(tuple(r["scenarios"]), r["strategy"]) for r in runs],
+        experiment,
+        lambda key: f"{key[1]} on {_stream_label(key[0])}",
+    )
+    out_dir = Path(out_dir)
+    png = _save_png(_compare_figure(runs, style), out_dir / COMPARE_PNG, style)
+    sections = [
+        "# Experiment III: strategies compared",
+        UNITS_NOTE + " " + BWT_NOTE,
+        "Averages over the scenarios seen, tested after the last scenario. Time per epoch is "
+        "the mean over the stream's scenarios; memory samples are summed over the scenarios.",
+    ]
+    for stream in _streams(runs):
+        mine = [r for r in runs if tuple(r["scenarios"]) == stream]
+        section = f"## {_stream_label(stream)}\n\n" + format_table(
+            [
+                "strategy", "avg ADE (m)", "avg FDE (m)", "avg minADE (m)", "avg minFDE (m)",
+                "BWT (m)", "mean s per epoch", "memory samples used", "train (s)",
+            ],
+            [
+                [
+                    r["strategy"], *(style.metres(r[key]) for key in AVERAGE_KEYS),
+                    style.signed_metres(r["bwt"]), style.seconds(_mean(r["seconds_per_epoch"])),
+                    str(int(sum(r["memory_samples_used"]))),
+                    style.seconds(float(sum(r["train_seconds"]))),
+                ]
+                for r in mine
+            ],
+        )
+        if {"dgsm", "gsm"} <= {r["strategy"] for r in mine}:
+            time_ratio, memory_ratio = cost_ratios(mine)
+            section += (
+                f"\n\nD-GSM / GSM: time per epoch {style.ratio(time_ratio)}, memory samples "
+                f"{style.ratio(memory_ratio)}."
+            )
+        sections.append(section)
+    sections.append("## Plot\n\n" + _image("strategies compared", png))
+    return _write_markdown(out_dir / REPORT_FILE, sections)
