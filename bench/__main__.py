@@ -14,6 +14,7 @@ BENCHES = {
     "gem": "bench.gem",
     "divergence": "bench.divergence",
     "loop": "bench.loop",
+    "rerun": "bench.rerun_log",
 }
 
 

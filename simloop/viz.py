@@ -1,0 +1,591 @@
+"""Rerun visualisation of the online loop: entities, a default blueprint and a fault-tolerant sink.
+
+Entity contract (the blueprint and the tests rely on it; units are metres and seconds):
+
+- ``world/map``: LineStrips2D, static, the road and lane polylines of the current scenario.
+  Logged once per scenario; a new scenario's map replaces the previous one.
+- ``world/agents``: Points2D at the centres (labels = track ids, the ego in its own colour)
+  and, in the same log call, LineStrips2D footprints: length x width rectangles turned by
+  the heading. Rerun 0.41's Boxes2D has no rotation, so oriented outlines stand in for boxes.
+- ``world/history``: LineStrips2D, the observed path of each agent.
+- ``world/predictions``: LineStrips2D, the mean predicted path of each predicted agent.
+- ``world/predictions/uncertainty``: LineStrips2D, closed 1-sigma ellipses of the predicted
+  Gaussian at a few horizons (1, 2, 3, 4 s by default). Drawn as polylines rather than
+  Ellipses2D because those cannot turn, and the predicted Gaussian is correlated (rho).
+- ``world/ground_truth``: LineStrips2D, the actual future, logged on the tick the prediction
+  was made (so it lines up with that tick's prediction) once it is known.
+- ``metrics/<name>``: Scalars, e.g. ``metrics/online_ade/<scenario>``, ``metrics/loss``.
+- ``events``: TextLog, e.g. scenario changes.
+
+Timelines: ``tick`` (sequence) and ``sim_time`` (duration, seconds). Each method makes one
+log call per entity (batched arrays), never one per agent. Inputs that are paths take
+NaN-padded arrays ``[n, T, 2]``: the non-finite points of a path are left out.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import os
+import sys
+import threading
+import time
+import uuid
+import warnings
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+import pyarrow as pa
+import rerun as rr
+import rerun.blueprint as rrb
+from rerun.error_utils import catch_and_log_exceptions
+
+from simloop.errors import SimloopError
+
+MODES = ("off", "save", "spawn", "connect", "serve")
+"""off: nothing; save: DIR/recording.rrd; spawn: a native viewer (falls back to save without a
+display); connect: a running viewer at a gRPC URL; serve: a gRPC server plus the web viewer."""
+
+RECORDING_FILE = "recording.rrd"
+RGB = tuple[int, int, int]
+
+_VEC2 = pa.list_(pa.field("item", pa.float32(), nullable=False), 2)
+_STRIPS = pa.list_(pa.field("item", _VEC2, nullable=False))
+
+
+@dataclass(frozen=True)
+class VizStyle:
+    """Colours (RGB) and line or point radii (metres) of the entities."""
+
+    ego_color: RGB = (230, 57, 70)
+    agent_color: RGB = (69, 123, 157)
+    map_color: RGB = (150, 150, 150)
+    history_color: RGB = (120, 160, 190)
+    prediction_color: RGB = (244, 162, 97)
+    uncertainty_color: RGB = (244, 200, 140)
+    ground_truth_color: RGB = (42, 157, 143)
+    map_radius: float = 0.1
+    path_radius: float = 0.12
+    outline_radius: float = 0.08
+    centre_radius: float = 0.4
+
+
+@dataclass(frozen=True)
+class VizConfig:
+    """Where the recording goes, how it is identified, and what the uncertainty looks like."""
+
+    mode: str = "off"
+    out_dir: Path = Path(".")
+    """save (and spawn's fallback) writes ``out_dir / recording.rrd``."""
+    connect_url: str | None = None
+    """connect: the viewer's URL; None is rerun's default, rerun+http://127.0.0.1:9876/proxy.
+    With no viewer there, opening waits about 5 s and the first flush disables the sink."""
+    grpc_port: int = 9876
+    """spawn: the viewer's port; serve: the gRPC server's port."""
+    web_port: int = 9090
+    """serve: the port of the web viewer."""
+    open_browser: bool = False
+    """serve: open the web viewer in the default browser."""
+    server_memory_limit: str = "1GiB"
+    """serve: data the gRPC server keeps for late viewers (static data is never dropped)."""
+    application_id: str = "simloop"
+    seed: int = 0
+    """The recording id is derived from (application_id, seed): same run, same id."""
+    recording_name: str | None = None
+    log_wall_time: bool = False
+    """Also stamp rows with the wall clock (rerun's log_time); off keeps runs reproducible."""
+    horizons_s: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0)
+    """Horizons of the 1-sigma ellipses, seconds after the last observed frame."""
+    frame_dt: float = 0.1
+    """Seconds between predicted frames (10 Hz in the paper)."""
+    ellipse_vertices: int = 24
+    flush_every_ticks: int = 100
+    """Flush the stream every this many ``log_tick`` calls; a stalled sink shows up here."""
+    flush_timeout_s: float = 3.0
+    """A flush that takes longer than this counts as a failure of the sink."""
+    write_footer: bool = True
+    """save: write the chunk manifest at close (random access for readers)."""
+    metric_groups: tuple[str, ...] = (
+        "online_ade",
+        "loss",
+        "memory",
+        "weighted_ckld",
+        "projections",
+    )
+    """One time-series view per group, ``metrics/<group>``, in the default blueprint."""
+    style: VizStyle = field(default_factory=VizStyle)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "out_dir", Path(self.out_dir))
+        if self.mode not in MODES:
+            raise SimloopError(f"viz mode {self.mode!r}: want one of {', '.join(MODES)}")
+        for name in ("grpc_port", "web_port"):
+            port = getattr(self, name)
+            if not 0 < port < 65536:
+                raise SimloopError(f"viz {name} {port}: want a port in 1..65535")
+        if not self.horizons_s or min(self.horizons_s) <= 0:
+            raise SimloopError(f"viz horizons_s {self.horizons_s}: want positive seconds")
+        if not self.frame_dt > 0:
+            raise SimloopError(f"viz frame_dt {self.frame_dt}: want positive seconds")
+        if self.ellipse_vertices < 3:
+            raise SimloopError(f"viz ellipse_vertices {self.ellipse_vertices}: want at least 3")
+        if self.flush_every_ticks < 1:
+            raise SimloopError(f"viz flush_every_ticks {self.flush_every_ticks}: want >= 1")
+        if not self.flush_timeout_s > 0:
+            raise SimloopError(f"viz flush_timeout_s {self.flush_timeout_s}: want positive")
+
+
+def _float_array(name: str, value: Any, shape: tuple[int | None, ...]) -> np.ndarray:
+    """``value`` as a float64 array whose shape matches ``shape`` (None: any length)."""
+    array = np.asarray(value, dtype=np.float64)
+    _check_shape(name, array, shape)
+    return array
+
+
+def _check_shape(name: str, array: np.ndarray, shape: tuple[int | None, ...]) -> None:
+    """Raise SimloopError unless ``array.shape`` matches ``shape`` (None: any length)."""
+    fits = array.ndim == len(shape) and all(
+        want is None or got == want for got, want in zip(array.shape, shape, strict=True)
+    )
+    if not fits:
+        wanted = "[" + ", ".join("*" if n is None else str(n) for n in shape) + "]"
+        raise SimloopError(f"viz input {name}: shape {array.shape}, want {wanted}")
+
+
+@dataclass(eq=False)
+class AgentsFrame:
+    """The agents at one tick: ids, centres [n, 2] m, headings [n] rad CCW from +x, sizes [n] m."""
+
+    track_ids: np.ndarray
+    positions: np.ndarray
+    headings: np.ndarray
+    lengths: np.ndarray
+    widths: np.ndarray
+    is_ego: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.track_ids = np.asarray(self.track_ids, dtype=np.int64)
+        _check_shape("AgentsFrame.track_ids", self.track_ids, (None,))
+        n = len(self.track_ids)
+        self.positions = _float_array("AgentsFrame.positions", self.positions, (n, 2))
+        self.headings = _float_array("AgentsFrame.headings", self.headings, (n,))
+        self.lengths = _float_array("AgentsFrame.lengths", self.lengths, (n,))
+        self.widths = _float_array("AgentsFrame.widths", self.widths, (n,))
+        self.is_ego = np.asarray(self.is_ego, dtype=bool)
+        _check_shape("AgentsFrame.is_ego", self.is_ego, (n,))
+
+
+@dataclass(eq=False)
+class PredictionsFrame:
+    """Predicted Gaussians: means [m, Tf, 2] m, std devs [m, Tf, 2] m, correlation [m, Tf]."""
+
+    track_ids: np.ndarray
+    mean: np.ndarray
+    sigma: np.ndarray
+    rho: np.ndarray | None = None
+    """None means uncorrelated (axis-aligned ellipses)."""
+
+    def __post_init__(self) -> None:
+        self.track_ids = np.asarray(self.track_ids, dtype=np.int64)
+        _check_shape("PredictionsFrame.track_ids", self.track_ids, (None,))
+        m = len(self.track_ids)
+        self.mean = _float_array("PredictionsFrame.mean", self.mean, (m, None, 2))
+        frames = self.mean.shape[1]
+        self.sigma = _float_array("PredictionsFrame.sigma", self.sigma, (m, frames, 2))
+        self.rho = (
+            np.zeros((m, frames))
+            if self.rho is None
+            else _float_array("PredictionsFrame.rho", self.rho, (m, frames))
+        )
+
+
+def recording_id_for(application_id: str, seed: int) -> str:
+    """The recording id (a UUID string) of a run: the same (application id, seed), the same id."""
+    return str(uuid.uuid5(uuid.NAMESPACE_URL, f"simloop/{application_id}/{seed}"))
+
+
+def has_display(environ: Mapping[str, str] | None = None) -> bool:
+    """True where a viewer window can open: DISPLAY or WAYLAND_DISPLAY set, or macOS/Windows."""
+    if sys.platform in ("darwin", "win32"):
+        return True
+    env = os.environ if environ is None else environ
+    return bool(env.get("DISPLAY") or env.get("WAYLAND_DISPLAY"))
+
+
+def default_blueprint(config: VizConfig) -> rrb.Blueprint:
+    """The default layout: the 2-D map of ``world`` beside a column of ``metrics`` time series."""
+    series = [
+        rrb.TimeSeriesView(origin=f"metrics/{group}", name=group) for group in config.metric_groups
+    ]
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial2DView(origin="world", name="map"),
+            rrb.Vertical(*series, rrb.TextLogView(origin="events", name="events")),
+            column_shares=[3, 2],
+        ),
+        rrb.TimePanel(timeline="tick"),
+    )
+
+
+def footprint_outlines(
+    positions: np.ndarray, headings: np.ndarray, lengths: np.ndarray, widths: np.ndarray
+) -> np.ndarray:
+    """Closed outlines [n, 5, 2] (metres) of length x width rectangles turned by heading."""
+    corners = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1], [1, 1]], dtype=np.float64) / 2
+    local = corners[None] * np.stack([lengths, widths], axis=-1)[:, None, :]
+    cos, sin = np.cos(headings)[:, None], np.sin(headings)[:, None]
+    x = cos * local[..., 0] - sin * local[..., 1]
+    y = sin * local[..., 0] + cos * local[..., 1]
+    return np.stack([x, y], axis=-1) + positions[:, None, :]
+
+
+def sigma_ellipses(
+    mean: np.ndarray, sigma: np.ndarray, rho: np.ndarray, vertices: int
+) -> np.ndarray:
+    """Closed 1-sigma ellipses [..., vertices + 1, 2] (metres) of bivariate Gaussians.
+
+    The image of the unit circle under the Cholesky factor of the covariance: the points at
+    Mahalanobis distance 1 from the mean.
+    """
+    angle = np.linspace(0.0, 2.0 * np.pi, vertices + 1)
+    cos, sin = np.cos(angle), np.sin(angle)
+    sx, sy, r = sigma[..., 0, None], sigma[..., 1, None], np.clip(rho, -1.0, 1.0)[..., None]
+    x = sx * cos
+    y = sy * (r * cos + np.sqrt(1.0 - r * r) * sin)
+    return np.stack([x, y], axis=-1) + mean[..., None, :]
+
+
+def _strips_array(points: np.ndarray, counts: np.ndarray) -> pa.ListArray:
+    """An arrow batch of line strips from concatenated points [N, 2] and points per strip."""
+    offsets = np.zeros(len(counts) + 1, dtype=np.int32)
+    np.cumsum(counts, out=offsets[1:])
+    flat = pa.array(np.ascontiguousarray(points, dtype=np.float32).reshape(-1))
+    values = pa.FixedSizeListArray.from_arrays(flat, type=_VEC2)
+    return pa.ListArray.from_arrays(pa.array(offsets), values, type=_STRIPS)
+
+
+def padded_strips(paths: np.ndarray) -> pa.ListArray:
+    """Line strips from NaN-padded paths [n, T, 2] (metres), the non-finite points left out."""
+    points = np.asarray(paths, dtype=np.float32)
+    n, frames = points.shape[:2]
+    if np.isfinite(points).all():
+        return _strips_array(points.reshape(-1, 2), np.full(n, frames))
+    valid = np.isfinite(points).all(axis=-1)
+    return _strips_array(points[valid], valid.sum(axis=1))
+
+
+def polyline_strips(lines: Sequence[np.ndarray]) -> pa.ListArray:
+    """Line strips from a sequence of polylines, each (k, 2) metres."""
+    if not lines:
+        return _strips_array(np.zeros((0, 2)), np.zeros(0, dtype=np.int64))
+    counts = np.array([len(line) for line in lines])
+    return _strips_array(
+        np.concatenate([np.asarray(line).reshape(-1, 2) for line in lines]), counts
+    )
+
+
+_Method = TypeVar("_Method", bound=Callable[..., None])
+
+
+def _guarded(method: _Method) -> _Method:
+    """Run a sink method only while the sink is live; time it; a rerun or OS fault disables it."""
+
+    @functools.wraps(method)
+    def guarded(self: RerunSink, *args: Any, **kwargs: Any) -> None:
+        if self._stream is None:
+            return
+        started = time.perf_counter()
+        try:
+            with catch_and_log_exceptions(context=f"simloop.viz.{method.__name__}", strict=True):
+                method(self, *args, **kwargs)
+        except SimloopError:
+            raise
+        except Exception as exc:
+            self._disable(method.__name__, exc, self._stream)
+        finally:
+            self.seconds += time.perf_counter() - started
+
+    return guarded  # type: ignore[return-value]
+
+
+class RerunSink:
+    """Logs the online loop to Rerun; after any fault of rerun or the disk it warns once and idles.
+
+    ``mode`` is the mode in effect (spawn may fall back to save), ``path`` the .rrd written in
+    save mode, ``url`` the gRPC URL in connect/serve mode (``viewer_url`` the web viewer's),
+    ``failures`` the faults met (0 or 1) and ``seconds`` the wall time spent inside the sink.
+    """
+
+    def __init__(self, config: VizConfig, warn: Callable[[str], None] | None = None) -> None:
+        self.config = config
+        self.mode = config.mode
+        self.path: Path | None = None
+        self.url: str | None = None
+        self.viewer_url: str | None = None
+        self.failures = 0
+        self.seconds = 0.0
+        self._warn = warn or _warn_runtime
+        self._stream: rr.RecordingStream | None = None
+        self._time: tuple[int, float] | None = None
+        self._ticks_since_flush = 0
+        self._looks = _entity_looks(config.style)
+        self._agent_colors = _packed_colors([config.style.agent_color, config.style.ego_color])
+        if config.mode == "off":
+            return
+        started = time.perf_counter()
+        stream = None
+        try:
+            with catch_and_log_exceptions(context="simloop.viz.open", strict=True):
+                stream = rr.RecordingStream(
+                    config.application_id,
+                    recording_id=recording_id_for(config.application_id, config.seed),
+                )
+                stream.set_log_time_enabled(config.log_wall_time)
+                if config.recording_name is not None:
+                    stream.send_recording_name(config.recording_name)
+                self._open(stream, default_blueprint(config))
+            self._stream = stream
+        except Exception as exc:
+            self._disable("open", exc, stream)
+        finally:
+            self.seconds += time.perf_counter() - started
+
+    @property
+    def enabled(self) -> bool:
+        """True while the sink records (not off, not closed, no fault met)."""
+        return self._stream is not None
+
+    def _open(self, stream: rr.RecordingStream, blueprint: rrb.Blueprint) -> None:
+        """Attach the stream to the sink of ``self.mode``."""
+        config = self.config
+        if self.mode == "spawn":
+            if not has_display():
+                self._warn("rerun spawn: no display (DISPLAY/WAYLAND_DISPLAY); saving instead")
+                self.mode = "save"
+            else:
+                try:
+                    stream.spawn(port=config.grpc_port, default_blueprint=blueprint)
+                    return
+                except Exception as exc:
+                    self._warn(f"rerun spawn: the viewer did not start ({exc}); saving instead")
+                    self.mode = "save"
+        if self.mode == "save":
+            config.out_dir.mkdir(parents=True, exist_ok=True)
+            self.path = config.out_dir / RECORDING_FILE
+            stream.save(self.path, default_blueprint=blueprint, write_footer=config.write_footer)
+        elif self.mode == "connect":
+            stream.connect_grpc(config.connect_url, default_blueprint=blueprint)
+            self.url = config.connect_url
+        elif self.mode == "serve":
+            self.url = stream.serve_grpc(
+                grpc_port=config.grpc_port,
+                default_blueprint=blueprint,
+                server_memory_limit=config.server_memory_limit,
+            )
+            rr.serve_web_viewer(
+                web_port=config.web_port, open_browser=config.open_browser, connect_to=self.url
+            )
+            self.viewer_url = f"http://localhost:{config.web_port}/?url={self.url}"
+
+    def _disable(self, where: str, exc: Exception, stream: rr.RecordingStream | None) -> None:
+        """Count the fault, let the stream go (later calls are no-ops) and warn once.
+
+        After a fault rerun's file writer may hang, and then so does every disconnect of its
+        stream, rerun's exit hook included: the stream is disconnected on a daemon thread (which
+        holds it, so no destructor blocks this thread) and the exit hook is unregistered.
+        """
+        self.failures += 1
+        self._stream = None
+        if stream is not None:
+            rr.unregister_shutdown()
+            threading.Thread(
+                target=_disconnect_quietly, args=(stream,), name="rerun-release", daemon=True
+            ).start()
+        self._warn(
+            f"rerun sink ({self.mode}) off after {type(exc).__name__} in {where}: {exc}; "
+            "the run goes on without visualisation"
+        )
+
+    def _at(self, tick: int, sim_time: float) -> rr.RecordingStream:
+        """The stream with its time set to (tick, sim_time seconds)."""
+        stream = self._stream
+        assert stream is not None
+        if self._time != (tick, sim_time):
+            stream.set_time("tick", sequence=tick)
+            stream.set_time("sim_time", duration=sim_time)
+            self._time = (tick, sim_time)
+        return stream
+
+    def _strips(self, entity: str, strips: pa.ListArray) -> rr.LineStrips2D:
+        """The entity's line strips in its colour and line radius."""
+        colors, radii = self._looks[entity]
+        return rr.LineStrips2D(strips, colors=colors, radii=radii)
+
+    @_guarded
+    def log_map(self, scenario: str, lines: Sequence[np.ndarray]) -> None:
+        """Log a scenario's road and lane polylines (each (k, 2) metres) as static ``world/map``.
+
+        The scenario name rides along as an ``AnyValues`` field, shown on selecting the map.
+        """
+        stream = self._stream
+        assert stream is not None
+        stream.log(
+            "world/map",
+            self._strips("world/map", polyline_strips(lines)),
+            rr.AnyValues(scenario=scenario),
+            static=True,
+        )
+
+    @_guarded
+    def log_tick(
+        self,
+        tick: int,
+        sim_time: float,
+        agents: AgentsFrame,
+        history: np.ndarray | None = None,
+        predictions: PredictionsFrame | None = None,
+    ) -> None:
+        """Log one tick: agents, their observed paths [n, Th, 2] (NaN-padded) and predictions.
+
+        Every tick logs every ``world`` entity (empty where there is nothing), so the viewer
+        never shows a stale prediction.
+        """
+        stream = self._at(tick, sim_time)
+        colors = pa.array(self._agent_colors[agents.is_ego.astype(np.intp)], type=pa.uint32())
+        outlines = footprint_outlines(
+            agents.positions, agents.headings, agents.lengths, agents.widths
+        )
+        centre_radius, outline_radius = self._looks["world/agents"]
+        stream.log(
+            "world/agents",
+            rr.Points2D(
+                agents.positions,
+                colors=colors,
+                radii=centre_radius,
+                labels=pa.array(agents.track_ids.astype(str)),
+            ),
+            rr.LineStrips2D(padded_strips(outlines), colors=colors, radii=outline_radius),
+        )
+        paths = (
+            np.zeros((0, 0, 2))
+            if history is None
+            else _float_array("history", history, (None, None, 2))
+        )
+        stream.log("world/history", self._strips("world/history", padded_strips(paths)))
+        mean, ellipses = self._prediction_geometry(predictions)
+        stream.log("world/predictions", self._strips("world/predictions", padded_strips(mean)))
+        stream.log(
+            "world/predictions/uncertainty",
+            self._strips("world/predictions/uncertainty", padded_strips(ellipses)),
+        )
+        self._ticks_since_flush += 1
+        if self._ticks_since_flush >= self.config.flush_every_ticks:
+            self._ticks_since_flush = 0
+            stream.flush(timeout_sec=self.config.flush_timeout_s)
+
+    def _prediction_geometry(
+        self, predictions: PredictionsFrame | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Mean paths [m, Tf, 2] and 1-sigma ellipses [m * horizons, vertices + 1, 2], metres."""
+        vertices = self.config.ellipse_vertices
+        if predictions is None:
+            return np.zeros((0, 0, 2)), np.zeros((0, vertices + 1, 2))
+        frames = predictions.mean.shape[1]
+        steps = np.rint(np.asarray(self.config.horizons_s) / self.config.frame_dt).astype(int)
+        index = np.unique(steps[(steps >= 1) & (steps <= frames)]) - 1
+        ellipses = sigma_ellipses(
+            predictions.mean[:, index],
+            predictions.sigma[:, index],
+            predictions.rho[:, index],
+            vertices,
+        )
+        return predictions.mean, ellipses.reshape(-1, vertices + 1, 2)
+
+    @_guarded
+    def log_ground_truth(
+        self, tick_made: int, sim_time_made: float, track_ids: np.ndarray, paths: np.ndarray
+    ) -> None:
+        """Log the actual futures [k, Tf, 2] (NaN-padded) on the tick their prediction was made.
+
+        One call per tick made, with all its agents: a second call for the same tick replaces
+        the first in the viewer.
+        """
+        ids = np.asarray(track_ids, dtype=np.int64)
+        _check_shape("track_ids", ids, (None,))
+        futures = _float_array("paths", paths, (len(ids), None, 2))
+        stream = self._at(tick_made, sim_time_made)
+        stream.log("world/ground_truth", self._strips("world/ground_truth", padded_strips(futures)))
+
+    @_guarded
+    def log_scalars(self, tick: int, sim_time: float, values: Mapping[str, float]) -> None:
+        """Log each value under ``metrics/<name>``; a name may hold ``/`` (``online_ade/merge``)."""
+        stream = self._at(tick, sim_time)
+        for name, value in values.items():
+            parts = name.split("/")
+            if not all(parts):
+                raise SimloopError(f"viz scalar name {name!r}: empty path part")
+            stream.log(["metrics", *parts], rr.Scalars(float(value)))
+
+    @_guarded
+    def log_event(self, tick: int, sim_time: float, text: str, level: str = "INFO") -> None:
+        """Log a text event (e.g. a scenario change) at ``events``."""
+        self._at(tick, sim_time).log("events", rr.TextLog(text, level=level))
+
+    @_guarded
+    def close(self) -> None:
+        """Flush and close the sink (the .rrd is complete afterwards); later calls are no-ops."""
+        stream = self._stream
+        assert stream is not None
+        stream.flush(timeout_sec=self.config.flush_timeout_s)
+        stream.disconnect()
+        self._stream = None
+
+    def __enter__(self) -> RerunSink:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+
+def _packed_colors(colors: Sequence[RGB]) -> np.ndarray:
+    """RGB colours as rerun's packed RGBA, uint32 [n]."""
+    return np.asarray(rr.components.ColorBatch(colors).as_arrow_array(), dtype=np.uint32)
+
+
+def _entity_looks(style: VizStyle) -> dict[str, tuple[pa.Array, pa.Array]]:
+    """Arrow colour and radius batches per entity, built once (world/agents: the two radii)."""
+    looks = {
+        "world/map": (style.map_color, style.map_radius),
+        "world/history": (style.history_color, style.path_radius),
+        "world/predictions": (style.prediction_color, style.path_radius),
+        "world/predictions/uncertainty": (style.uncertainty_color, style.outline_radius),
+        "world/ground_truth": (style.ground_truth_color, style.path_radius),
+    }
+    arrays = {
+        entity: (pa.array(_packed_colors([color]), type=pa.uint32()), _radius_array(radius))
+        for entity, (color, radius) in looks.items()
+    }
+    arrays["world/agents"] = (
+        _radius_array(style.centre_radius),
+        _radius_array(style.outline_radius),
+    )
+    return arrays
+
+
+def _radius_array(radius: float) -> pa.Array:
+    """One radius (metres) as an arrow batch."""
+    return pa.array([radius], type=pa.float32())
+
+
+def _disconnect_quietly(stream: rr.RecordingStream) -> None:
+    """Disconnect a stream whose sink failed; a second fault changes nothing."""
+    with contextlib.suppress(Exception):
+        stream.disconnect()
+
+
+def _warn_runtime(message: str) -> None:
+    """Default ``warn``: a RuntimeWarning pointing at the caller of the sink."""
+    warnings.warn(message, RuntimeWarning, stacklevel=4)
