@@ -1019,3 +1019,783 @@ def write_compare_report(
         sections.append(section)
     sections.append("## Plot\n\n" + _image("strategies compared", png))
     return _write_markdown(out_dir / REPORT_FILE, sections)
+
+
+TICK_SECONDS = 0.1  # one tick of simloop.loop is one 10 Hz frame
+FORGETTING_CURVE_PNG = "forgetting_curve.png"
+ONLINE_ADE_PNG = "online_ade.png"
+SEGMENT_MEMORY_PNG = "memory_per_segment.png"
+STRESS_JSON = "stress.json"
+STRESS_BARS_PNG = "stress_forgetting.png"
+ONLINE_REQUIRED_KEYS = (
+    "online",
+    "segments",
+    "forgetting_curve",
+    "online_curve",
+    "realtime_factor",
+    "sim_seconds",
+    "seconds",
+    "rerun_seconds",
+    "rerun_share",
+    "faults",
+    "train_steps",
+    "skipped_steps",
+    "projections",
+    "qp_failures",
+    "interrupted",
+    "config",
+)
+ONLINE_UNITS_NOTE = (
+    "Units: ADE and FDE, forgetting and BWT in metres (m); simulated and wall-clock times in "
+    "seconds (s); weighted CKLD in nats; memory in samples. Online ADE/FDE are prequential: "
+    "each prediction is scored once its 4 s future has happened, before the learner trains on "
+    "it. Held-out ADE is measured periodically on held-out windows of every scenario seen."
+)
+ONLINE_FORGETTING_NOTE = (
+    "Earlier scenarios are those seen before, other than the scenario running at the end. "
+    "Forgetting of j = its last held-out ADE - its lowest held-out ADE from its first "
+    "measurement up to (not including) the last one, m; positive means forgotten. BWT = mean "
+    "over earlier scenarios j of (last held-out ADE of j - held-out ADE of j at the end of its "
+    "own first segment), m; positive means the error grew, negative means later learning helped."
+)
+
+
+def _is_count(value: object) -> bool:
+    """True for a non-negative int (bools are not counts)."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def _is_optional_number(value: object) -> bool:
+    """True for a number or null."""
+    return value is None or _is_number(value)
+
+
+def _is_number_map(value: object) -> bool:
+    """True for a JSON object from names to numbers."""
+    return isinstance(value, Mapping) and all(
+        isinstance(k, str) and _is_number(v) for k, v in value.items()
+    )
+
+
+def _check_fields(
+    entry: object, fields: Mapping[str, tuple[Callable[[object], bool], str]], where: str
+) -> None:
+    """SimloopError naming ``where`` and the field when ``entry`` lacks one or has a bad one."""
+    if not isinstance(entry, Mapping):
+        raise SimloopError(f"{where} must be a JSON object, not {type(entry).__name__}")
+    for key, (valid, kind) in fields.items():
+        if key not in entry:
+            raise SimloopError(f"{where} lacks the key {key!r}")
+        if not valid(entry[key]):
+            raise SimloopError(f"{where}: key {key!r} is {entry[key]!r}, not {kind}")
+
+
+def _check_list(
+    metrics: Mapping,
+    key: str,
+    fields: Mapping[str, tuple[Callable[[object], bool], str]],
+    where: str,
+) -> None:
+    """Check that ``metrics[key]`` is a list whose entries all carry ``fields``."""
+    if not isinstance(metrics[key], list):
+        raise SimloopError(f"{where}: key {key!r} must be a list")
+    for number, entry in enumerate(metrics[key]):
+        _check_fields(entry, fields, f"{where}: {key}[{number}]")
+
+
+_NUMBER = (_is_number, "a number")
+_COUNT = (_is_count, "a non-negative integer")
+_TEXT = (lambda v: isinstance(v, str), "a string")
+_FLAG = (lambda v: isinstance(v, bool), "true or false")
+_NUMBER_MAP = (_is_number_map, "an object of numbers")
+
+
+def _check_online_metrics(metrics: object, where: str) -> dict:
+    """``metrics`` of an online run after checking what a report reads; SimloopError otherwise."""
+    if not isinstance(metrics, Mapping):
+        raise SimloopError(f"{where}: metrics must be a JSON object, not {type(metrics).__name__}")
+    missing = [key for key in ONLINE_REQUIRED_KEYS if key not in metrics]
+    if missing:
+        raise SimloopError(
+            f"{where}: online metrics lack the key(s) {', '.join(map(repr, missing))}"
+        )
+    if not isinstance(metrics["online"], Mapping):
+        raise SimloopError(f"{where}: key 'online' must be an object of scenarios")
+    optional = (_is_optional_number, "a number or null")
+    for name, score in metrics["online"].items():
+        _check_fields(
+            score,
+            {"ade": optional, "fde": optional, "predictions": _COUNT, "train_steps": _COUNT},
+            f"{where}: online[{name!r}]",
+        )
+    _check_list(
+        metrics, "segments",
+        {"scenario": _TEXT, "spec": _TEXT, "start_tick": _COUNT, "end_tick": _COUNT,
+         "ticks": _COUNT, "memory": _NUMBER_MAP, "weighted_ckld": _NUMBER_MAP,
+         "divergence_fallback": _FLAG},
+        where,
+    )
+    _check_list(
+        metrics, "forgetting_curve",
+        {"tick": _COUNT, "sim_time": _NUMBER, "current": _TEXT, "ade": _NUMBER_MAP}, where,
+    )
+    _check_list(
+        metrics, "online_curve",
+        {"tick": _COUNT, "sim_time": _NUMBER, "scenario": _TEXT, "ade": _NUMBER}, where,
+    )
+    _check_fields(
+        metrics,
+        {key: _NUMBER for key in ("realtime_factor", "sim_seconds", "seconds", "rerun_seconds",
+                                 "rerun_share", "train_steps", "skipped_steps", "projections",
+                                 "qp_failures")}
+        | {"interrupted": _FLAG},
+        where,
+    )
+    _check_fields(metrics["faults"], {"simulator_restarts": _NUMBER, "sink_failures": _NUMBER},
+                  f"{where}: faults")
+    config = metrics["config"]
+    train = config.get("train") if isinstance(config, Mapping) else None
+    if not (isinstance(train, Mapping) and isinstance(train.get("strategy"), str)):
+        raise SimloopError(f"{where}: key 'config' must hold train.strategy (a string)")
+    return dict(metrics)
+
+
+@dataclass(frozen=True)
+class _Span:
+    """One segment of the stream on the time axis (s); ``recorded`` is False if interrupted."""
+
+    number: int
+    scenario: str
+    start: float
+    end: float
+    fallback: bool
+    recorded: bool
+
+
+@dataclass(frozen=True)
+class _Holdout:
+    """Held-out ADE history of one scenario (m; None where never measured)."""
+
+    first: float | None
+    lowest_before_last: float | None
+    at_first_segment_end: float | None
+    last: float | None
+
+    @property
+    def forgetting(self) -> float | None:
+        """Last held-out ADE minus the lowest before it, m."""
+        if self.last is None or self.lowest_before_last is None:
+            return None
+        return self.last - self.lowest_before_last
+
+    @property
+    def backward_transfer(self) -> float | None:
+        """Last held-out ADE minus the one at the end of the scenario's first segment, m."""
+        if self.last is None or self.at_first_segment_end is None:
+            return None
+        return self.last - self.at_first_segment_end
+
+
+def _online_strategy(metrics: Mapping) -> str:
+    """The run's strategy name (config.train.strategy)."""
+    return metrics["config"]["train"]["strategy"]
+
+
+def _online_names(metrics: Mapping) -> list[str]:
+    """Every scenario the run saw, in order of first appearance."""
+    return _in_order([
+        *(s["scenario"] for s in metrics["segments"]),
+        *metrics["online"],
+        *(p["current"] for p in metrics["forgetting_curve"]),
+        *(name for p in metrics["forgetting_curve"] for name in p["ade"]),
+        *(p["scenario"] for p in metrics["online_curve"]),
+    ])
+
+
+def _interrupted_scenario(metrics: Mapping) -> str | None:
+    """The scenario an interrupted run was in when it stopped (its segment is not recorded)."""
+    if not metrics["interrupted"]:
+        return None
+    recorded = {s["scenario"] for s in metrics["segments"]}
+    unrecorded = [name for name in metrics["online"] if name not in recorded]
+    if unrecorded:
+        return unrecorded[-1]
+    end = metrics["segments"][-1]["end_tick"] if metrics["segments"] else 0
+    later = [(p["tick"], p["current"]) for p in metrics["forgetting_curve"] if p["tick"] >= end]
+    later += [(p["tick"], p["scenario"]) for p in metrics["online_curve"] if p["tick"] >= end]
+    return max(later)[1] if later else None
+
+
+def _spans(metrics: Mapping) -> list[_Span]:
+    """The segments on the time axis, plus the cut-short one of an interrupted run."""
+    spans = [
+        _Span(number + 1, s["scenario"], s["start_tick"] * TICK_SECONDS,
+              s["end_tick"] * TICK_SECONDS, s["divergence_fallback"], True)
+        for number, s in enumerate(metrics["segments"])
+    ]
+    running = _interrupted_scenario(metrics)
+    start = spans[-1].end if spans else 0.0
+    if running is not None and metrics["sim_seconds"] > start:
+        spans.append(
+            _Span(len(spans) + 1, running, start, float(metrics["sim_seconds"]), False, False)
+        )
+    return spans
+
+
+def _final_scenario(metrics: Mapping) -> str | None:
+    """The scenario running at the end of the run (None if the run saw none)."""
+    spans = _spans(metrics)
+    if spans:
+        return spans[-1].scenario
+    curve = metrics["forgetting_curve"]
+    return curve[-1]["current"] if curve else None
+
+
+def _holdout_matrix(metrics: Mapping, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """(ticks [p], held-out ADE [p, scenarios] in m with NaN where not measured)."""
+    curve = metrics["forgetting_curve"]
+    column = {name: j for j, name in enumerate(names)}
+    values = np.full((len(curve), len(names)), np.nan)
+    for row, point in enumerate(curve):
+        for name, ade in point["ade"].items():
+            values[row, column[name]] = ade
+    return np.array([p["tick"] for p in curve], dtype=np.int64), values
+
+
+def _holdout_histories(metrics: Mapping, names: Sequence[str]) -> dict[str, _Holdout]:
+    """Per scenario: first, lowest before the last, end of its first segment and last ADE (m)."""
+    ticks, values = _holdout_matrix(metrics, names)
+    first_segment = {}
+    for segment in metrics["segments"]:
+        first_segment.setdefault(segment["scenario"], segment)
+    histories = {}
+    for j, name in enumerate(names):
+        measured = np.flatnonzero(np.isfinite(values[:, j]))
+        if not len(measured):
+            histories[name] = _Holdout(None, None, None, None)
+            continue
+        column = values[measured, j]
+        segment = first_segment.get(name)
+        at_end = None
+        if segment is not None:
+            inside = (ticks[measured] >= segment["start_tick"]) & (
+                ticks[measured] < segment["end_tick"]
+            )
+            if inside.any():
+                at_end = float(column[np.flatnonzero(inside)[-1]])
+        histories[name] = _Holdout(
+            first=float(column[0]),
+            lowest_before_last=float(column[:-1].min()) if len(column) > 1 else None,
+            at_first_segment_end=at_end,
+            last=float(column[-1]),
+        )
+    return histories
+
+
+def _mean_or_none(values: Iterable[float | None]) -> float | None:
+    """Mean of the non-null values (None if there are none)."""
+    present = [v for v in values if v is not None]
+    return _mean(present) if present else None
+
+
+def stress_figures(metrics: dict) -> dict:
+    """Forgetting, BWT and held-out/online ADE figures of one online run (all in metres).
+
+    ``forgetting[j]`` = last held-out ADE of j minus its lowest held-out ADE before that last
+    measurement; ``bwt`` = mean over earlier scenarios j of (last held-out ADE of j minus the one
+    at the end of j's first segment); earlier scenarios are all seen but the one running at the
+    end. Positive means the error grew. Means skip scenarios without a value (None if none).
+    """
+    metrics = _check_online_metrics(metrics, "stress figures")
+    names = _online_names(metrics)
+    histories = _holdout_histories(metrics, names)
+    final = _final_scenario(metrics)
+    earlier = [name for name in names if name != final]
+    forgetting = {name: histories[name].forgetting for name in earlier}
+    transfer = {name: histories[name].backward_transfer for name in earlier}
+    final_ade = {name: h.last for name, h in histories.items() if h.last is not None}
+    return {
+        "strategy": _online_strategy(metrics),
+        "stream": [s["scenario"] for s in metrics["segments"]],
+        "final_scenario": final,
+        "earlier_scenarios": earlier,
+        "forgetting": forgetting,
+        "mean_forgetting": _mean_or_none(forgetting.values()),
+        "bwt_per_scenario": transfer,
+        "bwt": _mean_or_none(transfer.values()),
+        "final_holdout_ade": final_ade,
+        "mean_final_holdout_ade": _mean_or_none(final_ade.values()),
+        "mean_online_ade": _mean_or_none(s["ade"] for s in metrics["online"].values()),
+        "interrupted": metrics["interrupted"],
+    }
+
+
+def _scenario_colours(names: Sequence[str], style: ReportStyle) -> dict[str, tuple]:
+    """One palette colour per scenario, in order of first appearance."""
+    colours = matplotlib.colormaps[style.palette]
+    return {name: colours(k % colours.N) for k, name in enumerate(names)}
+
+
+def _shade_spans(ax, spans: Sequence[_Span], colour_of: Mapping[str, tuple],
+                 style: ReportStyle) -> None:
+    """Shade each segment in its scenario's colour, mark its start and label it at the top."""
+    for span in spans:
+        ax.axvspan(
+            span.start, span.end, color=colour_of[span.scenario], alpha=0.12, linewidth=0,
+            hatch="//" if span.fallback or not span.recorded else None,
+        )
+        ax.axvline(span.start, color="grey", linewidth=0.6, linestyle=":")
+        note = " (fallback)" if span.fallback else "" if span.recorded else " (interrupted)"
+        ax.text(
+            span.start, 0.98, f" s{span.number} {style.short(span.scenario)}{note}",
+            transform=ax.get_xaxis_transform(), rotation=90, va="top", ha="left", fontsize=7,
+        )
+
+
+def _time_axis(ax, metrics: Mapping, spans: Sequence[_Span]) -> None:
+    """Simulated time on x from 0 to the end of the run (s)."""
+    end = max([float(metrics["sim_seconds"]), *(s.end for s in spans)])
+    ax.set_xlim(0.0, max(end, TICK_SECONDS))
+    ax.set_xlabel("simulated time (s)")
+
+
+def _forgetting_curve_figure(metrics: Mapping, names: Sequence[str], style: ReportStyle) -> Figure:
+    """Held-out ADE of every scenario (and their mean) against simulated time, segments shaded."""
+    figure = _figure(style, 1.5 * style.figure_width, style.figure_height)
+    ax = figure.subplots()
+    spans = _spans(metrics)
+    colour_of = _scenario_colours(names, style)
+    _shade_spans(ax, spans, colour_of, style)
+    times = np.array([p["sim_time"] for p in metrics["forgetting_curve"]], dtype=float)
+    _, values = _holdout_matrix(metrics, names)
+    for j, name in enumerate(names):
+        measured = np.isfinite(values[:, j])
+        if measured.any():
+            ax.plot(times[measured], values[measured, j], marker="o", markersize=3,
+                    color=colour_of[name], label=style.short(name))
+    ax.plot(times, _row_means(values), color="black", linestyle="--", linewidth=1.0,
+            label="mean over scenarios seen")
+    _time_axis(ax, metrics, spans)
+    ax.set_ylabel("held-out ADE (m)")
+    ax.set_ylim(bottom=0.0)
+    ax.set_title(f"Forgetting curve: {_online_strategy(metrics)}", fontsize=10)
+    ax.legend(fontsize=7, loc="lower right")
+    return figure
+
+
+def _row_means(values: np.ndarray) -> np.ndarray:
+    """Mean of each row's finite entries (NaN for a row without any)."""
+    finite = np.isfinite(values)
+    counts = finite.sum(axis=1)
+    sums = np.where(finite, values, 0.0).sum(axis=1)
+    return np.divide(sums, counts, out=np.full(len(values), np.nan), where=counts > 0)
+
+
+def _online_ade_figure(metrics: Mapping, names: Sequence[str], style: ReportStyle) -> Figure:
+    """Running online ADE of the current scenario against simulated time, one colour each."""
+    figure = _figure(style, 1.5 * style.figure_width, style.figure_height)
+    ax = figure.subplots()
+    spans = _spans(metrics)
+    colour_of = _scenario_colours(names, style)
+    _shade_spans(ax, spans, colour_of, style)
+    labelled: set[str] = set()
+    curve = metrics["online_curve"]
+    breaks = [0, *(k for k in range(1, len(curve))
+                   if curve[k]["scenario"] != curve[k - 1]["scenario"]), len(curve)]
+    for start, stop in zip(breaks[:-1], breaks[1:], strict=True):
+        name = curve[start]["scenario"]
+        ax.plot(
+            [p["sim_time"] for p in curve[start:stop]], [p["ade"] for p in curve[start:stop]],
+            marker="o", markersize=3, color=colour_of[name],
+            label=None if name in labelled else style.short(name),
+        )
+        labelled.add(name)
+    _time_axis(ax, metrics, spans)
+    ax.set_ylabel("online ADE so far, current scenario (m)")
+    ax.set_ylim(bottom=0.0)
+    ax.set_title(f"Online (prequential) ADE: {_online_strategy(metrics)}", fontsize=10)
+    ax.legend(fontsize=7, loc="lower right")
+    return figure
+
+
+def _segment_memory_figure(metrics: Mapping, names: Sequence[str], style: ReportStyle) -> Figure:
+    """Grouped bars: memory samples allocated to each past scenario at the end of each segment."""
+    segments = metrics["segments"]
+    past = [name for name in names if any(name in s["memory"] for s in segments)]
+    figure = _figure(style, max(style.figure_width, 0.9 * len(segments) + 2.0),
+                     style.figure_height)
+    ax = figure.subplots()
+    colour_of = _scenario_colours(names, style)
+    groups = np.arange(len(segments))
+    width = 0.8 / len(past)
+    for number, name in enumerate(past):
+        ax.bar(
+            groups + (number - (len(past) - 1) / 2) * width,
+            [s["memory"].get(name, 0) for s in segments], width, color=colour_of[name],
+            label=style.short(name),
+        )
+    ax.set_xticks(
+        groups, [f"s{k + 1} {style.short(s['scenario'])}" for k, s in enumerate(segments)],
+        fontsize=7, rotation=30, ha="right", rotation_mode="anchor",
+    )
+    ax.set_xlabel("segment (current scenario)")
+    ax.set_ylabel("memory allocated to the past scenario (samples)")
+    ax.set_title(f"Memory per past scenario: {_online_strategy(metrics)}", fontsize=10)
+    ax.legend(fontsize=7, title="past scenario", title_fontsize=7)
+    return figure
+
+
+def _online_summary_rows(
+    metrics: Mapping, figures: Mapping, style: ReportStyle
+) -> list[list[str]]:
+    """Quantity/value rows of an online run's summary."""
+    faults = metrics["faults"]
+    rows = [
+        ["strategy", _online_strategy(metrics)],
+        ["stream", _stream_label([f"s{s.number} {s.scenario}" + ("" if s.recorded
+                                  else " (interrupted)") for s in _spans(metrics)]) or "-"],
+        ["simulated time (s)", style.seconds(metrics["sim_seconds"])],
+        ["wall-clock time (s)", style.seconds(metrics["seconds"])],
+        ["realtime factor (simulated s per wall s)", style.ratio(metrics["realtime_factor"])],
+        ["Rerun logging (s)", style.seconds(metrics["rerun_seconds"])],
+        ["Rerun share of wall time (%)",
+         f"{100 * metrics['rerun_share']:.{style.percent_digits}f}"],
+        ["simulator restarts", str(faults["simulator_restarts"])],
+        ["sink failures", str(faults["sink_failures"])],
+        ["train steps (skipped)", f"{metrics['train_steps']} ({metrics['skipped_steps']})"],
+        ["gradient projections", str(metrics["projections"])],
+        ["QP failures", str(metrics["qp_failures"])],
+        ["mean online ADE over scenarios (m)", style.metres(figures["mean_online_ade"])],
+        ["mean forgetting (m)", style.signed_metres(figures["mean_forgetting"])],
+        ["BWT (m, + = error grew)", style.signed_metres(figures["bwt"])],
+        ["interrupted", "yes" if metrics["interrupted"] else "no"],
+    ]
+    if metrics.get("rss_mb"):
+        rows.append(["peak resident memory (MB)", f"{max(metrics['rss_mb']):.1f}"])
+    return rows
+
+
+def _online_score_rows(metrics: Mapping, names: Sequence[str],
+                       style: ReportStyle) -> list[list[str]]:
+    """Per scenario: online ADE/FDE, predictions, scored agents, train steps, windows, time."""
+    rows = []
+    for name in names:
+        score = metrics["online"].get(name)
+        if score is None:
+            continue
+        rows.append([
+            name, style.metres(score["ade"]), style.metres(score["fde"]),
+            str(score["predictions"]), str(score.get("scored_agents", "")),
+            str(score["train_steps"]), str(score.get("windows", "")),
+            str(score.get("holdout_windows", "")),
+            style.seconds(score.get("sim_seconds")),
+        ])
+    return rows
+
+
+def _segment_rows(metrics: Mapping, style: ReportStyle) -> list[list[str]]:
+    """Per segment: spec, seed, start and length (s), memory, weighted CKLD, fallback."""
+    rows = []
+    for span in _spans(metrics):
+        if not span.recorded:
+            rows.append([
+                f"s{span.number} {span.scenario}", "(interrupted, not recorded)", "",
+                style.seconds(span.start), style.seconds(span.end - span.start), "", "", "", "",
+            ])
+            continue
+        segment = metrics["segments"][span.number - 1]
+        memory = segment["memory"]
+        rows.append([
+            f"s{span.number} {span.scenario}", segment["spec"], str(segment.get("seed", "")),
+            style.seconds(span.start), style.seconds(segment["ticks"] * TICK_SECONDS),
+            _pairs_text(list(memory), list(memory.values()), lambda m: str(int(m))),
+            str(int(sum(memory.values()))),
+            _pairs_text(list(segment["weighted_ckld"]), list(segment["weighted_ckld"].values()),
+                        style.nats),
+            "yes: equal allocation" if segment["divergence_fallback"] else "no",
+        ])
+    return rows
+
+
+def _holdout_rows(metrics: Mapping, names: Sequence[str], figures: Mapping,
+                  style: ReportStyle) -> list[list[str]]:
+    """Per scenario: first, lowest, end-of-first-segment and last held-out ADE, forgetting, BWT."""
+    histories = _holdout_histories(metrics, names)
+    rows = []
+    for name in names:
+        history = histories[name]
+        earlier = name in figures["earlier_scenarios"]
+        rows.append([
+            name if earlier else f"{name} (current at the end)",
+            style.metres(history.first), style.metres(history.lowest_before_last),
+            style.metres(history.at_first_segment_end), style.metres(history.last),
+            style.signed_metres(history.forgetting) if earlier else "",
+            style.signed_metres(history.backward_transfer) if earlier else "",
+        ])
+    return rows
+
+
+def write_online_report(metrics: dict, out_dir: Path, style: ReportStyle = DEFAULT_STYLE) -> Path:
+    """Write ``out_dir/report.md`` and its PNGs for one online run; returns the report's path."""
+    metrics = _check_online_metrics(metrics, "online report")
+    figures = stress_figures(metrics)
+    names = _online_names(metrics)
+    out_dir = Path(out_dir)
+    plots = []
+    if metrics["forgetting_curve"]:
+        png = _save_png(_forgetting_curve_figure(metrics, names, style),
+                        out_dir / FORGETTING_CURVE_PNG, style)
+        plots.append(
+            "Held-out ADE of every scenario seen against simulated time; shaded bands are the "
+            "segments (hatched: divergence fallback or interrupted).\n\n"
+            + _image("forgetting curve", png)
+        )
+    else:
+        plots.append("No forgetting curve: the run made no held-out evaluation (it was shorter "
+                     "than one evaluation period).")
+    if metrics["online_curve"]:
+        png = _save_png(_online_ade_figure(metrics, names, style), out_dir / ONLINE_ADE_PNG,
+                        style)
+        plots.append("Running online ADE of the current scenario.\n\n"
+                     + _image("online ADE over time", png))
+    else:
+        plots.append("No online ADE curve: no prediction was scored at a logging tick.")
+    if any(m > 0 for s in metrics["segments"] for m in s["memory"].values()):
+        png = _save_png(_segment_memory_figure(metrics, names, style),
+                        out_dir / SEGMENT_MEMORY_PNG, style)
+        plots.append("Memory allocated to each past scenario at the end of each segment.\n\n"
+                     + _image("memory per past scenario", png))
+    sections = [
+        f"# Online run report: {_online_strategy(metrics)}",
+        ONLINE_UNITS_NOTE + " " + ONLINE_FORGETTING_NOTE,
+    ]
+    if metrics["interrupted"]:
+        sections.append(
+            "**Interrupted**: the run was stopped early; the segment it was in is cut short and "
+            "has no memory or CKLD record."
+        )
+    sections += [
+        "## Summary\n\n" + format_table(["quantity", "value"],
+                                        _online_summary_rows(metrics, figures, style)),
+        "## Online error per scenario\n\nSummed over all visits of a scenario.\n\n"
+        + format_table(
+            ["scenario", "online ADE (m)", "online FDE (m)", "predictions", "scored agents",
+             "train steps", "training windows", "held-out windows", "simulated (s)"],
+            _online_score_rows(metrics, names, style),
+        ),
+        "## Segments\n\nMemory and weighted CKLD to each past scenario as allocated at the end "
+        "of the segment; with a divergence fallback the CKLD was unreliable and memory was split "
+        "equally.\n\n"
+        + format_table(
+            ["segment", "spec", "seed", "start (s)", "simulated (s)",
+             "memory per past scenario (samples)", "memory total (samples)",
+             "weighted CKLD (nats)", "divergence fallback"],
+            _segment_rows(metrics, style),
+        ),
+    ]
+    if metrics["forgetting_curve"]:
+        sections.append(
+            f"## Held-out ADE at the end of the run\n\nLast measurement at "
+            f"{style.seconds(metrics['forgetting_curve'][-1]['sim_time'])} s of simulated "
+            f"time.\n\n"
+            + format_table(
+                ["scenario", "first held-out ADE (m)", "lowest before the last (m)",
+                 "at the end of its first segment (m)", "last held-out ADE (m)",
+                 "forgetting (m)", "BWT term (m)"],
+                _holdout_rows(metrics, names, figures, style),
+            )
+        )
+    else:
+        sections.append("## Held-out ADE at the end of the run\n\nNo held-out evaluation was "
+                        "made.")
+    sections.append("## Plots\n\n" + "\n\n".join(plots))
+    return _write_markdown(out_dir / REPORT_FILE, sections)
+
+
+def online_summary(metrics: dict, style: ReportStyle = DEFAULT_STYLE) -> str:
+    """A compact plain-text table of an online run for the terminal (metres, seconds)."""
+    metrics = _check_online_metrics(metrics, "online summary")
+    figures = stress_figures(metrics)
+    names = _online_names(metrics)
+    rows = [
+        [name, style.metres(score["ade"]), style.metres(score["fde"]), str(score["predictions"]),
+         str(score["train_steps"]), style.metres(figures["final_holdout_ade"].get(name))]
+        for name in names
+        if (score := metrics["online"].get(name)) is not None
+    ]
+    table = _plain_table(
+        ["scenario", "ADE m", "FDE m", "predictions", "train steps", "last held-out ADE m"], rows
+    )
+    faults = metrics["faults"]
+    footer = (
+        f"realtime factor {style.ratio(metrics['realtime_factor'])} "
+        f"({style.seconds(metrics['sim_seconds'])} s simulated in "
+        f"{style.seconds(metrics['seconds'])} s); faults: {faults['simulator_restarts']} "
+        f"simulator restarts, {faults['sink_failures']} sink failures; mean forgetting "
+        f"{style.signed_metres(figures['mean_forgetting']) or 'n/a'} m, BWT "
+        f"{style.signed_metres(figures['bwt']) or 'n/a'} m"
+    )
+    title = f"{_online_strategy(metrics)} online: " + (
+        _stream_label([s["scenario"] for s in metrics["segments"]]) or "no segment finished"
+    ) + (" (interrupted)" if metrics["interrupted"] else "")
+    return "\n".join([title, table, footer])
+
+
+def _checked_stress_runs(runs: object) -> dict[str, dict[str, dict]]:
+    """``runs[perturbation][strategy]`` with every run checked; SimloopError naming the run."""
+    where = "stress report"
+    if not (isinstance(runs, Mapping) and runs):
+        raise SimloopError(f"{where}: runs must be a non-empty object perturbation -> strategy")
+    checked: dict[str, dict[str, dict]] = {}
+    for perturbation, by_strategy in runs.items():
+        if not (isinstance(by_strategy, Mapping) and by_strategy):
+            raise SimloopError(
+                f"{where}: runs[{perturbation!r}] must be a non-empty object strategy -> metrics"
+            )
+        checked[str(perturbation)] = {
+            str(strategy): _check_online_metrics(run, f"{where}: runs[{perturbation!r}]"
+                                                 f"[{strategy!r}]")
+            for strategy, run in by_strategy.items()
+        }
+    return checked
+
+
+def _file_slug(name: str) -> str:
+    """``name`` with every character other than letters, digits, ``-`` and ``_`` as ``_``."""
+    return "".join(c if c.isascii() and (c.isalnum() or c in "-_") else "_" for c in name)
+
+
+def _same_segments(runs: Iterable[Mapping]) -> bool:
+    """True when all runs went through the same segments at the same ticks."""
+    layouts = {
+        tuple((s["scenario"], s["start_tick"], s["end_tick"]) for s in run["segments"])
+        for run in runs
+    }
+    return len(layouts) == 1
+
+
+def _stress_curve_figure(
+    perturbation: str, by_strategy: Mapping[str, dict], style: ReportStyle
+) -> Figure:
+    """Held-out ADE averaged over the scenarios seen against simulated time, one line each."""
+    figure = _figure(style, 1.5 * style.figure_width, style.figure_height)
+    ax = figure.subplots()
+    runs = list(by_strategy.values())
+    if _same_segments(runs):
+        names = _online_names(runs[0])
+        _shade_spans(ax, _spans(runs[0]), _scenario_colours(names, style), style)
+    colours = matplotlib.colormaps[style.palette]
+    for number, (strategy, run) in enumerate(by_strategy.items()):
+        _, values = _holdout_matrix(run, _online_names(run))
+        means = _row_means(values)
+        times = np.array([p["sim_time"] for p in run["forgetting_curve"]], dtype=float)
+        keep = np.isfinite(means)
+        ax.plot(times[keep], means[keep], marker="o", markersize=3,
+                color=colours(number % colours.N), label=strategy)
+    ax.set_xlim(0.0, max(max(float(run["sim_seconds"]) for run in runs), TICK_SECONDS))
+    ax.set_xlabel("simulated time (s)")
+    ax.set_ylabel("held-out ADE, mean over scenarios seen (m)")
+    ax.set_ylim(bottom=0.0)
+    ax.set_title(f"Stress test {perturbation!r}: held-out ADE over time", fontsize=10)
+    ax.legend(fontsize=7, loc="lower right")
+    return figure
+
+
+def _stress_bars_figure(
+    figures: Mapping[str, Mapping[str, dict]], style: ReportStyle
+) -> Figure:
+    """Two panels of grouped bars (mean forgetting, BWT) per perturbation, one bar per strategy."""
+    perturbations = list(figures)
+    strategies = _in_order(s for by_strategy in figures.values() for s in by_strategy)
+    figure = _figure(style, max(2 * style.figure_width, 1.6 * len(perturbations) + 3.0),
+                     style.figure_height)
+    colours = matplotlib.colormaps[style.palette]
+    groups = np.arange(len(perturbations))
+    width = 0.8 / len(strategies)
+    for ax, key, label in zip(figure.subplots(1, 2), ("mean_forgetting", "bwt"),
+                              ("Mean forgetting", "BWT"), strict=True):
+        for number, strategy in enumerate(strategies):
+            values = [figures[p].get(strategy, {}).get(key) for p in perturbations]
+            bars = ax.bar(
+                groups + (number - (len(strategies) - 1) / 2) * width,
+                [np.nan if v is None else v for v in values], width,
+                color=colours(number % colours.N), label=strategy,
+            )
+            ax.bar_label(bars, labels=["" if v is None else style.signed_metres(v)
+                                       for v in values], fontsize=6)
+            for bar, value in zip(bars, values, strict=True):
+                if value is None:
+                    ax.text(bar.get_x() + bar.get_width() / 2, 0.0, "n/a", ha="center",
+                            va="bottom", fontsize=6)
+        ax.axhline(0.0, color="grey", linewidth=0.8)
+        ax.set_xticks(groups, [style.short(p) for p in perturbations], fontsize=8)
+        ax.set_xlabel("perturbation")
+        ax.set_ylabel(f"{label} over earlier scenarios (m, + = error grew)", fontsize=9)
+        ax.set_title(f"{label} per perturbation", fontsize=10)
+        ax.legend(fontsize=7)
+    figure.suptitle("Stress tests: forgetting of earlier scenarios", fontsize=10)
+    return figure
+
+
+def write_stress_report(
+    runs: dict[str, dict[str, dict]], out_dir: Path, style: ReportStyle = DEFAULT_STYLE
+) -> Path:
+    """Write ``report.md``, ``stress.json`` and PNGs for stress runs; returns the report path.
+
+    ``runs[perturbation][strategy]`` is an online run's metrics dict; the figures of each run
+    are those of ``stress_figures`` (metres).
+    """
+    runs = _checked_stress_runs(runs)
+    out_dir = Path(out_dir)
+    figures = {p: {s: stress_figures(run) for s, run in by.items()} for p, by in runs.items()}
+    write_atomic(
+        out_dir / STRESS_JSON,
+        (json.dumps({"units": "metres", "definitions": ONLINE_FORGETTING_NOTE, "runs": figures},
+                   indent=2) + "\n").encode("utf-8"),
+    )
+    rows = []
+    for perturbation, by_strategy in runs.items():
+        for strategy, run in by_strategy.items():
+            figure = figures[perturbation][strategy]
+            rows.append([
+                perturbation, strategy,
+                style.signed_metres(figure["mean_forgetting"]),
+                style.signed_metres(figure["bwt"]),
+                style.metres(figure["mean_online_ade"]),
+                style.metres(figure["mean_final_holdout_ade"]),
+                _pairs_text(list(figure["forgetting"]), list(figure["forgetting"].values()),
+                            lambda v: style.signed_metres(v) or "n/a"),
+                style.ratio(run["realtime_factor"]),
+                str(run["faults"]["simulator_restarts"]),
+                "yes" if run["interrupted"] else "no",
+            ])
+    plots = []
+    for number, (perturbation, by_strategy) in enumerate(runs.items()):
+        title = f"### {perturbation}\n\n"
+        if not any(run["forgetting_curve"] for run in by_strategy.values()):
+            plots.append(title + "No plot: no run of this perturbation made a held-out "
+                         "evaluation.")
+            continue
+        png = _save_png(
+            _stress_curve_figure(perturbation, by_strategy, style),
+            out_dir / f"holdout_ade_{number + 1}_{_file_slug(perturbation)}.png", style,
+        )
+        plots.append(title + _image(f"held-out ADE over time, {perturbation}", png))
+    bars_png = _save_png(_stress_bars_figure(figures, style), out_dir / STRESS_BARS_PNG, style)
+    sections = [
+        "# Stress tests: online runs under perturbations",
+        ONLINE_UNITS_NOTE + " " + ONLINE_FORGETTING_NOTE,
+        "Mean online ADE = mean over scenarios of their online ADE; final held-out ADE = mean "
+        f"over scenarios of their last held-out ADE. The figures are also in `{STRESS_JSON}`.",
+        "## Figures per perturbation and strategy\n\n"
+        + format_table(
+            ["perturbation", "strategy", "mean forgetting (m)", "BWT (m)",
+             "mean online ADE (m)", "final held-out ADE (m)", "forgetting per earlier scenario (m)",
+             "realtime factor", "simulator restarts", "interrupted"],
+            rows,
+        ),
+        "## Held-out ADE over time\n\nMean over the scenarios seen so far at each evaluation "
+        "(it steps when a new scenario joins).\n\n" + "\n\n".join(plots),
+        "## Forgetting\n\n" + _image("mean forgetting and BWT per perturbation", bars_png),
+    ]
+    return _write_markdown(out_dir / REPORT_FILE, sections)
