@@ -304,9 +304,12 @@ class SampleSet:
 def _pruned(base: SampleSet, **samples: np.ndarray) -> SampleSet:
     """A SampleSet with ``samples`` columns, keeping only the rows and recordings they use."""
     n_rows, first = len(base.row_xy), samples["agent_row"]
-    edges = np.bincount(first, minlength=n_rows + 1) - np.bincount(
-        first + base.window_frames, minlength=n_rows + base.window_frames + 1
-    )[: n_rows + 1]
+    edges = (
+        np.bincount(first, minlength=n_rows + 1)
+        - np.bincount(first + base.window_frames, minlength=n_rows + base.window_frames + 1)[
+            : n_rows + 1
+        ]
+    )
     rows = np.flatnonzero(np.cumsum(edges)[:n_rows] > 0)
     remap = np.full(len(base.row_xy), -1, dtype=np.int64)
     remap[rows] = np.arange(len(rows))

@@ -155,7 +155,7 @@ def _drift(stream: Stream, seed: int, steps: int) -> Iterator[tuple[Spec, int]]:
                 values[param.name] = lo if t < 0.5 else hi
             else:
                 mixed = lo + t * (hi - lo)
-                values[param.name] = int(round(mixed)) if param.kind is int else float(mixed)
+                values[param.name] = int(round(mixed)) if param.kind is int else round(mixed, 4)
         yield Spec(a.source, a.name, tuple(values.items())), derive_seed(seed, count)
         count += 1
 

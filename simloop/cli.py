@@ -6,9 +6,17 @@ import argparse
 import json
 import os
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
+import torch
+
+from dgsm.divergence import DivergenceConfig, DivergenceWarning
+from dgsm.memory import DgsmError
+from dgsm.online import OnlineConfig
+from dgsm.strategies import STRATEGIES, make_strategy
+from dgsm.trainer import OPTIMIZERS, TrainConfig
 from scenarios.errors import ScenarioError
 from scenarios.samples import SPLITS, SampleSet
 from scenarios.spec import SOURCES, get_source
@@ -21,7 +29,20 @@ from scenarios.stream import (
     stream_samples,
 )
 from scenarios.windows import WindowConfig
+from simloop import report
+from simloop.errors import SimloopError
+from simloop.learn import (
+    divergence_between,
+    experiment_compare,
+    experiment_forgetting,
+    experiment_memory,
+    learner_stream,
+    train_stream,
+)
+from simloop.loop import LoopConfig, run_online
 from simloop.progress import progress_factory
+from simloop.stress import PERTURBATIONS, run_stress
+from simloop.viz import VizConfig
 
 
 class CliError(Exception):
@@ -67,8 +88,118 @@ def _add_data_options(parser: argparse.ArgumentParser) -> None:
         dest="n_scenarios",
         help="with --endless: how many variants to take (default 4)",
     )
+    parser.add_argument(
+        "--samples",
+        "--samples-per-scenario",
+        dest="samples",
+        type=_positive_int,
+        default=10_000,
+        help="samples per scenario, a seeded uniform subsample (default 10000)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _add_train_options(parser: argparse.ArgumentParser, strategy: bool = True) -> None:
+    """Options of the learner (paper defaults)."""
+    if strategy:
+        parser.add_argument(
+            "--strategy", default="dgsm", help=f"one of {', '.join(STRATEGIES)} (default dgsm)"
+        )
+    parser.add_argument("--epochs", type=_positive_int, default=250, help="epochs per scenario")
+    parser.add_argument("--batch-size", type=_positive_int, default=128, help="scenes per step")
+    parser.add_argument("--lr", type=float, default=0.001, help="learning rate")
+    parser.add_argument("--clip-norm", type=float, help="gradient norm limit (default none)")
+    parser.add_argument(
+        "--optimizer", choices=sorted(OPTIMIZERS), default="sgd", help="sgd (the paper) or adam"
+    )
+    parser.add_argument(
+        "--memory", type=_positive_int, default=30_000, help="repository limit M, samples"
+    )
+    parser.add_argument(
+        "--memory-cl", type=_positive_int, default=3_500, help="memory M_cl for the projection"
+    )
+    parser.add_argument(
+        "--min-cases", type=int, default=6_000, help="cases for a reliable CKLD (Appendix B)"
+    )
+    parser.add_argument("--mdn-epochs", type=_positive_int, default=60, help="MDN epochs")
+    parser.add_argument("--solver", default="daqp", help="QP solver: daqp or quadprog")
+    parser.add_argument("--device", default="cpu", help="torch device: cpu (default) or cuda")
+    parser.add_argument("--out", required=True, type=Path, help="output folder")
+    parser.add_argument("--resume", action="store_true", help="continue a killed run in --out")
+
+
+DEMO_STREAM = "highway:merge,sumo:roundabout,highway:intersection,highway:merge"
+DEMO = {"seconds_per_scenario": 40.0, "min_cases": 150, "reallocate_every": 150}
+"""The demo: a short mixed stream; a low min_cases so D-GSM measures divergence within it."""
+
+
+def _add_run_options(parser: argparse.ArgumentParser, default_out: Path | None) -> None:
+    """Options of the online loop (``run`` and ``demo``)."""
+    demo = default_out is not None
+    parser.add_argument("--interaction-root", metavar="DIR", help="INTERACTION data set folder")
+    parser.add_argument("--seed", type=int, default=0, help="stream seed (default 0)")
+    parser.add_argument(
+        "--endless", choices=ENDLESS_MODES, help="draw new variants of the stream forever"
+    )
+    parser.add_argument("--duration", type=float, help="stop after this many simulated seconds")
+    parser.add_argument(
+        "--seconds-per-scenario",
+        type=float,
+        default=DEMO["seconds_per_scenario"] if demo else 60.0,
+        help="simulated seconds in each scenario",
+    )
+    parser.add_argument("--strategy", default="dgsm", help=f"one of {', '.join(STRATEGIES)}")
+    parser.add_argument("--train-every", type=_positive_int, default=5, help="ticks per step")
+    parser.add_argument("--batch-size", type=_positive_int, default=32, help="scenes per step")
+    parser.add_argument(
+        "--lr",
+        type=float,
+        default=0.05,
+        help="SGD learning rate (default 0.05 with --clip-norm 1: online learning has hundreds "
+        "of steps, not the paper's thousands at 0.001)",
+    )
+    parser.add_argument("--clip-norm", type=float, default=1.0, help="gradient norm limit")
+    parser.add_argument("--optimizer", choices=sorted(OPTIMIZERS), default="sgd", help="sgd|adam")
+    parser.add_argument(
+        "--perception-radius", type=float, default=50.0, help="metres around the ego"
+    )
+    parser.add_argument("--memory", type=_positive_int, default=30_000, help="repository M")
+    parser.add_argument("--memory-cl", type=_positive_int, default=3_500, help="memory M_cl")
+    parser.add_argument(
+        "--min-cases",
+        type=int,
+        default=DEMO["min_cases"] if demo else 6_000,
+        help="cases before the CKLD is trusted (equal memory until then)",
+    )
+    parser.add_argument(
+        "--reallocate-every",
+        type=_positive_int,
+        default=DEMO["reallocate_every"] if demo else 500,
+        help="new windows between divergence re-measurements",
+    )
+    parser.add_argument("--eval-every", type=_positive_int, default=300, help="ticks per test")
+    parser.add_argument("--mdn-epochs", type=_positive_int, default=60, help="MDN epochs")
+    parser.add_argument("--solver", default="daqp", help="QP solver: daqp or quadprog")
+    parser.add_argument("--device", default="cpu", help="torch device: cpu (default) or cuda")
+    parser.add_argument(
+        "--threads",
+        type=_positive_int,
+        default=1,
+        help="torch CPU threads (default 1: per-tick work is tiny and shares the cores with "
+        "the simulator, where more threads stall each other)",
+    )
+    parser.add_argument(
+        "--rerun",
+        choices=("off", "save", "spawn", "connect", "serve"),
+        default="save",
+        help="save (DIR/recording.rrd, default), spawn a viewer, connect, serve the web viewer",
+    )
+    parser.add_argument("--connect-url", help="with --rerun connect: the viewer's gRPC URL")
+    parser.add_argument(
+        "--out", type=Path, default=default_out, required=not demo, help="output folder"
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -89,9 +220,6 @@ def build_parser() -> argparse.ArgumentParser:
     generate.add_argument(
         "stream", metavar="SPEC", help="source:name[?k=v&...], a comma-separated list, or a .toml"
     )
-    generate.add_argument(
-        "--samples", type=_positive_int, default=10_000, help="samples per scenario (cap)"
-    )
     generate.add_argument("--out", required=True, type=Path, help="output .npz file")
     _add_data_options(generate)
 
@@ -99,10 +227,66 @@ def build_parser() -> argparse.ArgumentParser:
     data_commands = data.add_subparsers(dest="data_command", required=True, metavar="COMMAND")
     inspect = data_commands.add_parser("inspect", help="summarise a stream or a sample-set file")
     inspect.add_argument("target", metavar="SPEC|FILE", help="a stream spec or an .npz file")
-    inspect.add_argument(
-        "--samples", type=_positive_int, default=10_000, help="samples per scenario (cap)"
-    )
     _add_data_options(inspect)
+
+    train = commands.add_parser("train", help="train a continual learner over a stream")
+    train.add_argument("--stream", required=True, help="specs, comma-separated, or a .toml")
+    _add_data_options(train)
+    _add_train_options(train)
+
+    divergence = commands.add_parser(
+        "divergence", help="CKLD matrix and weighted CKLD between a stream's scenarios"
+    )
+    divergence.add_argument("--stream", required=True, help="specs, comma-separated, or a .toml")
+    _add_data_options(divergence)
+    divergence.add_argument(
+        "--min-cases", type=int, default=6_000, help="cases for a reliable CKLD (Appendix B)"
+    )
+    divergence.add_argument("--mdn-epochs", type=_positive_int, default=60, help="MDN epochs")
+
+    run = commands.add_parser(
+        "run", help="drive through a stream while the learner predicts and trains online"
+    )
+    run.add_argument("--stream", required=True, help="specs, comma-separated, or a .toml")
+    _add_run_options(run, default_out=None)
+
+    demo = commands.add_parser(
+        "demo", help="the embedded demo: D-GSM online through merge, roundabout, intersection"
+    )
+    _add_run_options(demo, default_out=Path("runs/demo"))
+
+    stress = commands.add_parser(
+        "stress", help="stress-test forgetting: stream perturbations x strategies, online"
+    )
+    stress.add_argument("--stream", required=True, help="specs, comma-separated, or a .toml")
+    stress.add_argument(
+        "--perturbations",
+        default=",".join(PERTURBATIONS),
+        help=f"comma-separated, of {', '.join(PERTURBATIONS)} (default all)",
+    )
+    stress.add_argument(
+        "--strategies",
+        default="vanilla,gsm,dgsm",
+        help="strategies on each (default vanilla,gsm,dgsm)",
+    )
+    _add_run_options(stress, default_out=None)
+    stress.set_defaults(rerun="off", seconds_per_scenario=30.0)
+
+    experiment = commands.add_parser("experiment", help="the paper's experiments I, II, III")
+    experiment.add_argument(
+        "which", choices=("forgetting", "memory", "compare"), help="I, II or III"
+    )
+    experiment.add_argument("--stream", required=True, help="specs, comma-separated, or a .toml")
+    experiment.add_argument(
+        "--strategies",
+        default="vanilla,joint,gsm,dgsm",
+        help="compare: strategies side by side (default vanilla,joint,gsm,dgsm)",
+    )
+    experiment.add_argument(
+        "--memory-sizes", default="0,100,500,1000", help="memory: samples per past scenario"
+    )
+    _add_data_options(experiment)
+    _add_train_options(experiment, strategy=False)
     return parser
 
 
@@ -136,15 +320,7 @@ def _resolve_stream(args: argparse.Namespace, text: str) -> Stream:
 def _samples_of(args: argparse.Namespace, text: str) -> SampleSet:
     """One SampleSet for the whole stream named on the command line."""
     stream = _resolve_stream(args, text)
-    parts = stream_samples(
-        stream,
-        args.seed,
-        _window_config(args),
-        _options(args),
-        progress_factory(args.quiet),
-        use_cache=not args.no_cache,
-        rebuild=args.rebuild,
-    )
+    parts = _parts_of(args, stream)
     merged = SampleSet.concat(parts)
     merged.config = {
         "seed": args.seed,
@@ -288,13 +464,271 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _stream_parts(args: argparse.Namespace) -> list[SampleSet]:
+    """One SampleSet per item of the ``--stream`` the command line names."""
+    return _parts_of(args, _resolve_stream(args, args.stream))
+
+
+def _parts_of(args: argparse.Namespace, stream: Stream) -> list[SampleSet]:
+    """One SampleSet per item of ``stream``, through the cache unless --no-cache."""
+    return stream_samples(
+        stream,
+        args.seed,
+        _window_config(args),
+        _options(args),
+        progress_factory(args.quiet),
+        use_cache=not args.no_cache,
+        rebuild=args.rebuild,
+    )
+
+
+def _train_config(args: argparse.Namespace, strategy: str) -> TrainConfig:
+    """The learner's config from the command line."""
+    if not args.lr > 0:
+        raise CliError(f"--lr {args.lr}: must be positive")
+    if args.min_cases < 0:
+        raise CliError(f"--min-cases {args.min_cases}: must be at least 0")
+    return TrainConfig(
+        strategy=strategy,
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        learning_rate=args.lr,
+        memory=args.memory,
+        memory_cl=args.memory_cl,
+        min_cases=args.min_cases,
+        seed=args.seed,
+        device=args.device,
+        solver=args.solver,
+        optimizer=args.optimizer,
+        clip_norm=args.clip_norm,
+        divergence={"epochs": args.mdn_epochs},
+    )
+
+
+def _log(args: argparse.Namespace):
+    """A logger printing progress lines on stderr unless --quiet."""
+    return (
+        (lambda message: None)
+        if args.quiet
+        else (lambda message: print(message, file=sys.stderr, flush=True))
+    )
+
+
+def _epoch_bars(args: argparse.Namespace):
+    """Epoch progress bars for the learner: label -> (epoch, epochs, val_loss) callback."""
+    factory = progress_factory(args.quiet)
+
+    def make(label: str):
+        bar = factory(f"  training {label}")
+        return lambda done, total, loss: bar(done, total)
+
+    return make
+
+
+def _check_out(args: argparse.Namespace) -> None:
+    """A fresh --out folder unless --resume: never overwrite an earlier run by accident."""
+    if not args.resume and (args.out / "checkpoint.pt").exists():
+        raise CliError(
+            f"--out {args.out}: holds an earlier run; pass --resume to continue it or choose "
+            f"another folder"
+        )
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """Train one strategy over the stream and write metrics.json and report.md."""
+    cfg = _train_config(args, args.strategy)
+    _check_out(args)
+    scenarios = learner_stream(_stream_parts(args), args.device)
+    metrics = train_stream(
+        scenarios,
+        cfg,
+        args.out,
+        resume=args.resume,
+        log=_log(args),
+        epoch_progress=_epoch_bars(args),
+        extra={"stream": args.stream, "windows": _window_config(args).as_dict()},
+    )
+    print(report.summary_table(metrics))
+    print(f"wrote {args.out / 'metrics.json'} and {args.out / 'report.md'}")
+    return 0
+
+
+def cmd_divergence(args: argparse.Namespace) -> int:
+    """Print the CKLD matrix and weighted CKLD between the stream's scenarios."""
+    if args.min_cases < 0:
+        raise CliError(f"--min-cases {args.min_cases}: must be at least 0")
+    scenarios = learner_stream(_stream_parts(args))
+    first = scenarios[0].train
+    cfg = DivergenceConfig(
+        obs_len=first.obs_len,
+        fut_len=first.fut_len,
+        min_cases=args.min_cases,
+        epochs=args.mdn_epochs,
+    )
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", DivergenceWarning)
+        measured = divergence_between(scenarios, cfg, args.seed, _log(args))
+    measured["warnings"] = sorted({str(w.message) for w in caught})
+    if args.json:
+        print(json.dumps(measured))
+        return 0
+    names = measured["scenarios"]
+    for title, key in (
+        ("CKLD(p_row || p_col), nats", "ckld"),
+        ("weighted CKLD (row current), nats", "weighted_ckld"),
+    ):
+        rows = [
+            [name, *(f"{v:.3f}" for v in row)]
+            for name, row in zip(names, measured[key], strict=True)
+        ]
+        print(title)
+        print(report.format_table(["", *names], rows))
+        print()
+    for message in measured["warnings"]:
+        print(f"warning: {message}")
+    return 0
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    """Run one of the paper's experiments on the stream."""
+    cfg = _train_config(args, "dgsm")
+    scenarios = learner_stream(_stream_parts(args), args.device)
+    log = _log(args)
+    if args.which == "forgetting":
+        path = experiment_forgetting(scenarios, cfg, args.out, log)
+    elif args.which == "memory":
+        sizes = _int_list(args.memory_sizes, "--memory-sizes")
+        path = experiment_memory(scenarios, cfg, args.out, sizes, log)
+    else:
+        names = [n.strip() for n in args.strategies.split(",") if n.strip()]
+        for name in names:
+            make_strategy(name)
+        path = experiment_compare(scenarios, cfg, args.out, names, log)
+    print(f"wrote {path}")
+    return 0
+
+
+def _online_configs(args: argparse.Namespace) -> tuple[LoopConfig, TrainConfig, OnlineConfig]:
+    """The loop, learner and online configs of ``run``, ``demo`` and ``stress``."""
+    loop_cfg = LoopConfig(
+        perception_radius=args.perception_radius,
+        train_every=args.train_every,
+        eval_every=args.eval_every,
+        seconds_per_scenario=args.seconds_per_scenario,
+        duration=args.duration,
+    )
+    args.epochs = 1
+    train_cfg = _train_config(args, args.strategy)
+    online_cfg = OnlineConfig(batch_size=args.batch_size, reallocate_every=args.reallocate_every)
+    torch.set_num_threads(args.threads)
+    return loop_cfg, train_cfg, online_cfg
+
+
+def _warn(message: str) -> None:
+    print(f"simloop: warning: {message}", file=sys.stderr)
+
+
+def _online_run(args: argparse.Namespace, stream_text: str) -> int:
+    """Run the online loop over a stream and write metrics, report and recording."""
+    stream = parse_stream(stream_text, _options(args))
+    mode = args.endless or stream.endless
+    variants = (
+        endless_variants(stream, mode, args.seed)
+        if mode
+        else iter(list(zip((i.spec for i in stream.items), stream.seeds(args.seed), strict=True)))
+    )
+    if mode and args.duration is None:
+        _warn("endless stream without --duration: stop it with Ctrl-C")
+    loop_cfg, train_cfg, online_cfg = _online_configs(args)
+    viz_cfg = VizConfig(
+        mode=args.rerun,
+        out_dir=args.out,
+        connect_url=args.connect_url,
+        seed=args.seed,
+        recording_name=stream_text,
+    )
+    metrics, sink = run_online(
+        variants,
+        loop_cfg,
+        train_cfg,
+        online_cfg,
+        viz_cfg,
+        _options(args),
+        _log(args),
+        stream_text,
+        _warn,
+    )
+    print(report.online_summary(metrics))
+    print(f"wrote {args.out / 'metrics.json'}, {args.out / 'report.md'}")
+    if sink.path is not None:
+        print(f"open the recording with: {Path(sys.executable).parent / 'rerun'} {sink.path}")
+    return 130 if metrics["interrupted"] else 0
+
+
+def cmd_stress(args: argparse.Namespace) -> int:
+    """``simloop stress``: perturbations of the stream, each with several strategies."""
+    strategies = [n.strip() for n in args.strategies.split(",") if n.strip()]
+    for name in strategies:
+        make_strategy(name)
+    perturbations = [n.strip() for n in args.perturbations.split(",") if n.strip()]
+    stream = parse_stream(args.stream, _options(args))
+    loop_cfg, train_cfg, online_cfg = _online_configs(args)
+    path = run_stress(
+        stream,
+        perturbations,
+        strategies,
+        args.seed,
+        loop_cfg,
+        train_cfg,
+        online_cfg,
+        args.out,
+        _options(args),
+        args.rerun,
+        _log(args),
+        _warn,
+    )
+    print(f"wrote {path} and {args.out / 'stress.json'}")
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """``simloop run``: the online loop over the given stream."""
+    return _online_run(args, args.stream)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """``simloop demo``: the online loop over the embedded demo stream."""
+    return _online_run(args, DEMO_STREAM)
+
+
+def _int_list(text: str, option: str) -> list[int]:
+    """Comma-separated non-negative integers of an option."""
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise CliError(f"{option} {text!r}: want comma-separated integers") from None
+    if not values or min(values) < 0:
+        raise CliError(f"{option} {text!r}: want non-negative integers")
+    return values
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point: run one command; bad input gives one line on stderr and exit status 2."""
     args = build_parser().parse_args(argv)
-    handlers = {"scenarios": cmd_scenarios, "generate": cmd_generate, "data": cmd_inspect}
+    handlers = {
+        "scenarios": cmd_scenarios,
+        "generate": cmd_generate,
+        "data": cmd_inspect,
+        "train": cmd_train,
+        "divergence": cmd_divergence,
+        "experiment": cmd_experiment,
+        "run": cmd_run,
+        "demo": cmd_demo,
+        "stress": cmd_stress,
+    }
     try:
         return handlers[args.command](args)
-    except (ScenarioError, CliError) as exc:
+    except (ScenarioError, DgsmError, SimloopError, CliError) as exc:
         print(f"simloop: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -342,7 +342,12 @@ def _annotate_heatmap(ax, values: np.ndarray, image, style: ReportStyle) -> None
         red, green, blue, _ = image.cmap(image.norm(values[i, j]))
         dark = 0.299 * red + 0.587 * green + 0.114 * blue < 0.5
         ax.text(
-            j, i, style.metres(values[i, j]), ha="center", va="center", fontsize=8,
+            j,
+            i,
+            style.metres(values[i, j]),
+            ha="center",
+            va="center",
+            fontsize=8,
             color="white" if dark else "black",
         )
 
@@ -359,9 +364,7 @@ def _error_matrix_figure(metrics: Mapping, style: ReportStyle) -> Figure:
         values = _lower_matrix(metrics[key])
         image = ax.imshow(np.ma.masked_invalid(values), cmap=colormap)
         _annotate_heatmap(ax, values, image, style)
-        ax.set_xticks(
-            range(n), ticks, fontsize=7, rotation=30, ha="right", rotation_mode="anchor"
-        )
+        ax.set_xticks(range(n), ticks, fontsize=7, rotation=30, ha="right", rotation_mode="anchor")
         ax.set_yticks(range(n), ticks, fontsize=7)
         ax.set_xlabel("tested on scenario j")
         ax.set_ylabel("after training on scenario i")
@@ -398,13 +401,14 @@ def _run_forgetting_figure(
     x = [p[1] for p in points]
     y = [p[2] for p in points]
     label = "unreliable weighted CKLD (too few cases)" if unreliable else "earlier scenario j"
-    ax.scatter(
-        x, y, s=40, facecolors="none" if unreliable else "C0", edgecolors="C0", label=label
-    )
+    ax.scatter(x, y, s=40, facecolors="none" if unreliable else "C0", edgecolors="C0", label=label)
     for j, wckld, forgetting in points:
         ax.annotate(
-            f"d{j + 1} {style.short(names[j])}", (wckld, forgetting), fontsize=7,
-            xytext=(4, 4), textcoords="offset points",
+            f"d{j + 1} {style.short(names[j])}",
+            (wckld, forgetting),
+            fontsize=7,
+            xytext=(4, 4),
+            textcoords="offset points",
         )
     ax.axhline(0.0, color="grey", linewidth=0.8)
     ax.set_xlabel(f"weighted CKLD between d{last + 1} (current) and d_j (nats)")
@@ -424,7 +428,10 @@ def _cost_figure(metrics: Mapping, style: ReportStyle) -> Figure:
     ax.scatter(memory, seconds, s=40, color="C1")
     for i, (m, s) in enumerate(zip(memory, seconds, strict=True)):
         ax.annotate(
-            f"d{i + 1} {style.short(names[i])}", (m, s), fontsize=7, xytext=(4, 4),
+            f"d{i + 1} {style.short(names[i])}",
+            (m, s),
+            fontsize=7,
+            xytext=(4, 4),
             textcoords="offset points",
         )
     ax.set_xlabel("memory samples used while training the scenario (samples)")
@@ -460,17 +467,19 @@ def _per_scenario_rows(metrics: Mapping, style: ReportStyle) -> list[list[str]]:
     rows = []
     for i, name in enumerate(metrics["scenarios"]):
         forgetting = metrics["forgetting"][i] if i < len(metrics["forgetting"]) else None
-        rows.append([
-            f"d{i + 1} {name}",
-            style.metres(metrics["ade"][i][i]),
-            style.metres(metrics["ade"][last][i]) if i <= last else "",
-            style.signed_metres(forgetting),
-            style.metres(metrics["cv_ade"][i]),
-            style.metres(metrics["cv_fde"][i]),
-            str(metrics["memory_samples_used"][i]),
-            style.seconds(metrics["seconds_per_epoch"][i]),
-            style.seconds(metrics["train_seconds"][i]),
-        ])
+        rows.append(
+            [
+                f"d{i + 1} {name}",
+                style.metres(metrics["ade"][i][i]),
+                style.metres(metrics["ade"][last][i]) if i <= last else "",
+                style.signed_metres(forgetting),
+                style.metres(metrics["cv_ade"][i]),
+                style.metres(metrics["cv_fde"][i]),
+                str(metrics["memory_samples_used"][i]),
+                style.seconds(metrics["seconds_per_epoch"][i]),
+                style.seconds(metrics["train_seconds"][i]),
+            ]
+        )
     return rows
 
 
@@ -481,13 +490,15 @@ def _allocation_rows(metrics: Mapping, style: ReportStyle) -> list[list[str]]:
     for c, name in enumerate(names):
         past = _past_names(names, c)
         allocation = metrics["allocation"][c]
-        rows.append([
-            f"d{c + 1} {name}",
-            _pairs_text(past, allocation, str),
-            str(int(sum(allocation))),
-            _pairs_text(past, metrics["weighted_ckld"][c], style.nats),
-            "yes: equal allocation" if metrics["divergence_fallback"][c] else "no",
-        ])
+        rows.append(
+            [
+                f"d{c + 1} {name}",
+                _pairs_text(past, allocation, str),
+                str(int(sum(allocation))),
+                _pairs_text(past, metrics["weighted_ckld"][c], style.nats),
+                "yes: equal allocation" if metrics["divergence_fallback"][c] else "no",
+            ]
+        )
     return rows
 
 
@@ -571,9 +582,8 @@ def write_run_report(metrics: dict, out_dir: Path, style: ReportStyle = DEFAULT_
     if ckld is not None and any(v is not None for row in ckld for v in row):
         sections.append(
             "## CKLD matrix (nats)\n\nRow i: CKLD(p_i || p_j) measured when scenario i arrived, "
-            "column j an earlier scenario.\n\n" + _matrix_table(
-                metrics, "ckld", style.nats, "current scenario \\ earlier scenario"
-            )
+            "column j an earlier scenario.\n\n"
+            + _matrix_table(metrics, "ckld", style.nats, "current scenario \\ earlier scenario")
         )
     plots = [_image("ADE and FDE matrices", matrix_png)]
     if forgetting_png:
@@ -597,18 +607,27 @@ def summary_table(metrics: dict, style: ReportStyle = DEFAULT_STYLE) -> str:
     metrics = _check_metrics(metrics, "metrics")
     last = _last_row(metrics, "metrics")
     headers = [
-        "scenario", "ADE m", "FDE m", "minADE m", "minFDE m", "forget m", "memory", "s/epoch"
+        "scenario",
+        "ADE m",
+        "FDE m",
+        "minADE m",
+        "minFDE m",
+        "forget m",
+        "memory",
+        "s/epoch",
     ]
     rows = []
     for i, name in enumerate(metrics["scenarios"][: last + 1]):
         forgetting = metrics["forgetting"][i] if i < last else None
-        rows.append([
-            f"d{i + 1} {name}",
-            *(style.metres(metrics[key][last][i]) for key in MATRIX_KEYS),
-            style.signed_metres(forgetting),
-            str(metrics["memory_samples_used"][i]),
-            style.seconds(metrics["seconds_per_epoch"][i]),
-        ])
+        rows.append(
+            [
+                f"d{i + 1} {name}",
+                *(style.metres(metrics[key][last][i]) for key in MATRIX_KEYS),
+                style.signed_metres(forgetting),
+                str(metrics["memory_samples_used"][i]),
+                style.seconds(metrics["seconds_per_epoch"][i]),
+            ]
+        )
     rows.append(["average", *(style.metres(metrics[key]) for key in AVERAGE_KEYS), "", "", ""])
     footer = (
         f"BWT {style.signed_metres(metrics['bwt'])} m (positive = error grew); "
@@ -702,20 +721,23 @@ def forgetting_pairs(runs: Sequence[dict]) -> list[PairForgetting]:
         pair = (run["scenarios"][0], run["scenarios"][1])
         own = run["weighted_ckld"][1]
         wckld, reliable = (
-            (float(own[0]), not run["divergence_fallback"][1]) if own
+            (float(own[0]), not run["divergence_fallback"][1])
+            if own
             else measured.get(pair, (None, False))
         )
-        rows.append(PairForgetting(
-            strategy=run["strategy"],
-            first=pair[0],
-            second=pair[1],
-            ade_before=float(run["ade"][0][0]),
-            ade_after=float(run["ade"][1][0]),
-            fde_before=float(run["fde"][0][0]),
-            fde_after=float(run["fde"][1][0]),
-            weighted_ckld=wckld,
-            reliable=reliable,
-        ))
+        rows.append(
+            PairForgetting(
+                strategy=run["strategy"],
+                first=pair[0],
+                second=pair[1],
+                ade_before=float(run["ade"][0][0]),
+                ade_after=float(run["ade"][1][0]),
+                fde_before=float(run["fde"][0][0]),
+                fde_after=float(run["fde"][1][0]),
+                weighted_ckld=wckld,
+                reliable=reliable,
+            )
+        )
     return rows
 
 
@@ -746,15 +768,22 @@ def _forgetting_figure(rows: Sequence[PairForgetting], style: ReportStyle) -> Fi
                 part = [r for r in mine if r.reliable == reliable]
                 if part:
                     ax.scatter(
-                        [r.weighted_ckld for r in part], [getattr(r, key) for r in part], s=40,
-                        facecolors=colour if reliable else "none", edgecolors=colour,
-                        label=f"{strategy}: r = {r_text}" if reliable
+                        [r.weighted_ckld for r in part],
+                        [getattr(r, key) for r in part],
+                        s=40,
+                        facecolors=colour if reliable else "none",
+                        edgecolors=colour,
+                        label=f"{strategy}: r = {r_text}"
+                        if reliable
                         else f"{strategy}: unreliable CKLD, not fitted",
                     )
             for row in mine:
                 ax.annotate(
-                    style.short(row.second), (row.weighted_ckld, getattr(row, key)), fontsize=7,
-                    xytext=(4, 4), textcoords="offset points",
+                    style.short(row.second),
+                    (row.weighted_ckld, getattr(row, key)),
+                    fontsize=7,
+                    xytext=(4, 4),
+                    textcoords="offset points",
                 )
             if fit.slope is not None:
                 fitted_x = [r.weighted_ckld for r in mine if r.reliable]
@@ -777,19 +806,32 @@ def write_forgetting_report(
     out_dir = Path(out_dir)
     table = format_table(
         [
-            "strategy", "d1", "d_j", "weighted CKLD (nats)", "ADE after d1 (m)",
-            "ADE after d_j (m)", "ADE forgetting (m)", "ADE increase (%)", "FDE after d1 (m)",
-            "FDE after d_j (m)", "FDE forgetting (m)", "FDE increase (%)",
+            "strategy",
+            "d1",
+            "d_j",
+            "weighted CKLD (nats)",
+            "ADE after d1 (m)",
+            "ADE after d_j (m)",
+            "ADE forgetting (m)",
+            "ADE increase (%)",
+            "FDE after d1 (m)",
+            "FDE after d_j (m)",
+            "FDE forgetting (m)",
+            "FDE increase (%)",
         ],
         [
             [
-                r.strategy, r.first, r.second,
-                style.nats(r.weighted_ckld) + ("" if r.reliable or r.weighted_ckld is None
-                                               else " (unreliable)"),
-                style.metres(r.ade_before), style.metres(r.ade_after),
+                r.strategy,
+                r.first,
+                r.second,
+                style.nats(r.weighted_ckld)
+                + ("" if r.reliable or r.weighted_ckld is None else " (unreliable)"),
+                style.metres(r.ade_before),
+                style.metres(r.ade_after),
                 style.signed_metres(r.forgetting_ade),
                 style.percent(100 * r.forgetting_ade / r.ade_before if r.ade_before else None),
-                style.metres(r.fde_before), style.metres(r.fde_after),
+                style.metres(r.fde_before),
+                style.metres(r.fde_after),
                 style.signed_metres(r.forgetting_fde),
                 style.percent(100 * r.forgetting_fde / r.fde_before if r.fde_before else None),
             ]
@@ -800,14 +842,16 @@ def write_forgetting_report(
     for strategy in _in_order(r.strategy for r in rows):
         mine = [r for r in rows if r.strategy == strategy]
         ade, fde = _fitted(mine, "forgetting_ade"), _fitted(mine, "forgetting_fde")
-        fits.append([
-            strategy,
-            str(ade.points),
-            "" if ade.slope is None else f"{ade.slope:+.4f}",
-            "n/a" if ade.r is None else f"{ade.r:.3f}",
-            "" if fde.slope is None else f"{fde.slope:+.4f}",
-            "n/a" if fde.r is None else f"{fde.r:.3f}",
-        ])
+        fits.append(
+            [
+                strategy,
+                str(ade.points),
+                "" if ade.slope is None else f"{ade.slope:+.4f}",
+                "n/a" if ade.r is None else f"{ade.r:.3f}",
+                "" if fde.slope is None else f"{fde.slope:+.4f}",
+                "n/a" if fde.r is None else f"{fde.r:.3f}",
+            ]
+        )
     sections = [
         "# Experiment I: forgetting against traffic divergence",
         UNITS_NOTE,
@@ -821,8 +865,12 @@ def write_forgetting_report(
         "intercept and Pearson's r over the pairs with a reliable weighted CKLD.\n\n"
         + format_table(
             [
-                "strategy", "pairs fitted", "ADE slope (m/nat)", "ADE Pearson r",
-                "FDE slope (m/nat)", "FDE Pearson r",
+                "strategy",
+                "pairs fitted",
+                "ADE slope (m/nat)",
+                "ADE Pearson r",
+                "FDE slope (m/nat)",
+                "FDE Pearson r",
             ],
             fits,
         ),
@@ -860,7 +908,9 @@ def _memory_figure(runs: Sequence[dict], style: ReportStyle) -> Figure:
                 (r for r in runs if tuple(r["scenarios"]) == stream), key=memory_per_past_task
             )
             ax.plot(
-                [memory_per_past_task(r) for r in mine], [r[key] for r in mine], marker="o",
+                [memory_per_past_task(r) for r in mine],
+                [r[key] for r in mine],
+                marker="o",
                 label=f"{len(stream)} scenarios: {style.short(_stream_label(stream))}",
             )
         ax.set_xlabel("memory per past scenario (samples)")
@@ -904,13 +954,19 @@ def write_memory_report(
             f"## {_stream_label(stream)}\n\n"
             + format_table(
                 [
-                    "memory per past scenario (samples)", "strategy", "avg ADE (m)",
-                    "avg FDE (m)", "avg minADE (m)", "avg minFDE (m)", "BWT (m)",
+                    "memory per past scenario (samples)",
+                    "strategy",
+                    "avg ADE (m)",
+                    "avg FDE (m)",
+                    "avg minADE (m)",
+                    "avg minFDE (m)",
+                    "BWT (m)",
                     "mean s per epoch",
                 ],
                 [
                     [
-                        str(memory_per_past_task(r)), r["strategy"],
+                        str(memory_per_past_task(r)),
+                        r["strategy"],
                         *(style.metres(r[key]) for key in AVERAGE_KEYS),
                         style.signed_metres(r["bwt"]),
                         style.seconds(_mean(r["seconds_per_epoch"])),
@@ -930,9 +986,7 @@ def cost_ratios(runs: Sequence[Mapping]) -> tuple[float | None, float | None]:
     gsm_time = _mean(gsm["seconds_per_epoch"])
     gsm_memory = float(sum(gsm["memory_samples_used"]))
     time_ratio = _mean(dgsm["seconds_per_epoch"]) / gsm_time if gsm_time > 0 else None
-    memory_ratio = (
-        float(sum(dgsm["memory_samples_used"])) / gsm_memory if gsm_memory > 0 else None
-    )
+    memory_ratio = float(sum(dgsm["memory_samples_used"])) / gsm_memory if gsm_memory > 0 else None
     return time_ratio, memory_ratio
 
 
@@ -951,7 +1005,10 @@ def _compare_figure(runs: Sequence[dict], style: ReportStyle) -> Figure:
             colour = colours(everyone.index(run["strategy"]) % colours.N)
             bars = errors_ax.bar(
                 groups + (number - (len(mine) - 1) / 2) * width,
-                [run[key] for key in AVERAGE_KEYS], width, color=colour, label=run["strategy"],
+                [run[key] for key in AVERAGE_KEYS],
+                width,
+                color=colour,
+                label=run["strategy"],
             )
             errors_ax.bar_label(bars, fmt=f"%.{style.metre_digits - 1}f", fontsize=6)
         errors_ax.set_xticks(groups, [f"avg {ERROR_LABELS[k[4:]]}" for k in AVERAGE_KEYS])
@@ -963,9 +1020,7 @@ def _compare_figure(runs: Sequence[dict], style: ReportStyle) -> Figure:
         time_ax.bar(strategies, [_mean(r["seconds_per_epoch"]) for r in mine], color=bar_colours)
         time_ax.set_ylabel("mean time per epoch (s)")
         time_ax.set_title("training cost", fontsize=9)
-        memory_ax.bar(
-            strategies, [sum(r["memory_samples_used"]) for r in mine], color=bar_colours
-        )
+        memory_ax.bar(strategies, [sum(r["memory_samples_used"]) for r in mine], color=bar_colours)
         memory_ax.set_ylabel("memory samples used, sum (samples)")
         memory_ax.set_title("memory", fontsize=9)
         for ax in (time_ax, memory_ax):
@@ -997,13 +1052,22 @@ def write_compare_report(
         mine = [r for r in runs if tuple(r["scenarios"]) == stream]
         section = f"## {_stream_label(stream)}\n\n" + format_table(
             [
-                "strategy", "avg ADE (m)", "avg FDE (m)", "avg minADE (m)", "avg minFDE (m)",
-                "BWT (m)", "mean s per epoch", "memory samples used", "train (s)",
+                "strategy",
+                "avg ADE (m)",
+                "avg FDE (m)",
+                "avg minADE (m)",
+                "avg minFDE (m)",
+                "BWT (m)",
+                "mean s per epoch",
+                "memory samples used",
+                "train (s)",
             ],
             [
                 [
-                    r["strategy"], *(style.metres(r[key]) for key in AVERAGE_KEYS),
-                    style.signed_metres(r["bwt"]), style.seconds(_mean(r["seconds_per_epoch"])),
+                    r["strategy"],
+                    *(style.metres(r[key]) for key in AVERAGE_KEYS),
+                    style.signed_metres(r["bwt"]),
+                    style.seconds(_mean(r["seconds_per_epoch"])),
                     str(int(sum(r["memory_samples_used"]))),
                     style.seconds(float(sum(r["train_seconds"]))),
                 ]
@@ -1129,30 +1193,56 @@ def _check_online_metrics(metrics: object, where: str) -> dict:
             f"{where}: online[{name!r}]",
         )
     _check_list(
-        metrics, "segments",
-        {"scenario": _TEXT, "spec": _TEXT, "start_tick": _COUNT, "end_tick": _COUNT,
-         "ticks": _COUNT, "memory": _NUMBER_MAP, "weighted_ckld": _NUMBER_MAP,
-         "divergence_fallback": _FLAG},
+        metrics,
+        "segments",
+        {
+            "scenario": _TEXT,
+            "spec": _TEXT,
+            "start_tick": _COUNT,
+            "end_tick": _COUNT,
+            "ticks": _COUNT,
+            "memory": _NUMBER_MAP,
+            "weighted_ckld": _NUMBER_MAP,
+            "divergence_fallback": _FLAG,
+        },
         where,
     )
     _check_list(
-        metrics, "forgetting_curve",
-        {"tick": _COUNT, "sim_time": _NUMBER, "current": _TEXT, "ade": _NUMBER_MAP}, where,
+        metrics,
+        "forgetting_curve",
+        {"tick": _COUNT, "sim_time": _NUMBER, "current": _TEXT, "ade": _NUMBER_MAP},
+        where,
     )
     _check_list(
-        metrics, "online_curve",
-        {"tick": _COUNT, "sim_time": _NUMBER, "scenario": _TEXT, "ade": _NUMBER}, where,
+        metrics,
+        "online_curve",
+        {"tick": _COUNT, "sim_time": _NUMBER, "scenario": _TEXT, "ade": _NUMBER},
+        where,
     )
     _check_fields(
         metrics,
-        {key: _NUMBER for key in ("realtime_factor", "sim_seconds", "seconds", "rerun_seconds",
-                                 "rerun_share", "train_steps", "skipped_steps", "projections",
-                                 "qp_failures")}
+        {
+            key: _NUMBER
+            for key in (
+                "realtime_factor",
+                "sim_seconds",
+                "seconds",
+                "rerun_seconds",
+                "rerun_share",
+                "train_steps",
+                "skipped_steps",
+                "projections",
+                "qp_failures",
+            )
+        }
         | {"interrupted": _FLAG},
         where,
     )
-    _check_fields(metrics["faults"], {"simulator_restarts": _NUMBER, "sink_failures": _NUMBER},
-                  f"{where}: faults")
+    _check_fields(
+        metrics["faults"],
+        {"simulator_restarts": _NUMBER, "sink_failures": _NUMBER},
+        f"{where}: faults",
+    )
     config = metrics["config"]
     train = config.get("train") if isinstance(config, Mapping) else None
     if not (isinstance(train, Mapping) and isinstance(train.get("strategy"), str)):
@@ -1203,13 +1293,15 @@ def _online_strategy(metrics: Mapping) -> str:
 
 def _online_names(metrics: Mapping) -> list[str]:
     """Every scenario the run saw, in order of first appearance."""
-    return _in_order([
-        *(s["scenario"] for s in metrics["segments"]),
-        *metrics["online"],
-        *(p["current"] for p in metrics["forgetting_curve"]),
-        *(name for p in metrics["forgetting_curve"] for name in p["ade"]),
-        *(p["scenario"] for p in metrics["online_curve"]),
-    ])
+    return _in_order(
+        [
+            *(s["scenario"] for s in metrics["segments"]),
+            *metrics["online"],
+            *(p["current"] for p in metrics["forgetting_curve"]),
+            *(name for p in metrics["forgetting_curve"] for name in p["ade"]),
+            *(p["scenario"] for p in metrics["online_curve"]),
+        ]
+    )
 
 
 def _interrupted_scenario(metrics: Mapping) -> str | None:
@@ -1229,8 +1321,14 @@ def _interrupted_scenario(metrics: Mapping) -> str | None:
 def _spans(metrics: Mapping) -> list[_Span]:
     """The segments on the time axis, plus the cut-short one of an interrupted run."""
     spans = [
-        _Span(number + 1, s["scenario"], s["start_tick"] * TICK_SECONDS,
-              s["end_tick"] * TICK_SECONDS, s["divergence_fallback"], True)
+        _Span(
+            number + 1,
+            s["scenario"],
+            s["start_tick"] * TICK_SECONDS,
+            s["end_tick"] * TICK_SECONDS,
+            s["divergence_fallback"],
+            True,
+        )
         for number, s in enumerate(metrics["segments"])
     ]
     running = _interrupted_scenario(metrics)
@@ -1336,19 +1434,30 @@ def _scenario_colours(names: Sequence[str], style: ReportStyle) -> dict[str, tup
     return {name: colours(k % colours.N) for k, name in enumerate(names)}
 
 
-def _shade_spans(ax, spans: Sequence[_Span], colour_of: Mapping[str, tuple],
-                 style: ReportStyle) -> None:
+def _shade_spans(
+    ax, spans: Sequence[_Span], colour_of: Mapping[str, tuple], style: ReportStyle
+) -> None:
     """Shade each segment in its scenario's colour, mark its start and label it at the top."""
     for span in spans:
         ax.axvspan(
-            span.start, span.end, color=colour_of[span.scenario], alpha=0.12, linewidth=0,
+            span.start,
+            span.end,
+            color=colour_of[span.scenario],
+            alpha=0.12,
+            linewidth=0,
             hatch="//" if span.fallback or not span.recorded else None,
         )
         ax.axvline(span.start, color="grey", linewidth=0.6, linestyle=":")
         note = " (fallback)" if span.fallback else "" if span.recorded else " (interrupted)"
         ax.text(
-            span.start, 0.98, f" s{span.number} {style.short(span.scenario)}{note}",
-            transform=ax.get_xaxis_transform(), rotation=90, va="top", ha="left", fontsize=7,
+            span.start,
+            0.98,
+            f" s{span.number} {style.short(span.scenario)}{note}",
+            transform=ax.get_xaxis_transform(),
+            rotation=90,
+            va="top",
+            ha="left",
+            fontsize=7,
         )
 
 
@@ -1371,10 +1480,22 @@ def _forgetting_curve_figure(metrics: Mapping, names: Sequence[str], style: Repo
     for j, name in enumerate(names):
         measured = np.isfinite(values[:, j])
         if measured.any():
-            ax.plot(times[measured], values[measured, j], marker="o", markersize=3,
-                    color=colour_of[name], label=style.short(name))
-    ax.plot(times, _row_means(values), color="black", linestyle="--", linewidth=1.0,
-            label="mean over scenarios seen")
+            ax.plot(
+                times[measured],
+                values[measured, j],
+                marker="o",
+                markersize=3,
+                color=colour_of[name],
+                label=style.short(name),
+            )
+    ax.plot(
+        times,
+        _row_means(values),
+        color="black",
+        linestyle="--",
+        linewidth=1.0,
+        label="mean over scenarios seen",
+    )
     _time_axis(ax, metrics, spans)
     ax.set_ylabel("held-out ADE (m)")
     ax.set_ylim(bottom=0.0)
@@ -1400,13 +1521,19 @@ def _online_ade_figure(metrics: Mapping, names: Sequence[str], style: ReportStyl
     _shade_spans(ax, spans, colour_of, style)
     labelled: set[str] = set()
     curve = metrics["online_curve"]
-    breaks = [0, *(k for k in range(1, len(curve))
-                   if curve[k]["scenario"] != curve[k - 1]["scenario"]), len(curve)]
+    breaks = [
+        0,
+        *(k for k in range(1, len(curve)) if curve[k]["scenario"] != curve[k - 1]["scenario"]),
+        len(curve),
+    ]
     for start, stop in zip(breaks[:-1], breaks[1:], strict=True):
         name = curve[start]["scenario"]
         ax.plot(
-            [p["sim_time"] for p in curve[start:stop]], [p["ade"] for p in curve[start:stop]],
-            marker="o", markersize=3, color=colour_of[name],
+            [p["sim_time"] for p in curve[start:stop]],
+            [p["ade"] for p in curve[start:stop]],
+            marker="o",
+            markersize=3,
+            color=colour_of[name],
             label=None if name in labelled else style.short(name),
         )
         labelled.add(name)
@@ -1422,8 +1549,7 @@ def _segment_memory_figure(metrics: Mapping, names: Sequence[str], style: Report
     """Grouped bars: memory samples allocated to each past scenario at the end of each segment."""
     segments = metrics["segments"]
     past = [name for name in names if any(name in s["memory"] for s in segments)]
-    figure = _figure(style, max(style.figure_width, 0.9 * len(segments) + 2.0),
-                     style.figure_height)
+    figure = _figure(style, max(style.figure_width, 0.9 * len(segments) + 2.0), style.figure_height)
     ax = figure.subplots()
     colour_of = _scenario_colours(names, style)
     groups = np.arange(len(segments))
@@ -1431,12 +1557,18 @@ def _segment_memory_figure(metrics: Mapping, names: Sequence[str], style: Report
     for number, name in enumerate(past):
         ax.bar(
             groups + (number - (len(past) - 1) / 2) * width,
-            [s["memory"].get(name, 0) for s in segments], width, color=colour_of[name],
+            [s["memory"].get(name, 0) for s in segments],
+            width,
+            color=colour_of[name],
             label=style.short(name),
         )
     ax.set_xticks(
-        groups, [f"s{k + 1} {style.short(s['scenario'])}" for k, s in enumerate(segments)],
-        fontsize=7, rotation=30, ha="right", rotation_mode="anchor",
+        groups,
+        [f"s{k + 1} {style.short(s['scenario'])}" for k, s in enumerate(segments)],
+        fontsize=7,
+        rotation=30,
+        ha="right",
+        rotation_mode="anchor",
     )
     ax.set_xlabel("segment (current scenario)")
     ax.set_ylabel("memory allocated to the past scenario (samples)")
@@ -1445,21 +1577,29 @@ def _segment_memory_figure(metrics: Mapping, names: Sequence[str], style: Report
     return figure
 
 
-def _online_summary_rows(
-    metrics: Mapping, figures: Mapping, style: ReportStyle
-) -> list[list[str]]:
+def _online_summary_rows(metrics: Mapping, figures: Mapping, style: ReportStyle) -> list[list[str]]:
     """Quantity/value rows of an online run's summary."""
     faults = metrics["faults"]
     rows = [
         ["strategy", _online_strategy(metrics)],
-        ["stream", _stream_label([f"s{s.number} {s.scenario}" + ("" if s.recorded
-                                  else " (interrupted)") for s in _spans(metrics)]) or "-"],
+        [
+            "stream",
+            _stream_label(
+                [
+                    f"s{s.number} {s.scenario}" + ("" if s.recorded else " (interrupted)")
+                    for s in _spans(metrics)
+                ]
+            )
+            or "-",
+        ],
         ["simulated time (s)", style.seconds(metrics["sim_seconds"])],
         ["wall-clock time (s)", style.seconds(metrics["seconds"])],
         ["realtime factor (simulated s per wall s)", style.ratio(metrics["realtime_factor"])],
         ["Rerun logging (s)", style.seconds(metrics["rerun_seconds"])],
-        ["Rerun share of wall time (%)",
-         f"{100 * metrics['rerun_share']:.{style.percent_digits}f}"],
+        [
+            "Rerun share of wall time (%)",
+            f"{100 * metrics['rerun_share']:.{style.percent_digits}f}",
+        ],
         ["simulator restarts", str(faults["simulator_restarts"])],
         ["sink failures", str(faults["sink_failures"])],
         ["train steps (skipped)", f"{metrics['train_steps']} ({metrics['skipped_steps']})"],
@@ -1475,21 +1615,28 @@ def _online_summary_rows(
     return rows
 
 
-def _online_score_rows(metrics: Mapping, names: Sequence[str],
-                       style: ReportStyle) -> list[list[str]]:
+def _online_score_rows(
+    metrics: Mapping, names: Sequence[str], style: ReportStyle
+) -> list[list[str]]:
     """Per scenario: online ADE/FDE, predictions, scored agents, train steps, windows, time."""
     rows = []
     for name in names:
         score = metrics["online"].get(name)
         if score is None:
             continue
-        rows.append([
-            name, style.metres(score["ade"]), style.metres(score["fde"]),
-            str(score["predictions"]), str(score.get("scored_agents", "")),
-            str(score["train_steps"]), str(score.get("windows", "")),
-            str(score.get("holdout_windows", "")),
-            style.seconds(score.get("sim_seconds")),
-        ])
+        rows.append(
+            [
+                name,
+                style.metres(score["ade"]),
+                style.metres(score["fde"]),
+                str(score["predictions"]),
+                str(score.get("scored_agents", "")),
+                str(score["train_steps"]),
+                str(score.get("windows", "")),
+                str(score.get("holdout_windows", "")),
+                style.seconds(score.get("sim_seconds")),
+            ]
+        )
     return rows
 
 
@@ -1498,40 +1645,62 @@ def _segment_rows(metrics: Mapping, style: ReportStyle) -> list[list[str]]:
     rows = []
     for span in _spans(metrics):
         if not span.recorded:
-            rows.append([
-                f"s{span.number} {span.scenario}", "(interrupted, not recorded)", "",
-                style.seconds(span.start), style.seconds(span.end - span.start), "", "", "", "",
-            ])
+            rows.append(
+                [
+                    f"s{span.number} {span.scenario}",
+                    "(interrupted, not recorded)",
+                    "",
+                    style.seconds(span.start),
+                    style.seconds(span.end - span.start),
+                    "",
+                    "",
+                    "",
+                    "",
+                ]
+            )
             continue
         segment = metrics["segments"][span.number - 1]
         memory = segment["memory"]
-        rows.append([
-            f"s{span.number} {span.scenario}", segment["spec"], str(segment.get("seed", "")),
-            style.seconds(span.start), style.seconds(segment["ticks"] * TICK_SECONDS),
-            _pairs_text(list(memory), list(memory.values()), lambda m: str(int(m))),
-            str(int(sum(memory.values()))),
-            _pairs_text(list(segment["weighted_ckld"]), list(segment["weighted_ckld"].values()),
-                        style.nats),
-            "yes: equal allocation" if segment["divergence_fallback"] else "no",
-        ])
+        rows.append(
+            [
+                f"s{span.number} {span.scenario}",
+                segment["spec"],
+                str(segment.get("seed", "")),
+                style.seconds(span.start),
+                style.seconds(segment["ticks"] * TICK_SECONDS),
+                _pairs_text(list(memory), list(memory.values()), lambda m: str(int(m))),
+                str(int(sum(memory.values()))),
+                _pairs_text(
+                    list(segment["weighted_ckld"]),
+                    list(segment["weighted_ckld"].values()),
+                    style.nats,
+                ),
+                "yes: equal allocation" if segment["divergence_fallback"] else "no",
+            ]
+        )
     return rows
 
 
-def _holdout_rows(metrics: Mapping, names: Sequence[str], figures: Mapping,
-                  style: ReportStyle) -> list[list[str]]:
+def _holdout_rows(
+    metrics: Mapping, names: Sequence[str], figures: Mapping, style: ReportStyle
+) -> list[list[str]]:
     """Per scenario: first, lowest, end-of-first-segment and last held-out ADE, forgetting, BWT."""
     histories = _holdout_histories(metrics, names)
     rows = []
     for name in names:
         history = histories[name]
         earlier = name in figures["earlier_scenarios"]
-        rows.append([
-            name if earlier else f"{name} (current at the end)",
-            style.metres(history.first), style.metres(history.lowest_before_last),
-            style.metres(history.at_first_segment_end), style.metres(history.last),
-            style.signed_metres(history.forgetting) if earlier else "",
-            style.signed_metres(history.backward_transfer) if earlier else "",
-        ])
+        rows.append(
+            [
+                name if earlier else f"{name} (current at the end)",
+                style.metres(history.first),
+                style.metres(history.lowest_before_last),
+                style.metres(history.at_first_segment_end),
+                style.metres(history.last),
+                style.signed_metres(history.forgetting) if earlier else "",
+                style.signed_metres(history.backward_transfer) if earlier else "",
+            ]
+        )
     return rows
 
 
@@ -1543,28 +1712,34 @@ def write_online_report(metrics: dict, out_dir: Path, style: ReportStyle = DEFAU
     out_dir = Path(out_dir)
     plots = []
     if metrics["forgetting_curve"]:
-        png = _save_png(_forgetting_curve_figure(metrics, names, style),
-                        out_dir / FORGETTING_CURVE_PNG, style)
+        png = _save_png(
+            _forgetting_curve_figure(metrics, names, style), out_dir / FORGETTING_CURVE_PNG, style
+        )
         plots.append(
             "Held-out ADE of every scenario seen against simulated time; shaded bands are the "
             "segments (hatched: divergence fallback or interrupted).\n\n"
             + _image("forgetting curve", png)
         )
     else:
-        plots.append("No forgetting curve: the run made no held-out evaluation (it was shorter "
-                     "than one evaluation period).")
+        plots.append(
+            "No forgetting curve: the run made no held-out evaluation (it was shorter "
+            "than one evaluation period)."
+        )
     if metrics["online_curve"]:
-        png = _save_png(_online_ade_figure(metrics, names, style), out_dir / ONLINE_ADE_PNG,
-                        style)
-        plots.append("Running online ADE of the current scenario.\n\n"
-                     + _image("online ADE over time", png))
+        png = _save_png(_online_ade_figure(metrics, names, style), out_dir / ONLINE_ADE_PNG, style)
+        plots.append(
+            "Running online ADE of the current scenario.\n\n" + _image("online ADE over time", png)
+        )
     else:
         plots.append("No online ADE curve: no prediction was scored at a logging tick.")
     if any(m > 0 for s in metrics["segments"] for m in s["memory"].values()):
-        png = _save_png(_segment_memory_figure(metrics, names, style),
-                        out_dir / SEGMENT_MEMORY_PNG, style)
-        plots.append("Memory allocated to each past scenario at the end of each segment.\n\n"
-                     + _image("memory per past scenario", png))
+        png = _save_png(
+            _segment_memory_figure(metrics, names, style), out_dir / SEGMENT_MEMORY_PNG, style
+        )
+        plots.append(
+            "Memory allocated to each past scenario at the end of each segment.\n\n"
+            + _image("memory per past scenario", png)
+        )
     sections = [
         f"# Online run report: {_online_strategy(metrics)}",
         ONLINE_UNITS_NOTE + " " + ONLINE_FORGETTING_NOTE,
@@ -1575,21 +1750,38 @@ def write_online_report(metrics: dict, out_dir: Path, style: ReportStyle = DEFAU
             "has no memory or CKLD record."
         )
     sections += [
-        "## Summary\n\n" + format_table(["quantity", "value"],
-                                        _online_summary_rows(metrics, figures, style)),
+        "## Summary\n\n"
+        + format_table(["quantity", "value"], _online_summary_rows(metrics, figures, style)),
         "## Online error per scenario\n\nSummed over all visits of a scenario.\n\n"
         + format_table(
-            ["scenario", "online ADE (m)", "online FDE (m)", "predictions", "scored agents",
-             "train steps", "training windows", "held-out windows", "simulated (s)"],
+            [
+                "scenario",
+                "online ADE (m)",
+                "online FDE (m)",
+                "predictions",
+                "scored agents",
+                "train steps",
+                "training windows",
+                "held-out windows",
+                "simulated (s)",
+            ],
             _online_score_rows(metrics, names, style),
         ),
         "## Segments\n\nMemory and weighted CKLD to each past scenario as allocated at the end "
         "of the segment; with a divergence fallback the CKLD was unreliable and memory was split "
         "equally.\n\n"
         + format_table(
-            ["segment", "spec", "seed", "start (s)", "simulated (s)",
-             "memory per past scenario (samples)", "memory total (samples)",
-             "weighted CKLD (nats)", "divergence fallback"],
+            [
+                "segment",
+                "spec",
+                "seed",
+                "start (s)",
+                "simulated (s)",
+                "memory per past scenario (samples)",
+                "memory total (samples)",
+                "weighted CKLD (nats)",
+                "divergence fallback",
+            ],
             _segment_rows(metrics, style),
         ),
     ]
@@ -1599,15 +1791,20 @@ def write_online_report(metrics: dict, out_dir: Path, style: ReportStyle = DEFAU
             f"{style.seconds(metrics['forgetting_curve'][-1]['sim_time'])} s of simulated "
             f"time.\n\n"
             + format_table(
-                ["scenario", "first held-out ADE (m)", "lowest before the last (m)",
-                 "at the end of its first segment (m)", "last held-out ADE (m)",
-                 "forgetting (m)", "BWT term (m)"],
+                [
+                    "scenario",
+                    "first held-out ADE (m)",
+                    "lowest before the last (m)",
+                    "at the end of its first segment (m)",
+                    "last held-out ADE (m)",
+                    "forgetting (m)",
+                    "BWT term (m)",
+                ],
                 _holdout_rows(metrics, names, figures, style),
             )
         )
     else:
-        sections.append("## Held-out ADE at the end of the run\n\nNo held-out evaluation was "
-                        "made.")
+        sections.append("## Held-out ADE at the end of the run\n\nNo held-out evaluation was made.")
     sections.append("## Plots\n\n" + "\n\n".join(plots))
     return _write_markdown(out_dir / REPORT_FILE, sections)
 
@@ -1618,8 +1815,14 @@ def online_summary(metrics: dict, style: ReportStyle = DEFAULT_STYLE) -> str:
     figures = stress_figures(metrics)
     names = _online_names(metrics)
     rows = [
-        [name, style.metres(score["ade"]), style.metres(score["fde"]), str(score["predictions"]),
-         str(score["train_steps"]), style.metres(figures["final_holdout_ade"].get(name))]
+        [
+            name,
+            style.metres(score["ade"]),
+            style.metres(score["fde"]),
+            str(score["predictions"]),
+            str(score["train_steps"]),
+            style.metres(figures["final_holdout_ade"].get(name)),
+        ]
         for name in names
         if (score := metrics["online"].get(name)) is not None
     ]
@@ -1635,9 +1838,11 @@ def online_summary(metrics: dict, style: ReportStyle = DEFAULT_STYLE) -> str:
         f"{style.signed_metres(figures['mean_forgetting']) or 'n/a'} m, BWT "
         f"{style.signed_metres(figures['bwt']) or 'n/a'} m"
     )
-    title = f"{_online_strategy(metrics)} online: " + (
-        _stream_label([s["scenario"] for s in metrics["segments"]]) or "no segment finished"
-    ) + (" (interrupted)" if metrics["interrupted"] else "")
+    title = (
+        f"{_online_strategy(metrics)} online: "
+        + (_stream_label([s["scenario"] for s in metrics["segments"]]) or "no segment finished")
+        + (" (interrupted)" if metrics["interrupted"] else "")
+    )
     return "\n".join([title, table, footer])
 
 
@@ -1653,8 +1858,9 @@ def _checked_stress_runs(runs: object) -> dict[str, dict[str, dict]]:
                 f"{where}: runs[{perturbation!r}] must be a non-empty object strategy -> metrics"
             )
         checked[str(perturbation)] = {
-            str(strategy): _check_online_metrics(run, f"{where}: runs[{perturbation!r}]"
-                                                 f"[{strategy!r}]")
+            str(strategy): _check_online_metrics(
+                run, f"{where}: runs[{perturbation!r}][{strategy!r}]"
+            )
             for strategy, run in by_strategy.items()
         }
     return checked
@@ -1690,8 +1896,14 @@ def _stress_curve_figure(
         means = _row_means(values)
         times = np.array([p["sim_time"] for p in run["forgetting_curve"]], dtype=float)
         keep = np.isfinite(means)
-        ax.plot(times[keep], means[keep], marker="o", markersize=3,
-                color=colours(number % colours.N), label=strategy)
+        ax.plot(
+            times[keep],
+            means[keep],
+            marker="o",
+            markersize=3,
+            color=colours(number % colours.N),
+            label=strategy,
+        )
     ax.set_xlim(0.0, max(max(float(run["sim_seconds"]) for run in runs), TICK_SECONDS))
     ax.set_xlabel("simulated time (s)")
     ax.set_ylabel("held-out ADE, mean over scenarios seen (m)")
@@ -1701,32 +1913,43 @@ def _stress_curve_figure(
     return figure
 
 
-def _stress_bars_figure(
-    figures: Mapping[str, Mapping[str, dict]], style: ReportStyle
-) -> Figure:
+def _stress_bars_figure(figures: Mapping[str, Mapping[str, dict]], style: ReportStyle) -> Figure:
     """Two panels of grouped bars (mean forgetting, BWT) per perturbation, one bar per strategy."""
     perturbations = list(figures)
     strategies = _in_order(s for by_strategy in figures.values() for s in by_strategy)
-    figure = _figure(style, max(2 * style.figure_width, 1.6 * len(perturbations) + 3.0),
-                     style.figure_height)
+    figure = _figure(
+        style, max(2 * style.figure_width, 1.6 * len(perturbations) + 3.0), style.figure_height
+    )
     colours = matplotlib.colormaps[style.palette]
     groups = np.arange(len(perturbations))
     width = 0.8 / len(strategies)
-    for ax, key, label in zip(figure.subplots(1, 2), ("mean_forgetting", "bwt"),
-                              ("Mean forgetting", "BWT"), strict=True):
+    for ax, key, label in zip(
+        figure.subplots(1, 2), ("mean_forgetting", "bwt"), ("Mean forgetting", "BWT"), strict=True
+    ):
         for number, strategy in enumerate(strategies):
             values = [figures[p].get(strategy, {}).get(key) for p in perturbations]
             bars = ax.bar(
                 groups + (number - (len(strategies) - 1) / 2) * width,
-                [np.nan if v is None else v for v in values], width,
-                color=colours(number % colours.N), label=strategy,
+                [np.nan if v is None else v for v in values],
+                width,
+                color=colours(number % colours.N),
+                label=strategy,
             )
-            ax.bar_label(bars, labels=["" if v is None else style.signed_metres(v)
-                                       for v in values], fontsize=6)
+            ax.bar_label(
+                bars,
+                labels=["" if v is None else style.signed_metres(v) for v in values],
+                fontsize=6,
+            )
             for bar, value in zip(bars, values, strict=True):
                 if value is None:
-                    ax.text(bar.get_x() + bar.get_width() / 2, 0.0, "n/a", ha="center",
-                            va="bottom", fontsize=6)
+                    ax.text(
+                        bar.get_x() + bar.get_width() / 2,
+                        0.0,
+                        "n/a",
+                        ha="center",
+                        va="bottom",
+                        fontsize=6,
+                    )
         ax.axhline(0.0, color="grey", linewidth=0.8)
         ax.set_xticks(groups, [style.short(p) for p in perturbations], fontsize=8)
         ax.set_xlabel("perturbation")
@@ -1750,35 +1973,46 @@ def write_stress_report(
     figures = {p: {s: stress_figures(run) for s, run in by.items()} for p, by in runs.items()}
     write_atomic(
         out_dir / STRESS_JSON,
-        (json.dumps({"units": "metres", "definitions": ONLINE_FORGETTING_NOTE, "runs": figures},
-                   indent=2) + "\n").encode("utf-8"),
+        (
+            json.dumps(
+                {"units": "metres", "definitions": ONLINE_FORGETTING_NOTE, "runs": figures},
+                indent=2,
+            )
+            + "\n"
+        ).encode("utf-8"),
     )
     rows = []
     for perturbation, by_strategy in runs.items():
         for strategy, run in by_strategy.items():
             figure = figures[perturbation][strategy]
-            rows.append([
-                perturbation, strategy,
-                style.signed_metres(figure["mean_forgetting"]),
-                style.signed_metres(figure["bwt"]),
-                style.metres(figure["mean_online_ade"]),
-                style.metres(figure["mean_final_holdout_ade"]),
-                _pairs_text(list(figure["forgetting"]), list(figure["forgetting"].values()),
-                            lambda v: style.signed_metres(v) or "n/a"),
-                style.ratio(run["realtime_factor"]),
-                str(run["faults"]["simulator_restarts"]),
-                "yes" if run["interrupted"] else "no",
-            ])
+            rows.append(
+                [
+                    perturbation,
+                    strategy,
+                    style.signed_metres(figure["mean_forgetting"]),
+                    style.signed_metres(figure["bwt"]),
+                    style.metres(figure["mean_online_ade"]),
+                    style.metres(figure["mean_final_holdout_ade"]),
+                    _pairs_text(
+                        list(figure["forgetting"]),
+                        list(figure["forgetting"].values()),
+                        lambda v: style.signed_metres(v) or "n/a",
+                    ),
+                    style.ratio(run["realtime_factor"]),
+                    str(run["faults"]["simulator_restarts"]),
+                    "yes" if run["interrupted"] else "no",
+                ]
+            )
     plots = []
     for number, (perturbation, by_strategy) in enumerate(runs.items()):
         title = f"### {perturbation}\n\n"
         if not any(run["forgetting_curve"] for run in by_strategy.values()):
-            plots.append(title + "No plot: no run of this perturbation made a held-out "
-                         "evaluation.")
+            plots.append(title + "No plot: no run of this perturbation made a held-out evaluation.")
             continue
         png = _save_png(
             _stress_curve_figure(perturbation, by_strategy, style),
-            out_dir / f"holdout_ade_{number + 1}_{_file_slug(perturbation)}.png", style,
+            out_dir / f"holdout_ade_{number + 1}_{_file_slug(perturbation)}.png",
+            style,
         )
         plots.append(title + _image(f"held-out ADE over time, {perturbation}", png))
     bars_png = _save_png(_stress_bars_figure(figures, style), out_dir / STRESS_BARS_PNG, style)
@@ -1789,9 +2023,18 @@ def write_stress_report(
         f"over scenarios of their last held-out ADE. The figures are also in `{STRESS_JSON}`.",
         "## Figures per perturbation and strategy\n\n"
         + format_table(
-            ["perturbation", "strategy", "mean forgetting (m)", "BWT (m)",
-             "mean online ADE (m)", "final held-out ADE (m)", "forgetting per earlier scenario (m)",
-             "realtime factor", "simulator restarts", "interrupted"],
+            [
+                "perturbation",
+                "strategy",
+                "mean forgetting (m)",
+                "BWT (m)",
+                "mean online ADE (m)",
+                "final held-out ADE (m)",
+                "forgetting per earlier scenario (m)",
+                "realtime factor",
+                "simulator restarts",
+                "interrupted",
+            ],
             rows,
         ),
         "## Held-out ADE over time\n\nMean over the scenarios seen so far at each evaluation "

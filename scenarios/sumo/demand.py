@@ -165,6 +165,8 @@ def build_demand(
                 str(folder / VTYPES_FILE),
                 "--output-trip-file",
                 str(folder / ROUTES_FILE),
+                "--route-file",
+                str(folder / "validated.rou.xml"),
                 *randomtrips_args,
             ],
             where=f"drawing random flows on {net_file}",

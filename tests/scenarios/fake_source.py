@@ -19,6 +19,8 @@ class _Run:
     def __init__(self, params: Mapping[str, Value], seed: int, chunk_frames: int) -> None:
         self.rng = np.random.default_rng(seed)
         self.rate, self.speed = float(params["rate"]), float(params["speed"])
+        self.fail_after = int(params["fail_after"])
+        self.chunks = 0
         self.chunk_frames = chunk_frames
         self.frame = 0
         self.next_id = 0
@@ -30,13 +32,20 @@ class _Run:
         return self
 
     def __next__(self) -> Tracks:
-        cols: dict[str, list] = {k: [] for k in ("track_id", "frame", "x", "y")}
+        self.chunks += 1
+        if self.fail_after and self.chunks > self.fail_after:
+            raise RuntimeError("simulated simulator crash")
+        cols: dict[str, list] = {k: [] for k in ("track_id", "frame", "x", "y", "ego")}
         for _ in range(self.chunk_frames):
             if self.rng.random() < self.rate:
-                self.alive.append((self.next_id, self.frame, self.speed * self.rng.uniform(0.8, 1.2)))
+                self.alive.append(
+                    (self.next_id, self.frame, self.speed * self.rng.uniform(0.8, 1.2))
+                )
                 self.next_id += 1
             self.alive = [v for v in self.alive if self.frame - v[1] < 150]
+            oldest = min((v[0] for v in self.alive), default=-1)
             for tid, born, speed in self.alive:
+                cols["ego"].append(tid == oldest)
                 cols["track_id"].append(tid)
                 cols["frame"].append(self.frame)
                 cols["x"].append(speed * 0.1 * (self.frame - born))
@@ -45,9 +54,18 @@ class _Run:
         n = len(cols["track_id"])
         rows = {k: np.asarray(v) for k, v in cols.items()}
         zeros = np.zeros(n)
-        rows |= {"vx": zeros, "vy": zeros, "heading": zeros, "length": zeros + 4.5,
-                 "width": zeros + 1.8, "agent_type": np.zeros(n, dtype=int)}
-        return Tracks.from_rows(rows, scenario="lanes", source="fake", recording="run")
+        rows |= {
+            "vx": zeros,
+            "vy": zeros,
+            "heading": zeros,
+            "length": zeros + 4.5,
+            "width": zeros + 1.8,
+            "agent_type": np.zeros(n, dtype=int),
+        }
+        lanes = tuple(np.array([[0.0, 3.5 * k], [300.0, 3.5 * k]]) for k in range(3))
+        return Tracks.from_rows(
+            rows, scenario="lanes", source="fake", recording="run", map_lines=lanes
+        )
 
     def close(self) -> None:
         self.closed = True
@@ -62,6 +80,7 @@ class FakeSource:
             Param("rate", 0.08, "vehicles entering per frame", 0.0, 1.0, vary=(0.05, 0.1)),
             Param("speed", 10.0, "mean speed, m/s", 1.0, 40.0),
             Param("mode", "a", "a label", choices=("a", "b")),
+            Param("fail_after", 0, "raise after this many chunks (0: never)", 0, 1000),
         )
         return {"lanes": ScenarioDef("lanes", "straight lanes", params)}
 

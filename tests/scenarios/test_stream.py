@@ -22,7 +22,10 @@ def test_spec_parses_parameters(fake_source):
     [
         ("nosuch:lanes", "unknown source 'nosuch'; valid sources: highway, sumo, interaction"),
         ("fake:circle", "unknown scenario fake:circle; valid names: lanes"),
-        ("fake:lanes?speeed=3", "unknown parameter 'speeed'; valid parameters: rate, speed, mode"),
+        (
+            "fake:lanes?speeed=3",
+            "unknown parameter 'speeed'; valid parameters: rate, speed, mode, fail_after",
+        ),
         ("fake:lanes?speed=99", "speed=99.0 out of range [1.0, 40.0]"),
         ("fake:lanes?speed=fast", "speed='fast' is not a number"),
         ("fake:lanes?mode=c", "mode='c' not one of a, b"),
@@ -52,8 +55,10 @@ def test_stream_from_list_and_toml(fake_source, tmp_path):
     seeds = stream.seeds(0)
     assert seeds[0] != seeds[1] and seeds == stream.seeds(0)
     toml = tmp_path / "s.toml"
-    toml.write_text('endless = "cycle"\n[[scenario]]\nspec = "fake:lanes"\nseed = 4\n'
-                    '[[scenario]]\nspec = "fake:lanes?speed=3"\n')
+    toml.write_text(
+        'endless = "cycle"\n[[scenario]]\nspec = "fake:lanes"\nseed = 4\n'
+        '[[scenario]]\nspec = "fake:lanes?speed=3"\n'
+    )
     parsed = parse_stream(str(toml))
     assert parsed.endless == "cycle" and parsed.items[0].seed == 4
     assert parsed.seeds(9)[0] == 4
@@ -111,7 +116,8 @@ def test_simulated_run_is_closed_after_building(fake_source, monkeypatch):
 
     runs = []
     original = module.FakeSource.open
-    monkeypatch.setattr(module.FakeSource, "open",
-                        lambda self, *a: runs.append(original(self, *a)) or runs[-1])
+    monkeypatch.setattr(
+        module.FakeSource, "open", lambda self, *a: runs.append(original(self, *a)) or runs[-1]
+    )
     cached_samples(parse_spec("fake:lanes"), 0, CFG, use_cache=False)
     assert runs and runs[0].closed

@@ -260,3 +260,12 @@ def test_bad_input_is_a_one_line_scenario_error(scenario, params, options, messa
     with pytest.raises(ScenarioError, match=message) as caught:
         SOURCE.open(scenario, params, 1, options, CHUNK)
     assert "\n" not in str(caught.value)
+
+
+def test_building_grid_demand_writes_nothing_outside_the_cache(tmp_path, monkeypatch):
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    monkeypatch.setenv("SIMLOOP_CACHE", str(tmp_path / "cache"))
+    SOURCE.plan("grid", Spec("sumo", "grid", (("size", 3),)).resolve(0), 0, {}, 10)
+    assert list(work.iterdir()) == []

@@ -7,8 +7,19 @@ import pytest
 from scenarios import spec as spec_module
 from simloop.cli import main
 
-KEYS = {"recordings", "tracks", "frames", "samples", "obs_frames", "fut_frames",
-        "agents_per_sample_mean", "agents_per_sample_max", "seconds", "splits", "track_breaks"}
+KEYS = {
+    "recordings",
+    "tracks",
+    "frames",
+    "samples",
+    "obs_frames",
+    "fut_frames",
+    "agents_per_sample_mean",
+    "agents_per_sample_max",
+    "seconds",
+    "splits",
+    "track_breaks",
+}
 
 
 @pytest.fixture(autouse=True)
@@ -19,8 +30,23 @@ def fake(monkeypatch, tmp_path):
 
 def test_generate_writes_a_file_and_prints_json(tmp_path, capsys):
     out = tmp_path / "a.npz"
-    assert main(["generate", "fake:lanes,fake:lanes?speed=20", "--samples", "150",
-                 "--seed", "2", "--out", str(out), "--json", "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "generate",
+                "fake:lanes,fake:lanes?speed=20",
+                "--samples",
+                "150",
+                "--seed",
+                "2",
+                "--out",
+                str(out),
+                "--json",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     summary = json.loads(capsys.readouterr().out)
     assert KEYS <= set(summary)
     assert summary["samples"] == 300 and summary["obs_frames"] == 20
@@ -31,9 +57,24 @@ def test_generate_writes_a_file_and_prints_json(tmp_path, capsys):
 
 def test_same_seed_same_bytes_other_seed_differs(tmp_path):
     paths = [tmp_path / f"{name}.npz" for name in ("a", "b", "c")]
-    for path, seed in zip(paths, (1, 1, 2)):
-        assert main(["generate", "fake:lanes", "--samples", "100", "--seed", str(seed),
-                     "--out", str(path), "--no-cache", "--quiet"]) == 0
+    for path, seed in zip(paths, (1, 1, 2), strict=True):
+        assert (
+            main(
+                [
+                    "generate",
+                    "fake:lanes",
+                    "--samples",
+                    "100",
+                    "--seed",
+                    str(seed),
+                    "--out",
+                    str(path),
+                    "--no-cache",
+                    "--quiet",
+                ]
+            )
+            == 0
+        )
     assert paths[0].read_bytes() == paths[1].read_bytes()
     assert paths[0].read_bytes() != paths[2].read_bytes()
 
@@ -58,8 +99,25 @@ def test_inspect_of_a_missing_or_broken_file(tmp_path, capsys):
 
 def test_endless_generates_n_variants(tmp_path, capsys):
     out = tmp_path / "e.npz"
-    assert main(["generate", "fake:lanes", "--endless", "cycle", "--scenarios", "3",
-                 "--samples", "50", "--out", str(out), "--json", "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "generate",
+                "fake:lanes",
+                "--endless",
+                "cycle",
+                "--scenarios",
+                "3",
+                "--samples",
+                "50",
+                "--out",
+                str(out),
+                "--json",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     assert json.loads(capsys.readouterr().out)["samples"] == 150
 
 

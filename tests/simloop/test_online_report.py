@@ -32,46 +32,89 @@ ABRUPT_CURVE = (
 )
 
 
-def make_online_metrics(stream=("a", "b", "c"), curve=ABRUPT_CURVE, strategy="dgsm",
-                        fallback=(1,), interrupted_in=None, online_curve=True):
+def make_online_metrics(
+    stream=("a", "b", "c"),
+    curve=ABRUPT_CURVE,
+    strategy="dgsm",
+    fallback=(1,),
+    interrupted_in=None,
+    online_curve=True,
+):
     """An online run's metrics shaped like simloop.loop's, one segment per stream entry."""
     segments = []
     for index, name in enumerate(stream):
         past = list(dict.fromkeys(n for n in stream[:index] if n != name))
-        segments.append({
-            "index": index, "scenario": name, "spec": f"fake:{name}?density={index + 1}",
-            "seed": 100 + index, "start_tick": index * SEGMENT_TICKS,
-            "end_tick": (index + 1) * SEGMENT_TICKS, "ticks": SEGMENT_TICKS, "params": {},
-            "memory": {p: 250 + 37 * k + 11 * index for k, p in enumerate(past)},
-            "weighted_ckld": {p: round(0.4 + 0.123 * k + 0.05 * index, 4)
-                              for k, p in enumerate(past)},
-            "divergence_fallback": index in fallback,
-        })
+        segments.append(
+            {
+                "index": index,
+                "scenario": name,
+                "spec": f"fake:{name}?density={index + 1}",
+                "seed": 100 + index,
+                "start_tick": index * SEGMENT_TICKS,
+                "end_tick": (index + 1) * SEGMENT_TICKS,
+                "ticks": SEGMENT_TICKS,
+                "params": {},
+                "memory": {p: 250 + 37 * k + 11 * index for k, p in enumerate(past)},
+                "weighted_ckld": {
+                    p: round(0.4 + 0.123 * k + 0.05 * index, 4) for k, p in enumerate(past)
+                },
+                "divergence_fallback": index in fallback,
+            }
+        )
     names = list(dict.fromkeys([*stream, *([interrupted_in] if interrupted_in else [])]))
     online = {
-        name: {"ade": round(1.1 + 0.31 * k, 4), "fde": round(2.7 + 0.53 * k, 4),
-               "predictions": 500 + 7 * k, "scored_agents": 2000 + k, "train_steps": 60 + 3 * k,
-               "windows": 400 + k, "holdout_windows": 90 + k, "sim_seconds": 60.0}
+        name: {
+            "ade": round(1.1 + 0.31 * k, 4),
+            "fde": round(2.7 + 0.53 * k, 4),
+            "predictions": 500 + 7 * k,
+            "scored_agents": 2000 + k,
+            "train_steps": 60 + 3 * k,
+            "windows": 400 + k,
+            "holdout_windows": 90 + k,
+            "sim_seconds": 60.0,
+        }
         for k, name in enumerate(names)
     }
     forgetting_curve = [
-        {"tick": tick, "sim_time": round(tick * 0.1, 1),
-         "current": stream[min(tick // SEGMENT_TICKS, len(stream) - 1)], "ade": dict(ade)}
+        {
+            "tick": tick,
+            "sim_time": round(tick * 0.1, 1),
+            "current": stream[min(tick // SEGMENT_TICKS, len(stream) - 1)],
+            "ade": dict(ade),
+        }
         for tick, ade in zip(EVAL_TICKS, curve, strict=False)
     ]
-    online_points = [
-        {"tick": tick, "sim_time": round(tick * 0.1, 1), "scenario": stream[tick // SEGMENT_TICKS],
-         "ade": round(1.0 + 0.001 * tick, 4)}
-        for tick in range(100, len(stream) * SEGMENT_TICKS, 100)
-    ] if online_curve else []
+    online_points = (
+        [
+            {
+                "tick": tick,
+                "sim_time": round(tick * 0.1, 1),
+                "scenario": stream[tick // SEGMENT_TICKS],
+                "ade": round(1.0 + 0.001 * tick, 4),
+            }
+            for tick in range(100, len(stream) * SEGMENT_TICKS, 100)
+        ]
+        if online_curve
+        else []
+    )
     sim_seconds = len(stream) * SEGMENT_TICKS * 0.1 + (30.0 if interrupted_in else 0.0)
     return {
-        "online": online, "segments": segments, "forgetting_curve": forgetting_curve,
-        "online_curve": online_points, "realtime_factor": 3.217, "sim_seconds": sim_seconds,
-        "seconds": 55.93, "rerun_seconds": 4.2, "rerun_share": 0.0751,
-        "faults": {"simulator_restarts": 2, "sink_failures": 1}, "train_steps": 190,
-        "skipped_steps": 3, "projections": 41, "qp_failures": 0,
-        "interrupted": interrupted_in is not None, "rss_mb": [310.5, 322.25],
+        "online": online,
+        "segments": segments,
+        "forgetting_curve": forgetting_curve,
+        "online_curve": online_points,
+        "realtime_factor": 3.217,
+        "sim_seconds": sim_seconds,
+        "seconds": 55.93,
+        "rerun_seconds": 4.2,
+        "rerun_share": 0.0751,
+        "faults": {"simulator_restarts": 2, "sink_failures": 1},
+        "train_steps": 190,
+        "skipped_steps": 3,
+        "projections": 41,
+        "qp_failures": 0,
+        "interrupted": interrupted_in is not None,
+        "rss_mb": [310.5, 322.25],
         "config": {"loop": {}, "train": {"strategy": strategy}, "online": {}},
     }
 
@@ -89,8 +132,14 @@ def test_stress_figures_forgetting_and_bwt_on_a_hand_checked_stream():
 
 
 def test_recurring_stream_leaves_out_the_scenario_running_at_the_end():
-    curve = ({"a": 1.4}, {"a": 1.6}, {"a": 1.8, "b": 1.9}, {"a": 2.1, "b": 2.3},
-             {"a": 1.2, "b": 2.2}, {"a": 1.0, "b": 2.5})
+    curve = (
+        {"a": 1.4},
+        {"a": 1.6},
+        {"a": 1.8, "b": 1.9},
+        {"a": 2.1, "b": 2.3},
+        {"a": 1.2, "b": 2.2},
+        {"a": 1.0, "b": 2.5},
+    )
     figures = stress_figures(make_online_metrics(stream=("a", "b", "a"), curve=curve))
     assert figures["earlier_scenarios"] == ["b"]
     assert figures["forgetting"] == pytest.approx({"b": 2.5 - 1.9})
@@ -110,7 +159,9 @@ def test_online_report_writes_plots_and_the_numbers(tmp_path):
     assert report == tmp_path / "online" / REPORT_FILE
     text = report.read_text()
     assert {p.name for p in png_links(report)} == {
-        "forgetting_curve.png", "online_ade.png", "memory_per_segment.png"
+        "forgetting_curve.png",
+        "online_ade.png",
+        "memory_per_segment.png",
     }
     for link in png_links(report):
         assert_readable_png(link)
@@ -128,8 +179,14 @@ def test_online_report_writes_plots_and_the_numbers(tmp_path):
     assert summary["BWT (m, + = error grew)"] == "+0.350"
     scores = table_rows(section(text, "Online error per scenario"))
     assert [row[:6] for row in scores] == [
-        [name, f"{s['ade']:.3f}", f"{s['fde']:.3f}", str(s["predictions"]),
-         str(s["scored_agents"]), str(s["train_steps"])]
+        [
+            name,
+            f"{s['ade']:.3f}",
+            f"{s['fde']:.3f}",
+            str(s["predictions"]),
+            str(s["scored_agents"]),
+            str(s["train_steps"]),
+        ]
         for name, s in metrics["online"].items()
     ]
     segments = table_rows(section(text, "Segments"))
@@ -139,8 +196,10 @@ def test_online_report_writes_plots_and_the_numbers(tmp_path):
     assert segments[2][3:5] == ["120.00", "60.00"]
     assert segments[2][5] == f"a: {third['memory']['a']}, b: {third['memory']['b']}"
     assert segments[2][6] == str(sum(third["memory"].values()))
-    assert segments[2][7] == f"a: {third['weighted_ckld']['a']:.3f}, " \
+    assert (
+        segments[2][7] == f"a: {third['weighted_ckld']['a']:.3f}, "
         f"b: {third['weighted_ckld']['b']:.3f}"
+    )
     assert segments[1][8].startswith("yes") and segments[2][8] == "no"
     holdout = table_rows(section(text, "Held-out ADE at the end of the run"))
     assert holdout[0] == ["a", "1.400", "1.400", "1.600", "2.600", "+1.200", "+1.000"]
@@ -150,8 +209,9 @@ def test_online_report_writes_plots_and_the_numbers(tmp_path):
 
 
 def test_interrupted_run_with_empty_curves_still_reports(tmp_path):
-    metrics = make_online_metrics(stream=("a", "b"), curve=(), fallback=(), interrupted_in="c",
-                                  online_curve=False)
+    metrics = make_online_metrics(
+        stream=("a", "b"), curve=(), fallback=(), interrupted_in="c", online_curve=False
+    )
     report = write_online_report(metrics, tmp_path)
     text = report.read_text()
     assert png_links(report) == [tmp_path / "memory_per_segment.png"]
@@ -175,8 +235,14 @@ def test_online_summary_lists_scores_realtime_factor_faults_and_last_holdout():
 
 
 def test_stress_report_compares_strategies_per_perturbation(tmp_path):
-    recurring_curve = ({"a": 1.5}, {"a": 1.3}, {"a": 1.6, "b": 2.0}, {"a": 1.9, "b": 1.8},
-                       {"a": 1.4, "b": 2.4}, {"a": 1.2, "b": 2.6})
+    recurring_curve = (
+        {"a": 1.5},
+        {"a": 1.3},
+        {"a": 1.6, "b": 2.0},
+        {"a": 1.9, "b": 1.8},
+        {"a": 1.4, "b": 2.4},
+        {"a": 1.2, "b": 2.6},
+    )
     runs = {
         "abrupt": {
             "vanilla": make_online_metrics(strategy="vanilla", fallback=()),
@@ -190,14 +256,18 @@ def test_stress_report_compares_strategies_per_perturbation(tmp_path):
     report = write_stress_report(runs, tmp_path / "stress")
     out = report.parent
     assert {p.name for p in png_links(report)} == {
-        "holdout_ade_1_abrupt.png", "holdout_ade_2_recurring.png", "stress_forgetting.png"
+        "holdout_ade_1_abrupt.png",
+        "holdout_ade_2_recurring.png",
+        "stress_forgetting.png",
     }
     for link in png_links(report):
         assert_readable_png(link)
     stored = json.loads((out / "stress.json").read_text())["runs"]
     assert stored == {p: {s: stress_figures(m) for s, m in by.items()} for p, by in runs.items()}
-    rows = {(r[0], r[1]): r for r in table_rows(section(report.read_text(), "Figures per "
-                                                        "perturbation and strategy"))}
+    rows = {
+        (r[0], r[1]): r
+        for r in table_rows(section(report.read_text(), "Figures per perturbation and strategy"))
+    }
     assert rows[("abrupt", "vanilla")][2:4] == ["+0.650", "+0.350"]
     assert rows[("abrupt", "vanilla")][6] == "a: +1.200, b: +0.100"
     assert rows[("abrupt", "dgsm")][2:4] == ["", ""]
@@ -209,8 +279,11 @@ def test_stress_report_compares_strategies_per_perturbation(tmp_path):
 def test_bad_metrics_name_the_run_and_field_and_write_nothing(tmp_path):
     broken = make_online_metrics()
     del broken["segments"][1]["end_tick"]
-    with pytest.raises(SimloopError, match=r"online report: segments\[1\] lacks the key "
-                                           r"'end_tick'$"):
+    with pytest.raises(
+        SimloopError,
+        match=r"online report: segments\[1\] lacks the key "
+        r"'end_tick'$",
+    ):
         write_online_report(broken, tmp_path / "online")
     bad_curve = make_online_metrics()
     bad_curve["forgetting_curve"][2]["ade"]["a"] = "1.8"

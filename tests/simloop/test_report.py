@@ -31,18 +31,23 @@ def lower(n, value):
     return [[round(value(i, j), 5) if j <= i else None for j in range(n)] for i in range(n)]
 
 
-def make_metrics(names, strategy="dgsm", ade=None, fde=None, fallback=(), m_cl=3500,
-                 weighted_ckld=None):
+def make_metrics(
+    names, strategy="dgsm", ade=None, fde=None, fallback=(), m_cl=3500, weighted_ckld=None
+):
     """A metrics dict shaped like dgsm.trainer's, with distinct numbers in every cell."""
     n = len(names)
     ade = ade or lower(n, lambda i, j: 1.0 + 0.37 * j + 0.211 * (i - j) + 0.0137 * i)
     fde = fde or [[None if v is None else round(2.1 * v + 0.05, 5) for v in row] for row in ade]
-    scale = lambda matrix, k: [[None if v is None else round(k * v, 5) for v in row]  # noqa: E731
-                               for row in matrix]
+
+    def scale(matrix, k):
+        return [[None if v is None else round(k * v, 5) for v in row] for row in matrix]
+
     measures = strategy == "dgsm"
     if weighted_ckld is None:
-        weighted_ckld = [[round(0.3 + 0.41 * c + 0.17 * r, 5) for r in range(c)] if measures
-                         else [] for c in range(n)]
+        weighted_ckld = [
+            [round(0.3 + 0.41 * c + 0.17 * r, 5) for r in range(c)] if measures else []
+            for c in range(n)
+        ]
     allocation = []
     for c in range(n):
         if strategy not in MEMORY_STRATEGIES or c == 0:
@@ -64,8 +69,10 @@ def make_metrics(names, strategy="dgsm", ade=None, fde=None, fallback=(), m_cl=3
         "min_fde": scale(fde, 0.55),
         "cv_ade": [round(3.0 + 0.1 * c, 5) for c in range(n)],
         "cv_fde": [round(7.0 + 0.2 * c, 5) for c in range(n)],
-        "ckld": [[weighted_ckld[c][r] if r < len(weighted_ckld[c]) else None for r in range(n)]
-                 for c in range(n)],
+        "ckld": [
+            [weighted_ckld[c][r] if r < len(weighted_ckld[c]) else None for r in range(n)]
+            for c in range(n)
+        ],
         "weighted_ckld": weighted_ckld,
         "allocation": allocation,
         "divergence_fallback": [c in fallback for c in range(n)],
@@ -81,8 +88,9 @@ def make_metrics(names, strategy="dgsm", ade=None, fde=None, fallback=(), m_cl=3
     metrics["forgetting"] = [
         round(ade[last][j] - min(ade[i][j] for i in range(j, last)), 5) for j in range(last)
     ]
-    metrics["bwt"] = round(float(np.mean([ade[last][j] - ade[j][j] for j in range(last)])), 5) \
-        if last else 0.0
+    metrics["bwt"] = (
+        round(float(np.mean([ade[last][j] - ade[j][j] for j in range(last)])), 5) if last else 0.0
+    )
     return metrics
 
 
@@ -120,16 +128,18 @@ def test_run_report_shows_matrices_summary_and_links_to_images(tmp_path):
     assert report == tmp_path / "run" / REPORT_FILE
     links = png_links(report)
     assert {p.name for p in links} == {
-        "error_matrix.png", "forgetting_vs_wckld.png", "cost_vs_memory.png"
+        "error_matrix.png",
+        "forgetting_vs_wckld.png",
+        "cost_vs_memory.png",
     }
     for link in links:
         assert_readable_png(link)
     for word in ("metres", "seconds", "nats", "positive means the error grew"):
         assert word in text
     summary = table_rows(section(text, "Summary"))[0]
-    assert summary[:5] == [f"{metrics[k]:.3f}" for k in
-                           ("avg_ade", "avg_fde", "avg_min_ade", "avg_min_fde")] + \
-        [f"{metrics['bwt']:+.3f}"]
+    assert summary[:5] == [
+        f"{metrics[k]:.3f}" for k in ("avg_ade", "avg_fde", "avg_min_ade", "avg_min_fde")
+    ] + [f"{metrics['bwt']:+.3f}"]
     assert summary[5:7] == ["17", "1"]
     assert summary[7] == f"{sum(metrics['train_seconds']):.2f}"
     for key, title in (("ade", "ADE matrix (m)"), ("fde", "FDE matrix (m)")):
@@ -137,14 +147,15 @@ def test_run_report_shows_matrices_summary_and_links_to_images(tmp_path):
         for i, row in enumerate(rows):
             expected = [f"{v:.3f}" if v is not None else "" for v in metrics[key][i]]
             assert row[1:] == expected
-            assert row[i + 2:] == [""] * (len(rows) - i - 1)
+            assert row[i + 2 :] == [""] * (len(rows) - i - 1)
     allocation = table_rows(section(text, "Memory allocation"))
     assert allocation[1][1] == f"merge: {metrics['allocation'][1][0]}"
     assert allocation[1][4].startswith("yes") and allocation[2][4] == "no"
     assert allocation[2][2] == str(metrics["memory_samples_used"][2])
     assert allocation[2][3] == ", ".join(
-        f"{n}: {w:.3f}" for n, w in zip(["merge", "roundabout"], metrics["weighted_ckld"][2],
-                                        strict=True))
+        f"{n}: {w:.3f}"
+        for n, w in zip(["merge", "roundabout"], metrics["weighted_ckld"][2], strict=True)
+    )
     per_scenario = table_rows(section(text, "Per scenario"))
     assert [row[3] for row in per_scenario[:2]] == [f"{f:+.3f}" for f in metrics["forgetting"]]
 
@@ -196,16 +207,15 @@ def test_summary_table_lists_final_errors_and_bwt_sign():
     assert row[2:6] == [f"{metrics[k][2][0]:.3f}" for k in ("ade", "fde", "min_ade", "min_fde")]
     assert row[6] == f"{metrics['forgetting'][0]:+.3f}"
     average = next(line for line in lines if line.startswith("average")).split()
-    assert average[1:] == [f"{metrics[k]:.3f}" for k in
-                           ("avg_ade", "avg_fde", "avg_min_ade", "avg_min_fde")]
+    assert average[1:] == [
+        f"{metrics[k]:.3f}" for k in ("avg_ade", "avg_fde", "avg_min_ade", "avg_min_fde")
+    ]
     assert f"BWT {metrics['bwt']:+.3f} m (positive = error grew)" in text
 
 
 def test_format_table_escapes_pipes_and_rejects_ragged_rows():
     table = format_table(["name", "value"], [["a|b", 1.5], ["c", None]])
-    assert table.splitlines() == [
-        "| name | value |", "|:---|---:|", "| a\\|b | 1.5 |", "| c |  |"
-    ]
+    assert table.splitlines() == ["| name | value |", "|:---|---:|", "| a\\|b | 1.5 |", "| c |  |"]
     with pytest.raises(SimloopError, match="row 1 has 1 cells, the header has 2"):
         format_table(["name", "value"], [["a", 1], ["b"]])
 
@@ -234,9 +244,12 @@ def pair(second, wckld, forgetting, strategy="dgsm", fallback=False):
 
 def test_forgetting_report_fits_a_line_per_strategy(tmp_path):
     runs = [
-        pair("b", 1.0, 1.0), pair("c", 2.0, 3.0), pair("d", 3.0, 2.0),
+        pair("b", 1.0, 1.0),
+        pair("c", 2.0, 3.0),
+        pair("d", 3.0, 2.0),
         pair("e", 9.0, -5.0, fallback=True),
-        pair("b", None, 2.0, "vanilla"), pair("c", None, 4.0, "vanilla"),
+        pair("b", None, 2.0, "vanilla"),
+        pair("c", None, 4.0, "vanilla"),
         pair("d", None, 6.0, "vanilla"),
     ]
     report = write_forgetting_report(runs, tmp_path)
@@ -263,8 +276,14 @@ def test_memory_report_tables_each_memory_size(tmp_path):
     names = ["a", "b", "c"]
     runs = [make_metrics(names, "vanilla", ade=lower(3, lambda i, j: 3.0 + 0.5 * (i - j)))]
     for m_cl, gain in ((200, 0.1), (1000, 0.2), (2000, 0.3)):
-        runs.append(make_metrics(names, "gsm", m_cl=m_cl,
-                                 ade=lower(3, lambda i, j, g=gain: 3.0 + (0.5 - g) * (i - j))))
+        runs.append(
+            make_metrics(
+                names,
+                "gsm",
+                m_cl=m_cl,
+                ade=lower(3, lambda i, j, g=gain: 3.0 + (0.5 - g) * (i - j)),
+            )
+        )
     assert [memory_per_past_task(r) for r in runs] == [0, 100, 500, 1000]
     report = write_memory_report(runs[::-1], tmp_path)
     assert_readable_png(tmp_path / "memory.png")
@@ -292,7 +311,10 @@ def test_compare_report_gives_dgsm_to_gsm_ratios(tmp_path):
     assert list(rows) == ["vanilla", "joint", "gsm", "dgsm"]
     assert rows["dgsm"][1:9] == [
         *(f"{runs[3][k]:.3f}" for k in ("avg_ade", "avg_fde", "avg_min_ade", "avg_min_fde")),
-        f"{runs[3]['bwt']:+.3f}", "1.00", "5250", f"{sum(runs[3]['train_seconds']):.2f}",
+        f"{runs[3]['bwt']:+.3f}",
+        "1.00",
+        "5250",
+        f"{sum(runs[3]['train_seconds']):.2f}",
     ]
     assert "D-GSM / GSM: time per epoch 0.50x, memory samples 0.75x." in stream
     assert "D-GSM / GSM" not in section(text, "a → b")

@@ -23,10 +23,19 @@ from simloop.viz import (
 )
 
 RERUN_CLI = Path(sys.executable).with_name("rerun")
-WORLD_PER_TICK = {"world/agents", "world/history", "world/predictions",
-                  "world/predictions/uncertainty"}
-CONTRACT = WORLD_PER_TICK | {"world/map", "world/ground_truth", "events",
-                             "metrics/online_ade/sumo:merge", "metrics/loss"}
+WORLD_PER_TICK = {
+    "world/agents",
+    "world/history",
+    "world/predictions",
+    "world/predictions/uncertainty",
+}
+CONTRACT = WORLD_PER_TICK | {
+    "world/map",
+    "world/ground_truth",
+    "events",
+    "metrics/online_ade/sumo:merge",
+    "metrics/loss",
+}
 
 
 def make_frames(rng, n_agents=30):
@@ -37,8 +46,10 @@ def make_frames(rng, n_agents=30):
 def run_loop(sink, ticks=6, gt_tick=1, seed=0):
     """Drive a sink as the loop does; the ground truth of ``gt_tick`` is logged at the end."""
     rng = np.random.default_rng(seed)
-    sink.log_map("sumo:merge", [np.array([[0.0, 0.0], [100.0, 0.0]]),
-                                np.array([[0.0, 3.5], [50.0, 3.5], [100.0, 4.0]])])
+    sink.log_map(
+        "sumo:merge",
+        [np.array([[0.0, 0.0], [100.0, 0.0]]), np.array([[0.0, 3.5], [50.0, 3.5], [100.0, 4.0]])],
+    )
     sink.log_event(0, 0.0, "scenario sumo:merge")
     for tick in range(ticks):
         agents, history, predictions = make_frames(rng)
@@ -75,8 +86,12 @@ def test_save_writes_a_verified_rrd_with_the_contract_entities_and_timelines(tmp
     sink = RerunSink(VizConfig(mode="save", out_dir=tmp_path / "run", seed=3))
     run_loop(sink)
     assert sink.path == tmp_path / "run" / "recording.rrd" and sink.failures == 0
-    verify = subprocess.run([str(RERUN_CLI), "rrd", "verify", str(sink.path)],
-                            capture_output=True, text=True, timeout=60)
+    verify = subprocess.run(
+        [str(RERUN_CLI), "rrd", "verify", str(sink.path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert verify.returncode == 0, verify.stderr
     chunks = chunks_by_entity(sink.path)
     assert CONTRACT <= set(chunks)
@@ -112,8 +127,7 @@ def test_one_log_call_per_entity_per_tick(tmp_path, log_calls):
     sink.close()
 
 
-def test_a_sink_that_fails_mid_run_warns_once_and_the_run_goes_on(tmp_path, monkeypatch,
-                                                                  log_calls):
+def test_a_sink_that_fails_mid_run_warns_once_and_the_run_goes_on(tmp_path, monkeypatch, log_calls):
     warnings = []
     sink = RerunSink(VizConfig(mode="save", out_dir=tmp_path), warn=warnings.append)
     original = rr.RecordingStream.log
@@ -156,8 +170,9 @@ DISK_FULL_SCRIPT = textwrap.dedent("""
 def test_a_full_disk_disables_the_sink_once_and_the_run_goes_on(tmp_path):
     root = str(Path(__file__).parents[2])
     script = DISK_FULL_SCRIPT.format(root=root, out=str(tmp_path))
-    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                            timeout=60)
+    result = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=60
+    )
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout.splitlines()[-1])
     assert report["ticks"] == 400 and report["failures"] == 1
@@ -209,8 +224,9 @@ def test_same_seed_same_recording_id_other_seed_differs(tmp_path):
 
 
 def test_footprints_turn_with_the_heading():
-    outline = footprint_outlines(np.array([[10.0, 5.0]]), np.array([np.pi / 2]),
-                                 np.array([4.0]), np.array([2.0]))[0]
+    outline = footprint_outlines(
+        np.array([[10.0, 5.0]]), np.array([np.pi / 2]), np.array([4.0]), np.array([2.0])
+    )[0]
     np.testing.assert_allclose(outline.min(axis=0), [9.0, 3.0], atol=1e-9)
     np.testing.assert_allclose(outline.max(axis=0), [11.0, 7.0], atol=1e-9)
     np.testing.assert_allclose(outline[0], outline[-1])
@@ -229,8 +245,9 @@ def test_bad_input_raises_simloop_error_and_leaves_the_sink_on(tmp_path):
     with pytest.raises(SimloopError, match="mode"):
         VizConfig(mode="video")
     with pytest.raises(SimloopError, match="AgentsFrame.positions"):
-        AgentsFrame(np.arange(3), np.zeros((2, 2)), np.zeros(3), np.ones(3), np.ones(3),
-                    np.zeros(3, bool))
+        AgentsFrame(
+            np.arange(3), np.zeros((2, 2)), np.zeros(3), np.ones(3), np.ones(3), np.zeros(3, bool)
+        )
     sink = RerunSink(VizConfig(mode="save", out_dir=tmp_path))
     agents, _, _ = make_frames(np.random.default_rng(0), n_agents=3)
     with pytest.raises(SimloopError, match="history"):

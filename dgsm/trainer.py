@@ -1,0 +1,507 @@
+"""The continual-learning runner: scenario after scenario, read top to bottom.
+
+For each scenario c of the stream:
+  1. store its training samples and divergence cases in the scenario repository (M / c each);
+  2. D-GSM only: fit its MDN and measure the weighted CKLD to every past scenario;
+  3. allocate memory to the past scenarios (strategy-specific);
+  4. train E epochs (SGD) under the strategy, keeping the best validation checkpoint;
+  5. test on every scenario seen so far (ADE/FDE, minADE/minFDE over K seeded samples);
+  6. checkpoint everything atomically, so ``resume`` continues a killed run exactly.
+"""
+
+from __future__ import annotations
+
+import copy
+import io
+import math
+import os
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dgsm import divergence as div
+from dgsm.data import Scenes
+from dgsm.gem import GemConfig, ProjectionCounters
+from dgsm.memory import DgsmError
+from dgsm.metrics import EvalConfig, evaluate
+from dgsm.model import ModelConfig, SocialSTGCNN
+from dgsm.repository import ScenarioRepository
+from dgsm.strategies import StepContext, Strategy, make_strategy
+
+CHECKPOINT = "checkpoint.pt"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Every tunable of a continual run; defaults are the paper's where it gives one."""
+
+    strategy: str = "dgsm"
+    epochs: int = 250
+    batch_size: int = 128
+    learning_rate: float = 0.001
+    optimizer: str = "sgd"
+    clip_norm: float | None = None
+    memory: int = 30_000
+    memory_cl: int = 3_500
+    memory_per_task: int | None = None
+    min_cases: int = div.DivergenceConfig.min_cases
+    k_samples: int = 20
+    seed: int = 0
+    device: str = "cpu"
+    max_bad_steps: int = 25
+    min_train_samples: int = 2
+    eval_batch: int = 512
+    solver: str = GemConfig.solver
+    margin: float = GemConfig.margin
+    eps: float = GemConfig.eps
+    divergence: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        make_strategy(self.strategy)
+        for name in ("epochs", "batch_size", "memory", "memory_cl", "k_samples", "eval_batch"):
+            if getattr(self, name) < 1:
+                raise DgsmError(f"option {name.replace('_', '-')} must be at least 1")
+        if not self.learning_rate > 0:
+            raise DgsmError("option learning-rate must be positive")
+        if self.clip_norm is not None and not self.clip_norm > 0:
+            raise DgsmError("option clip-norm must be positive")
+        if self.optimizer not in OPTIMIZERS:
+            raise DgsmError(
+                f"option optimizer {self.optimizer!r} not one of {', '.join(OPTIMIZERS)}"
+            )
+        if self.device.startswith("cuda") and not torch.cuda.is_available():
+            raise DgsmError(f"option device {self.device!r}: no CUDA device is available here")
+        GemConfig(self.margin, self.eps, self.solver)
+
+
+OPTIMIZERS = {"sgd": torch.optim.SGD, "adam": torch.optim.Adam}
+"""The paper trains with SGD. Adam is offered for offline runs; with GEM-style constraints
+prefer SGD: Adam's moments move the step away from the projected gradient."""
+
+
+def optimizer_step(cfg: TrainConfig, model: torch.nn.Module, optimizer) -> None:
+    """Clip the (projected) gradient's norm when configured, then step; clipping keeps its
+    direction, so the projection's constraints still hold."""
+    if cfg.clip_norm is not None:
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip_norm)
+    optimizer.step()
+
+
+def make_optimizer(cfg: TrainConfig, model: torch.nn.Module) -> torch.optim.Optimizer:
+    """The optimiser the config names, over all of the model's parameters."""
+    return OPTIMIZERS[cfg.optimizer](model.parameters(), lr=cfg.learning_rate)
+
+
+@dataclass
+class ScenarioData:
+    """One scenario of the stream as the learner sees it: splits and divergence cases."""
+
+    name: str
+    train: Scenes
+    val: Scenes
+    test: Scenes
+
+
+@dataclass
+class RunState:
+    """Everything a checkpoint holds; ``done`` scenarios are finished."""
+
+    done: int = 0
+    model: dict | None = None
+    repository: dict | None = None
+    results: dict = field(default_factory=dict)
+
+
+Log = Callable[[str], None]
+EpochProgress = Callable[[int, int, float], None]
+
+
+def derived_seed(seed: int, *path: int) -> int:
+    """A seed for one part of the run (scenario, sampler...) derived from the run's seed."""
+    return int(np.random.SeedSequence([seed, *path]).generate_state(1)[0])
+
+
+def _empty_results(names: Sequence[str], cfg: TrainConfig) -> dict:
+    n = len(names)
+    square = [[None] * n for _ in range(n)]
+    return {
+        "strategy": cfg.strategy,
+        "scenarios": list(names),
+        **{key: copy.deepcopy(square) for key in ("ade", "fde", "min_ade", "min_fde")},
+        "cv_ade": [None] * n,
+        "cv_fde": [None] * n,
+        "ckld": copy.deepcopy(square),
+        "weighted_ckld": [[] for _ in range(n)],
+        "allocation": [[] for _ in range(n)],
+        "divergence_fallback": [False] * n,
+        "memory_samples_used": [0] * n,
+        "train_seconds": [0.0] * n,
+        "seconds_per_epoch": [0.0] * n,
+        "epochs_run": [0] * n,
+        "best_epoch": [0] * n,
+        "projections": 0,
+        "qp_failures": 0,
+        "skipped_steps": 0,
+        "config": asdict(cfg),
+    }
+
+
+def _scene_arrays(scenes: Scenes, width: int) -> dict[str, np.ndarray]:
+    """Numpy arrays of ``scenes`` padded to ``width`` agents (for the repository)."""
+    extra = width - scenes.obs.shape[1]
+    obs = torch.nn.functional.pad(scenes.obs, (0, 0, 0, 0, 0, extra)).cpu().numpy()
+    fut = torch.nn.functional.pad(scenes.fut, (0, 0, 0, 0, 0, extra)).cpu().numpy()
+    mask = torch.nn.functional.pad(scenes.mask, (0, extra)).cpu().numpy()
+    return {"obs": obs, "fut": fut, "mask": mask}
+
+
+def _scenes_of(arrays: dict[str, np.ndarray], device: str) -> Scenes:
+    """Scenes from repository arrays."""
+    return Scenes.from_arrays(arrays["obs"], arrays["fut"], arrays["mask"], device).trimmed()
+
+
+def _state_bytes(state: RunState) -> bytes:
+    buffer = io.BytesIO()
+    torch.save(asdict(state), buffer)
+    return buffer.getvalue()
+
+
+def save_checkpoint(out: Path, state: RunState) -> None:
+    """Write the run's checkpoint atomically (never half-written)."""
+    path = out / CHECKPOINT
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_bytes(_state_bytes(state))
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def load_checkpoint(out: Path, names: Sequence[str], cfg: TrainConfig) -> RunState:
+    """The checkpoint of an earlier run in ``out``; DgsmError if missing, corrupt or different."""
+    path = out / CHECKPOINT
+    if not path.exists():
+        raise DgsmError(f"--resume: no checkpoint at {path}")
+    try:
+        raw = torch.load(path, map_location="cpu", weights_only=False)
+        state = RunState(**raw)
+    except Exception as exc:  # noqa: BLE001 - any unreadable file is the same user error
+        raise DgsmError(f"--resume: checkpoint {path} is corrupt ({type(exc).__name__})") from None
+    if state.results.get("scenarios") != list(names):
+        raise DgsmError(f"--resume: checkpoint {path} is of another stream")
+    if state.results.get("config") != asdict(cfg):
+        raise DgsmError(f"--resume: checkpoint {path} was made with other options")
+    if state.done and (state.model is None or state.repository is None):
+        raise DgsmError(f"--resume: checkpoint {path} lacks its model or memory")
+    return state
+
+
+def _check_scenarios(scenarios: Sequence[ScenarioData], cfg: TrainConfig) -> None:
+    """A clear error before any training for empty or too-small scenarios."""
+    if not scenarios:
+        raise DgsmError("the stream holds no scenario")
+    for data in scenarios:
+        for split in ("train", "val", "test"):
+            n = len(getattr(data, split))
+            need = cfg.min_train_samples if split == "train" else 1
+            if n < need:
+                raise DgsmError(f"scenario {data.name}: {n} {split} samples, need at least {need}")
+
+
+class ContinualRunner:
+    """Runs one strategy over a stream of scenarios; see the module docstring for the loop."""
+
+    def __init__(
+        self,
+        scenarios: Sequence[ScenarioData],
+        cfg: TrainConfig,
+        model_config: ModelConfig | None = None,
+        log: Log | None = None,
+        epoch_progress: Callable[[str], EpochProgress | None] | None = None,
+    ) -> None:
+        _check_scenarios(scenarios, cfg)
+        self.scenarios = list(scenarios)
+        self.cfg = cfg
+        first = scenarios[0].train
+        self.model_config = model_config or ModelConfig(
+            obs_len=first.obs_len,
+            pred_len=first.fut_len,
+            learning_rate=cfg.learning_rate,
+            batch_size=cfg.batch_size,
+            epochs=cfg.epochs,
+        )
+        self.strategy: Strategy = make_strategy(cfg.strategy)
+        self.div_cfg = div.DivergenceConfig(
+            obs_len=first.obs_len,
+            fut_len=first.fut_len,
+            min_cases=cfg.min_cases,
+            **cfg.divergence,
+        )
+        self.log = log or (lambda message: None)
+        self.epoch_progress = epoch_progress
+        self.names = list(dict.fromkeys(s.name for s in scenarios))
+        self.width = max(
+            max(getattr(s, split).obs.shape[1] for split in ("train", "val", "test"))
+            for s in scenarios
+        )
+
+    def run(self, out: Path, resume: bool = False) -> dict:
+        """Train over the whole stream, checkpointing after every scenario; returns the metrics."""
+        out.mkdir(parents=True, exist_ok=True)
+        order = [s.name for s in self.scenarios]
+        state = (
+            load_checkpoint(out, order, self.cfg)
+            if resume
+            else RunState(results=_empty_results(order, self.cfg))
+        )
+        torch.manual_seed(derived_seed(self.cfg.seed, 0))
+        model = SocialSTGCNN(self.model_config, device=self.cfg.device)
+        repository = ScenarioRepository(self.cfg.memory, derived_seed(self.cfg.seed, 1))
+        if state.done:
+            model.load_state_dict(state.model)
+            repository = ScenarioRepository.from_state_dict(state.repository)
+            self.log(f"resuming after scenario {state.done} of {len(self.scenarios)}")
+        for c in range(state.done, len(self.scenarios)):
+            self._scenario(c, model, repository, state)
+            state.done = c + 1
+            state.model = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+            state.repository = repository.state_dict()
+            save_checkpoint(out, state)
+        return finish_results(state.results)
+
+    def _scenario(
+        self, c: int, model: SocialSTGCNN, repository: ScenarioRepository, state: RunState
+    ) -> None:
+        data = self.scenarios[c]
+        results = state.results
+        cfg = self.cfg
+        arrays = _scene_arrays(data.train, self.width)
+        positions = np.concatenate([arrays["obs"], arrays["fut"]], axis=2)
+        cases = div.build_cases(positions, arrays["mask"], self.div_cfg).as_arrays()
+        repository.add(data.name, arrays, cases)
+        slot = repository.index(data.name)
+        plan = plan_memory(
+            self.strategy,
+            repository,
+            data.name,
+            div.DivergenceCases(**repository.cases(slot)),
+            cfg,
+            self.div_cfg,
+            derived_seed(cfg.seed, 2, c),
+            self.log,
+        )
+        past, allocation = plan.past, plan.allocation
+        if plan.to_past:
+            for r, to_past, from_past in zip(past, plan.to_past, plan.from_past, strict=True):
+                results["ckld"][c][self._position(r, c)] = to_past
+                results["ckld"][self._position(r, c)][c] = from_past
+        results["weighted_ckld"][c] = plan.weighted_ckld
+        results["divergence_fallback"][c] = plan.fallback
+        results["allocation"][c] = allocation
+        memories = [
+            _scenes_of(repository.memory(r, m), cfg.device)
+            for r, m in zip(past, allocation, strict=True)
+            if m > 0
+        ]
+        results["memory_samples_used"][c] = int(sum(allocation))
+        past_train = [_scenes_of(repository.samples(r), cfg.device) for r in past]
+        train_set = self.strategy.training_set(data.train.to(cfg.device), past_train)
+        self.log(
+            f"[{c + 1}/{len(self.scenarios)}] {data.name}: {len(train_set)} training samples, "
+            f"memory {allocation or '-'}"
+        )
+        started = time.perf_counter()
+        epochs_run, best_epoch = self._train(c, model, train_set, data.val, memories, results)
+        seconds = time.perf_counter() - started
+        results["train_seconds"][c] = round(seconds, 3)
+        results["seconds_per_epoch"][c] = round(seconds / max(epochs_run, 1), 4)
+        results["epochs_run"][c] = epochs_run
+        results["best_epoch"][c] = best_epoch
+        for j in range(c + 1):
+            scores = evaluate(
+                model,
+                self.scenarios[j].test,
+                EvalConfig(
+                    n_samples=cfg.k_samples,
+                    seed=derived_seed(cfg.seed, 3, j),
+                    batch_size=cfg.eval_batch,
+                ),
+            )
+            for key in ("ade", "fde", "min_ade", "min_fde"):
+                results[key][c][j] = round(float(scores[key]), 5)
+            if j == c:
+                results["cv_ade"][c] = round(float(scores["cv_ade"]), 5)
+                results["cv_fde"][c] = round(float(scores["cv_fde"]), 5)
+        self.log(
+            f"    test ADE {results['ade'][c][c]:.3f} m, FDE {results['fde'][c][c]:.3f} m "
+            f"(constant velocity {results['cv_ade'][c]:.3f} / {results['cv_fde'][c]:.3f})"
+        )
+
+    def _position(self, slot: int, c: int) -> int:
+        """Column of the matrices for repository slot ``slot``: its latest position <= c."""
+        name = self.names[slot]
+        return max(j for j in range(c + 1) if self.scenarios[j].name == name)
+
+    def _train(
+        self,
+        c: int,
+        model: SocialSTGCNN,
+        train_set: Scenes,
+        val: Scenes,
+        memories: list[Scenes],
+        results: dict,
+    ) -> tuple[int, int]:
+        """E epochs of SGD under the strategy; the best validation state is kept."""
+        cfg = self.cfg
+        optimizer = make_optimizer(cfg, model)
+        generator = torch.Generator().manual_seed(derived_seed(cfg.seed, 4, c))
+        counters = ProjectionCounters()
+        ctx = StepContext(
+            memories,
+            GemConfig(cfg.margin, cfg.eps, cfg.solver),
+            counters,
+            generator,
+            cfg.batch_size,
+        )
+        val = val.to(cfg.device)
+        best_loss, best_state, best_epoch = math.inf, None, 0
+        bad_run = 0
+        bar = self.epoch_progress(self.scenarios[c].name) if self.epoch_progress else None
+        for epoch in range(cfg.epochs):
+            model.train()
+            batches = train_set.minibatches(cfg.batch_size, derived_seed(cfg.seed, 5, c, epoch))
+            for batch in batches:
+                optimizer.zero_grad(set_to_none=True)
+                loss = self.strategy.backward(model, batch, ctx)
+                grads_ok = all(
+                    p.grad is None or torch.isfinite(p.grad).all() for p in model.parameters()
+                )
+                if not torch.isfinite(loss) or not grads_ok:
+                    results["skipped_steps"] += 1
+                    bad_run += 1
+                    if bad_run >= cfg.max_bad_steps:
+                        raise DgsmError(
+                            f"scenario {self.scenarios[c].name}: {bad_run} training steps in a "
+                            f"row with a non-finite loss; lower the learning rate"
+                        )
+                    continue
+                bad_run = 0
+                optimizer_step(cfg, model, optimizer)
+            val_loss = _mean_loss(model, val, cfg.eval_batch)
+            if val_loss < best_loss:
+                best_loss, best_epoch = val_loss, epoch + 1
+                best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            if bar:
+                bar(epoch + 1, cfg.epochs, val_loss)
+        if best_state is not None:
+            model.load_state_dict(best_state)
+        results["projections"] += counters.projections
+        results["qp_failures"] += counters.qp_failures
+        return cfg.epochs, best_epoch
+
+
+@dataclass
+class MemoryPlan:
+    """Memory for the past scenarios (repository slots ``past``) and the divergence behind it.
+
+    ``to_past[r]`` = CKLD(p_c || p_r), ``from_past[r]`` = CKLD(p_r || p_c) and
+    ``weighted_ckld[r]`` in nats, empty when the strategy measures no divergence; ``fallback``
+    is True when the divergence was unreliable and memory was split equally instead.
+    """
+
+    past: list[int]
+    allocation: list[int]
+    weighted_ckld: list[float] = field(default_factory=list)
+    to_past: list[float] = field(default_factory=list)
+    from_past: list[float] = field(default_factory=list)
+    fallback: bool = False
+
+
+def plan_memory(
+    strategy: Strategy,
+    repository: ScenarioRepository,
+    current: str,
+    current_cases: div.DivergenceCases | None,
+    cfg: TrainConfig,
+    div_cfg: div.DivergenceConfig,
+    seed: int,
+    log: Log | None = None,
+) -> MemoryPlan:
+    """Measure divergence (D-GSM) and allocate memory to every stored scenario but ``current``.
+
+    Without ``current_cases`` nothing is measured and D-GSM takes its equal-split fallback.
+    """
+    log = log or (lambda message: None)
+    past = [r for r, name in enumerate(repository.names) if name != current]
+    plan = MemoryPlan(past, [], fallback=bool(past) and strategy.uses_divergence)
+    measured = None
+    if past and strategy.uses_divergence and current_cases is not None:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", div.DivergenceWarning)
+            report = div.measure_divergence(
+                current_cases,
+                [div.DivergenceCases(**repository.cases(r)) for r in past],
+                div_cfg,
+                seed,
+            )
+        for warning in caught:
+            log(f"    warning: {warning.message}")
+        plan.weighted_ckld = [round(float(v), 5) for v in report.weighted]
+        plan.to_past = [round(float(v), 5) for v in report.to_past]
+        plan.from_past = [round(float(v), 5) for v in report.from_past]
+        plan.fallback = not report.reliable
+        if plan.fallback:
+            log(f"    fewer than {cfg.min_cases} divergence cases: equal memory allocation")
+        else:
+            measured = plan.weighted_ckld
+    allocation = strategy.allocate(len(past), cfg.memory_cl, measured)
+    if cfg.memory_per_task is not None and strategy.uses_memory:
+        allocation = [cfg.memory_per_task] * len(past)
+    plan.allocation = [min(m, repository.kept(r)) for m, r in zip(allocation, past, strict=True)]
+    return plan
+
+
+@torch.no_grad()
+def _mean_loss(model: SocialSTGCNN, scenes: Scenes, batch_size: int) -> float:
+    """Mean per-scene loss over ``scenes`` in eval mode (running statistics)."""
+    was_training = model.training
+    model.eval()
+    try:
+        total = sum(
+            float(model.scene_losses(batch).sum())
+            for batch in scenes.minibatches(batch_size, 0, shuffle=False)
+        )
+    finally:
+        model.train(was_training)
+    return total / len(scenes) if math.isfinite(total) else math.inf
+
+
+def finish_results(results: dict) -> dict:
+    """Add the averages over the last row, forgetting and BWT to a run's results.
+
+    ``forgetting[j]``: scenario j's ADE after the last scenario minus its lowest ADE in any
+    earlier row, in metres (positive means forgotten). ``bwt``: the mean over earlier scenarios
+    of (ADE after the last scenario - ADE right after learning it), metres; positive means the
+    error grew (backward transfer hurt), negative means later learning helped.
+    """
+    done = [i for i, row in enumerate(results["ade"]) if row[i] is not None]
+    if not done:
+        return results
+    last = done[-1]
+    final = results.copy()
+    for key in ("ade", "fde", "min_ade", "min_fde"):
+        row = [v for v in results[key][last] if v is not None]
+        final[f"avg_{key}"] = round(float(np.mean(row)), 5)
+    forgetting, transfer = [], []
+    for j in range(last):
+        earlier = [results["ade"][i][j] for i in range(j, last)]
+        forgetting.append(round(results["ade"][last][j] - min(earlier), 5))
+        transfer.append(results["ade"][last][j] - results["ade"][j][j])
+    final["forgetting"] = forgetting
+    final["bwt"] = round(float(np.mean(transfer)), 5) if transfer else 0.0
+    return final

@@ -1,0 +1,172 @@
+"""Glue between scenarios and dgsm: sample sets become the learner's scenarios; train, measure
+divergence and run the paper's experiments on any stream."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from dgsm import divergence as div
+from dgsm.data import Scenes
+from dgsm.trainer import ContinualRunner, ScenarioData, TrainConfig, derived_seed
+from scenarios.samples import SampleSet
+from simloop import report
+from simloop.errors import SimloopError
+
+Log = Callable[[str], None]
+
+
+def task_name(samples: SampleSet) -> str:
+    """The learner's name for the scenario of a one-scenario SampleSet: ``source:name``."""
+    spec = samples.specs[0]
+    return spec.split("?", 1)[0] if spec else samples.scenarios[0]
+
+
+def scenario_data(samples: SampleSet, name: str, device: str = "cpu") -> ScenarioData:
+    """The train/val/test Scenes of one scenario's samples (focal agent first)."""
+
+    def split(which: str) -> Scenes:
+        dense = samples.dense(samples.split_indices(which))
+        return Scenes.from_positions(dense.positions, dense.mask, samples.obs_frames, device)
+
+    return ScenarioData(name, split("train"), split("val"), split("test"))
+
+
+def learner_stream(parts: Sequence[SampleSet], device: str = "cpu") -> list[ScenarioData]:
+    """One ScenarioData per stream item, named ``source:name`` (a recurring scenario repeats)."""
+    return [scenario_data(p, task_name(p), device) for p in parts]
+
+
+def write_json(path: Path, payload: dict) -> None:
+    """Write JSON atomically."""
+    from scenarios.cache import write_atomic
+
+    write_atomic(path, (json.dumps(payload, indent=2) + "\n").encode())
+
+
+def train_stream(
+    scenarios: list[ScenarioData],
+    cfg: TrainConfig,
+    out: Path,
+    resume: bool = False,
+    log: Log | None = None,
+    epoch_progress=None,
+    extra: dict | None = None,
+) -> dict:
+    """Run one strategy over the stream; writes ``out/metrics.json`` and ``out/report.md``."""
+    runner = ContinualRunner(scenarios, cfg, log=log, epoch_progress=epoch_progress)
+    metrics = runner.run(out, resume=resume)
+    metrics["config"] = metrics["config"] | (extra or {})
+    write_json(out / "metrics.json", metrics)
+    report.write_run_report(metrics, out)
+    return metrics
+
+
+def divergence_between(
+    scenarios: list[ScenarioData], cfg: div.DivergenceConfig, seed: int, log: Log | None = None
+) -> dict:
+    """CKLD matrix and weighted CKLD (nats) between the scenarios, from their training windows.
+
+    ``ckld[i][j]`` = CKLD(p_i || p_j); ``weighted_ckld[i][j]`` weighs scenario i as the
+    current one (w_c) against j (w_r).
+    """
+    cases = []
+    for data in scenarios:
+        positions = np.concatenate([data.train.obs.numpy(), data.train.fut.numpy()], axis=2)
+        cases.append(div.build_cases(positions, data.train.mask.numpy(), cfg))
+    n = len(scenarios)
+    ckld = [[0.0] * n for _ in range(n)]
+    weighted = [[0.0] * n for _ in range(n)]
+    reliable = True
+    for i in range(n):
+        others = [j for j in range(n) if j != i]
+        if not others:
+            break
+        measured = div.measure_divergence(
+            cases[i], [cases[j] for j in others], cfg, derived_seed(seed, 7, i)
+        )
+        reliable &= measured.reliable
+        for j, to_j, w in zip(others, measured.to_past, measured.weighted, strict=True):
+            ckld[i][j] = round(float(to_j), 5)
+            weighted[i][j] = round(float(w), 5)
+        if log:
+            log(f"divergence of {scenarios[i].name} measured against {len(others)} scenarios")
+    return {
+        "scenarios": [s.name for s in scenarios],
+        "cases": [len(c) for c in cases],
+        "ckld": ckld,
+        "weighted_ckld": weighted,
+        "weights": {"current": cfg.weight_current, "past": cfg.weight_past},
+        "reliable": reliable,
+        "min_cases": cfg.min_cases,
+    }
+
+
+def experiment_forgetting(
+    scenarios: list[ScenarioData], cfg: TrainConfig, out: Path, log: Log | None = None
+) -> Path:
+    """Experiment I: for d1 then each d_j, vanilla forgetting of d1 against their weighted CKLD."""
+    if len(scenarios) < 2:
+        raise SimloopError("experiment forgetting needs a stream of at least two scenarios")
+    runs = []
+    first = scenarios[0]
+    div_cfg = _divergence_config(cfg, first)
+    for j, other in enumerate(scenarios[1:], start=2):
+        pair_dir = out / f"d1_d{j}"
+        metrics = train_stream([first, other], replace(cfg, strategy="vanilla"), pair_dir, log=log)
+        measured = divergence_between([first, other], div_cfg, cfg.seed, log)
+        metrics["weighted_ckld"][1] = [measured["weighted_ckld"][1][0]]
+        metrics["divergence_fallback"][1] = not measured["reliable"]
+        metrics["ckld"] = measured["ckld"]
+        write_json(pair_dir / "metrics.json", metrics)
+        runs.append(metrics)
+    return report.write_forgetting_report(runs, out)
+
+
+def experiment_memory(
+    scenarios: list[ScenarioData],
+    cfg: TrainConfig,
+    out: Path,
+    sizes: Sequence[int] = (0, 100, 500, 1000),
+    log: Log | None = None,
+) -> Path:
+    """Experiment II: GSM with 0/100/500/1,000 memory samples per past scenario."""
+    runs = []
+    for size in sizes:
+        strategy = "vanilla" if size == 0 else "gsm"
+        run_cfg = replace(cfg, strategy=strategy, memory_per_task=size or None)
+        metrics = train_stream(
+            scenarios, run_cfg, out / f"memory_{size}", log=log, extra={"memory_per_task": size}
+        )
+        metrics["memory_per_task"] = size
+        runs.append(metrics)
+    return report.write_memory_report(runs, out)
+
+
+def experiment_compare(
+    scenarios: list[ScenarioData],
+    cfg: TrainConfig,
+    out: Path,
+    strategies: Sequence[str] = ("vanilla", "joint", "gsm", "dgsm"),
+    log: Log | None = None,
+) -> Path:
+    """Experiment III: strategies side by side on the same stream and seed."""
+    runs = [
+        train_stream(scenarios, replace(cfg, strategy=name), out / name, log=log)
+        for name in strategies
+    ]
+    return report.write_compare_report(runs, out)
+
+
+def _divergence_config(cfg: TrainConfig, data: ScenarioData) -> div.DivergenceConfig:
+    """The divergence config a training config implies for this stream's window lengths."""
+    return div.DivergenceConfig(
+        obs_len=data.train.obs_len,
+        fut_len=data.train.fut_len,
+        min_cases=cfg.min_cases,
+        **cfg.divergence,
+    )

@@ -1,0 +1,522 @@
+"""The online loop: the ego drives through a stream of scenarios while the learner predicts,
+is scored and trains, and Rerun shows predictions against ground truth.
+
+Every tick (one frame, 0.1 s):
+  1. read the frame's agents from the simulator (or the recording being replayed);
+  2. perceive the agents within ``perception_radius`` of the ego;
+  3. predict the next ``fut_frames`` of every perceived agent with ``obs_frames`` of history,
+     in one batched forward pass (one scene: the ego's neighbourhood);
+  4. score the prediction made ``fut_frames`` ticks ago against what happened (prequential
+     ADE/FDE) and turn that window into a training sample (or a held-out one);
+  5. every ``train_every`` ticks, one optimiser step of the learner;
+  6. every ``eval_every`` ticks, test on the held-out windows of every scenario seen so far.
+Held-out windows come from blocks of ``block_ticks`` ticks, one block in ``holdout_every``;
+a window touching both a held-out and a training block is used for neither, so training
+never sees held-out frames.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import psutil
+import torch
+
+from dgsm.online import OnlineConfig, OnlineLearner
+from dgsm.trainer import TrainConfig, derived_seed
+from scenarios.cache import write_atomic
+from scenarios.spec import Spec, get_source
+from scenarios.stream import derive_seed
+from scenarios.tracks import Tracks
+from simloop import report
+from simloop.errors import SimloopError
+from simloop.viz import AgentsFrame, PredictionsFrame, RerunSink, VizConfig
+
+Log = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Tunables of the online loop; times in seconds of simulated time, counts in ticks."""
+
+    perception_radius: float = 50.0
+    obs_frames: int = 20
+    fut_frames: int = 40
+    train_every: int = 5
+    eval_every: int = 300
+    seconds_per_scenario: float = 60.0
+    duration: float | None = None
+    block_ticks: int = 100
+    holdout_every: int = 5
+    chunk_frames: int = 50
+    max_agents: int = 16
+    min_agents: int = 2
+    scalars_every: int = 10
+    max_restarts: int = 5
+
+    def __post_init__(self) -> None:
+        if not self.perception_radius > 0:
+            raise SimloopError(f"--perception-radius {self.perception_radius}: must be positive")
+        if not self.seconds_per_scenario > 0:
+            raise SimloopError(
+                f"--seconds-per-scenario {self.seconds_per_scenario}: must be positive"
+            )
+        if self.duration is not None and not self.duration > 0:
+            raise SimloopError(f"--duration {self.duration}: must be positive")
+        for name in (
+            "train_every",
+            "eval_every",
+            "block_ticks",
+            "holdout_every",
+            "chunk_frames",
+            "max_agents",
+            "scalars_every",
+        ):
+            if getattr(self, name) < 1:
+                raise SimloopError(f"--{name.replace('_', '-')} must be at least 1")
+        if self.block_ticks < self.obs_frames + self.fut_frames:
+            raise SimloopError("block_ticks must be at least one window long")
+
+    @property
+    def window(self) -> int:
+        """Frames per window: observed plus future."""
+        return self.obs_frames + self.fut_frames
+
+
+@dataclass
+class ScenarioScore:
+    """Online figures of one scenario (summed over its visits)."""
+
+    ade_sum: float = 0.0
+    fde_sum: float = 0.0
+    agents: int = 0
+    predictions: int = 0
+    train_steps: int = 0
+    windows: int = 0
+    holdout: int = 0
+    seconds: float = 0.0
+
+    def as_dict(self) -> dict:
+        """The figures metrics.json reports: mean ADE/FDE (m) over scored agents, counts."""
+        return {
+            "ade": round(self.ade_sum / self.agents, 4) if self.agents else None,
+            "fde": round(self.fde_sum / self.agents, 4) if self.agents else None,
+            "predictions": self.predictions,
+            "scored_agents": self.agents,
+            "train_steps": self.train_steps,
+            "windows": self.windows,
+            "holdout_windows": self.holdout,
+            "sim_seconds": round(self.seconds, 1),
+        }
+
+
+@dataclass
+class _Pending:
+    """A prediction waiting for its future: the agents' ids, slots and mean paths."""
+
+    track_ids: np.ndarray
+    slots: np.ndarray
+    mean: np.ndarray
+    within: np.ndarray
+
+
+class _History:
+    """The last ``window`` frames of every agent: a ring of positions, NaN where absent."""
+
+    def __init__(self, window: int, slots: int = 256) -> None:
+        self.window = window
+        self.xy = np.full((slots, window, 2), np.nan)
+        self.slot_of: dict[int, int] = {}
+        self.last_seen = np.full(slots, -(10**9), dtype=np.int64)
+        self.track_of = np.full(slots, -1, dtype=np.int64)
+
+    def write(self, tick: int, track_ids: np.ndarray, xy: np.ndarray) -> np.ndarray:
+        """Record one frame at ``tick``; returns the agents' slots."""
+        column = tick % self.window
+        self.xy[:, column] = np.nan
+        slots = np.empty(len(track_ids), dtype=np.int64)
+        for i, tid in enumerate(track_ids.tolist()):
+            slot = self.slot_of.get(tid)
+            if slot is None:
+                slot = self._free_slot(tick)
+                self.slot_of[tid] = slot
+                self.track_of[slot] = tid
+            slots[i] = slot
+        self.xy[slots, column] = xy
+        self.last_seen[slots] = tick
+        return slots
+
+    def _free_slot(self, tick: int) -> int:
+        stale = np.flatnonzero(self.last_seen <= tick - self.window)
+        if len(stale) == 0:
+            grow = len(self.last_seen)
+            self.xy = np.concatenate([self.xy, np.full((grow, self.window, 2), np.nan)])
+            self.last_seen = np.concatenate([self.last_seen, np.full(grow, -(10**9))])
+            self.track_of = np.concatenate([self.track_of, np.full(grow, -1)])
+            stale = np.arange(grow, 2 * grow)
+        slot = int(stale[0])
+        old = int(self.track_of[slot])
+        if old >= 0:
+            self.slot_of.pop(old, None)
+        self.xy[slot] = np.nan
+        self.last_seen[slot] = tick
+        return slot
+
+    def paths(self, tick: int, slots: np.ndarray, frames: int) -> np.ndarray:
+        """Positions [n, frames, 2] of ``slots`` over the ``frames`` ticks ending at ``tick``."""
+        columns = np.arange(tick - frames + 1, tick + 1) % self.window
+        return self.xy[slots][:, columns]
+
+
+def _frames(run: Iterator[Tracks]) -> Iterator[tuple[Tracks, np.ndarray]]:
+    """(chunk, row indices) of each frame of a source's chunks, in frame order."""
+    for chunk in run:
+        if len(chunk) == 0:
+            continue
+        order = np.argsort(chunk.frame, kind="stable")
+        frames = chunk.frame[order]
+        edges = np.flatnonzero(np.diff(frames)) + 1
+        for rows in np.split(order, edges):
+            yield chunk, rows
+
+
+@dataclass
+class LoopResult:
+    """What a run measured; ``as_metrics`` gives metrics.json."""
+
+    online: dict[str, ScenarioScore] = field(default_factory=dict)
+    segments: list[dict] = field(default_factory=list)
+    forgetting_curve: list[dict] = field(default_factory=list)
+    online_curve: list[dict] = field(default_factory=list)
+    sim_seconds: float = 0.0
+    wall_seconds: float = 0.0
+    simulator_restarts: int = 0
+    interrupted: bool = False
+    rss_mb: list[float] = field(default_factory=list)
+
+
+class OnlineLoop:
+    """Drives one stream through the learner and the sink (see the module docstring)."""
+
+    def __init__(
+        self,
+        variants: Iterator[tuple[Spec, int]],
+        loop: LoopConfig,
+        train: TrainConfig,
+        online: OnlineConfig,
+        sink: RerunSink,
+        options: dict[str, str] | None = None,
+        log: Log | None = None,
+    ) -> None:
+        self.variants = variants
+        self.cfg = loop
+        self.train_cfg = train
+        self.sink = sink
+        self.options = options or {}
+        self.log = log or (lambda message: None)
+        self.learner = OnlineLearner(train, online, loop.obs_frames, loop.fut_frames, self.log)
+        self.result = LoopResult()
+        self.tick = 0
+        self._process = psutil.Process()
+
+    def run(self) -> LoopResult:
+        """Run until the stream or ``duration`` ends, or Ctrl-C; the learner ends consolidated."""
+        started = time.perf_counter()
+        try:
+            for index, (spec, seed) in enumerate(self.variants):
+                if self._out_of_time():
+                    break
+                self._scenario(index, spec, seed)
+        except KeyboardInterrupt:
+            self.result.interrupted = True
+            self.log("interrupted: finishing cleanly")
+        finally:
+            self.learner.end_scenario()
+            self.result.wall_seconds = time.perf_counter() - started
+        return self.result
+
+    def _out_of_time(self) -> bool:
+        return self.cfg.duration is not None and self.result.sim_seconds >= self.cfg.duration
+
+    def _scenario(self, index: int, spec: Spec, seed: int) -> None:
+        name = f"{spec.source}:{spec.name}"
+        self.learner.begin_scenario(name)
+        score = self.result.online.setdefault(name, ScenarioScore())
+        params = spec.resolve(seed, self.options)
+        budget = self.cfg.seconds_per_scenario
+        if self.cfg.duration is not None:
+            budget = min(budget, self.cfg.duration - self.result.sim_seconds)
+        ticks = max(1, int(round(budget / 0.1)))
+        segment = {
+            "index": index,
+            "scenario": name,
+            "spec": str(spec),
+            "seed": seed,
+            "start_tick": self.tick,
+            "params": params,
+        }
+        self.sink.log_event(self.tick, self.tick * 0.1, f"scenario {index + 1}: {spec}")
+        self.log(
+            f"[{index + 1}] {spec} (seed {seed}): {budget:.0f} s, memory "
+            f"{self.learner.memory_per_past() or '-'}"
+        )
+        history = _History(self.cfg.window)
+        pending: deque[tuple[int, _Pending]] = deque()
+        ego_id: int | None = None
+        done = 0
+        restarts = 0
+        source = get_source(spec.source)
+        run_seed = seed
+        map_logged = False
+        while done < ticks:
+            run = source.open(spec.name, params, run_seed, self.options, self.cfg.chunk_frames)
+            recording = None
+            try:
+                for chunk, rows in _frames(run):
+                    if not map_logged and chunk.map_lines:
+                        self.sink.log_map(name, list(chunk.map_lines))
+                        map_logged = True
+                    if chunk.recording != recording:
+                        recording = chunk.recording
+                        history, ego_id = _History(self.cfg.window), None
+                        pending.clear()
+                    ego_id = self._tick(name, chunk, rows, history, pending, ego_id, score)
+                    done += 1
+                    if done >= ticks:
+                        break
+                else:
+                    break
+            except KeyboardInterrupt:
+                raise
+            except Exception as exc:  # noqa: BLE001 - a simulator fault of any kind is survived
+                restarts += 1
+                self.result.simulator_restarts += 1
+                self.log(f"    simulator fault ({type(exc).__name__}: {exc}); restart {restarts}")
+                if restarts > self.cfg.max_restarts:
+                    self.log(f"    {spec}: {restarts} faults, moving on to the next scenario")
+                    break
+                run_seed = derive_seed(run_seed, restarts)
+            finally:
+                self.result.simulator_restarts += int(getattr(run, "faults", 0))
+                close = getattr(run, "close", None)
+                if close:
+                    close()
+        score.seconds += done * 0.1
+        segment |= {
+            "end_tick": self.tick,
+            "ticks": done,
+            "memory": self.learner.memory_per_past(),
+            "weighted_ckld": self.learner.weighted_ckld_per_past(),
+            "divergence_fallback": self.learner.plan.fallback,
+        }
+        self.result.segments.append(segment)
+
+    def _tick(
+        self,
+        name: str,
+        chunk: Tracks,
+        rows: np.ndarray,
+        history: _History,
+        pending: deque,
+        ego_id: int | None,
+        score: ScenarioScore,
+    ) -> int | None:
+        cfg, tick = self.cfg, self.tick
+        sim_time = tick * 0.1
+        ids = chunk.track_id[rows]
+        xy = np.stack([chunk.x[rows], chunk.y[rows]], axis=1)
+        slots = history.write(tick, ids, xy)
+        ego_rows = np.flatnonzero(chunk.ego[rows])
+        if len(ego_rows):
+            ego = int(ego_rows[0])
+        elif ego_id is not None and ego_id in ids:
+            ego = int(np.flatnonzero(ids == ego_id)[0])
+        else:
+            ego = 0
+        ego_id = int(ids[ego])
+        within = np.hypot(*(xy - xy[ego]).T) <= cfg.perception_radius
+        observed = history.paths(tick, slots, cfg.obs_frames)
+        predictable = within & np.isfinite(observed).all(axis=(1, 2))
+        candidates = np.flatnonzero(predictable)
+        prediction_frame = None
+        obs = None
+        if len(candidates):
+            order = candidates[np.argsort(np.hypot(*(xy[candidates] - xy[ego]).T))]
+            order = order[: cfg.max_agents]
+            obs = observed[order].astype(np.float32)
+            predicted = self.learner.predict(obs)
+            mean = predicted.mean[0].cpu().numpy()
+            pending.append((tick, _Pending(ids[order], slots[order], mean, order)))
+            score.predictions += 1
+            prediction_frame = PredictionsFrame(
+                ids[order], mean, predicted.sigma[0].cpu().numpy(), predicted.rho[0].cpu().numpy()
+            )
+        agents = AgentsFrame(
+            ids,
+            xy,
+            chunk.heading[rows],
+            chunk.length[rows],
+            chunk.width[rows],
+            np.arange(len(ids)) == ego,
+        )
+        self.sink.log_tick(
+            tick, sim_time, agents, observed[order] if obs is not None else None, prediction_frame
+        )
+        self._resolve(name, pending, history, score)
+        if tick % cfg.train_every == 0:
+            if self.learner.train_step() is not None:
+                score.train_steps += 1
+        if tick % cfg.eval_every == 0 and tick:
+            self._evaluate(name)
+        if tick % cfg.scalars_every == 0:
+            self._scalars(name, score)
+        self.tick += 1
+        self.result.sim_seconds = self.tick * 0.1
+        return ego_id
+
+    def _resolve(self, name: str, pending: deque, history: _History, score: ScenarioScore) -> None:
+        """Score and learn from the prediction whose future has just become known."""
+        cfg, tick = self.cfg, self.tick
+        while pending and pending[0][0] <= tick - cfg.fut_frames:
+            made, item = pending.popleft()
+            if made != tick - cfg.fut_frames:
+                continue
+            window = history.paths(tick, item.slots, cfg.window)
+            same_track = history.track_of[item.slots] == item.track_ids
+            complete = same_track & np.isfinite(window).all(axis=(1, 2))
+            if not complete.any():
+                continue
+            future = window[complete, cfg.obs_frames :]
+            errors = np.hypot(*(item.mean[complete] - future).transpose(2, 0, 1))
+            score.ade_sum += float(errors.mean(axis=1).sum())
+            score.fde_sum += float(errors[:, -1].sum())
+            score.agents += int(complete.sum())
+            self.sink.log_ground_truth(made, made * 0.1, item.track_ids[complete], future)
+            if complete.sum() >= cfg.min_agents:
+                first_block = (made - cfg.obs_frames + 1) // cfg.block_ticks
+                kinds = {
+                    block % cfg.holdout_every == cfg.holdout_every - 1
+                    for block in (first_block, tick // cfg.block_ticks)
+                }
+                if len(kinds) > 1:
+                    continue
+                holdout = kinds.pop()
+                positions = window[complete].astype(np.float32)
+                self.learner.add_window(positions, np.ones(len(positions), dtype=bool), holdout)
+                score.holdout += int(holdout)
+                score.windows += int(not holdout)
+
+    def _evaluate(self, name: str) -> None:
+        """A point of the forgetting curve: held-out ADE (m) of every scenario seen so far."""
+        ade = self.learner.evaluate_holdout(derived_seed(self.train_cfg.seed, 11, self.tick))
+        point = {
+            "tick": self.tick,
+            "sim_time": round(self.tick * 0.1, 1),
+            "current": name,
+            "ade": ade,
+        }
+        self.result.forgetting_curve.append(point)
+        self.result.rss_mb.append(self._process.memory_info().rss / 2**20)
+        self.sink.log_scalars(
+            self.tick, self.tick * 0.1, {f"holdout_ade/{k}": v for k, v in ade.items()}
+        )
+
+    def _scalars(self, name: str, score: ScenarioScore) -> None:
+        values: dict[str, float] = {"projections": float(self.learner.counters.projections)}
+        if score.agents:
+            values[f"online_ade/{name}"] = score.ade_sum / score.agents
+            values[f"online_fde/{name}"] = score.fde_sum / score.agents
+        if math.isfinite(self.learner.last_loss):
+            values["loss"] = self.learner.last_loss
+        for past, m in self.learner.memory_per_past().items():
+            values[f"memory/{past}"] = float(m)
+        for past, w in self.learner.weighted_ckld_per_past().items():
+            values[f"weighted_ckld/{past}"] = float(w)
+        self.sink.log_scalars(self.tick, self.tick * 0.1, values)
+        if score.agents and self.tick % (10 * self.cfg.scalars_every) == 0:
+            self.result.online_curve.append(
+                {
+                    "tick": self.tick,
+                    "sim_time": round(self.tick * 0.1, 1),
+                    "scenario": name,
+                    "ade": round(score.ade_sum / score.agents, 4),
+                }
+            )
+
+
+def loop_metrics(loop: OnlineLoop, config: dict) -> dict:
+    """metrics.json of an online run."""
+    result = loop.result
+    learner = loop.learner
+    wall = max(result.wall_seconds, 1e-9)
+    return {
+        "online": {name: s.as_dict() for name, s in result.online.items()},
+        "segments": result.segments,
+        "forgetting_curve": result.forgetting_curve,
+        "online_curve": result.online_curve,
+        "realtime_factor": round(result.sim_seconds / wall, 3),
+        "sim_seconds": round(result.sim_seconds, 1),
+        "seconds": round(result.wall_seconds, 2),
+        "rerun_seconds": round(loop.sink.seconds, 3),
+        "rerun_share": round(loop.sink.seconds / wall, 4),
+        "faults": {
+            "simulator_restarts": result.simulator_restarts,
+            "sink_failures": loop.sink.failures,
+        },
+        "train_steps": learner.train_steps,
+        "skipped_steps": learner.skipped_steps,
+        "projections": learner.counters.projections,
+        "qp_failures": learner.counters.qp_failures,
+        "interrupted": result.interrupted,
+        "rss_mb": [round(v, 1) for v in result.rss_mb],
+        "config": config,
+    }
+
+
+def save_learner(out: Path, loop: OnlineLoop) -> None:
+    """Checkpoint the learner atomically to ``out/checkpoint.pt``."""
+    buffer = io.BytesIO()
+    torch.save(loop.learner.state_dict(), buffer)
+    write_atomic(out / "checkpoint.pt", buffer.getvalue())
+
+
+def run_online(
+    variants: Iterator[tuple[Spec, int]],
+    loop_cfg: LoopConfig,
+    train_cfg: TrainConfig,
+    online_cfg: OnlineConfig,
+    viz_cfg: VizConfig,
+    options: dict[str, str] | None = None,
+    log: Log | None = None,
+    label: str = "",
+    warn: Log | None = None,
+) -> tuple[dict, RerunSink]:
+    """Run the loop and, whatever happens (Ctrl-C included), write checkpoint, recording,
+    ``metrics.json`` and ``report.md`` into ``viz_cfg.out_dir``; returns the metrics and sink."""
+    out = Path(viz_cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    sink = RerunSink(viz_cfg, warn=warn)
+    loop = OnlineLoop(variants, loop_cfg, train_cfg, online_cfg, sink, options, log)
+    try:
+        loop.run()
+    finally:
+        sink.close()
+        save_learner(out, loop)
+        config = {
+            "loop": asdict(loop_cfg),
+            "train": asdict(train_cfg),
+            "online": asdict(online_cfg),
+            "stream": label,
+        }
+        metrics = loop_metrics(loop, config)
+        write_atomic(out / "metrics.json", (json.dumps(metrics, indent=2) + "\n").encode())
+        report.write_online_report(metrics, out)
+    return metrics, sink

@@ -1,0 +1,315 @@
+"""Traffic divergence: condition features, MDN densities, Monte-Carlo KL and (weighted) CKLD."""
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from dgsm.divergence import (
+    DivergenceCases,
+    DivergenceConfig,
+    DivergenceWarning,
+    GaussianMixture,
+    build_cases,
+    ckld,
+    ckld_matrix,
+    fit_mdn,
+    fit_scenario,
+    measure_divergence,
+    monte_carlo_kld,
+    weighted_ckld,
+)
+from dgsm.memory import DgsmError
+
+SMALL = DivergenceConfig(
+    n_components=2,
+    hidden_sizes=(16,),
+    epochs=40,
+    batch_size=100,
+    learning_rate=1e-2,
+    n_mc=64,
+    min_cases=0,
+)
+"""A tiny MDN so the tests stay fast."""
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """Tiny models run fastest on one thread, and the shared machine stays responsive."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def windows(n_scenes: int, n_agents: int, seed: int, frames: int = 60, spread: float = 20.0):
+    """Random-walk scenes [S, A, frames, 2] (metres, starts within +-spread) all agents present."""
+    rng = np.random.default_rng(seed)
+    start = rng.uniform(-spread, spread, (n_scenes, n_agents, 1, 2))
+    velocity = rng.normal(0, 5, (n_scenes, n_agents, 1, 2))
+    steps = velocity * 0.1 + rng.normal(0, 0.05, (n_scenes, n_agents, frames, 2))
+    positions = start + np.cumsum(steps, axis=2)
+    return positions.astype(np.float32), np.ones((n_scenes, n_agents), dtype=bool)
+
+
+def reference_laplacian(positions: np.ndarray, mask: np.ndarray, config: DivergenceConfig):
+    """L = D - A [N, N] of one scene over the N nearest vehicles, written out step by step."""
+    history_frames = list(range(config.obs_len - 1, -1, -config.history_stride))[::-1]
+    last = positions[:, config.obs_len - 1]
+    others = [a for a in range(1, len(mask)) if mask[a]]
+    others.sort(key=lambda a: np.linalg.norm(last[a] - last[0]))
+    nodes = ([0] + others)[: config.n_vehicles]
+    n = config.n_vehicles
+    weights = config.decay ** np.arange(len(history_frames) - 1, -1, -1.0)
+    adjacency = np.zeros((n, n))
+    for i in range(n):
+        for j in range(n):
+            if i < len(nodes) and j < len(nodes):
+                gaps = [
+                    np.linalg.norm(positions[nodes[i], f] - positions[nodes[j], f])
+                    for f in history_frames
+                ]
+                distance = float(np.dot(weights, gaps) / weights.sum())
+            else:
+                distance = config.missing_distance
+            adjacency[i, j] = np.exp(-distance)
+    return np.diag(adjacency.sum(1)) - adjacency
+
+
+def test_condition_and_future_shapes():
+    positions, mask = windows(10, 7, seed=0)
+    cases = build_cases(positions, mask)
+    config = DivergenceConfig()
+    assert cases.condition.shape == (10, 2 * 9 + 3 * 5) == (10, config.condition_size)
+    assert cases.future.shape == (10, 40) == (10, config.future_size)
+    assert cases.condition.dtype == cases.future.dtype == torch.float32
+    other = DivergenceConfig(obs_len=10, fut_len=20, n_vehicles=4, n_eigenvectors=2)
+    small = build_cases(*windows(3, 2, seed=1, frames=30), other)
+    assert small.condition.shape == (3, 2 * 4 + 2 * 4)
+    assert small.future.shape == (3, 20)
+
+
+def test_history_and_future_are_relative_to_the_last_observed_position():
+    frames = np.arange(60, dtype=np.float32)
+    positions = np.zeros((1, 1, 60, 2), np.float32)
+    positions[0, 0, :, 0] = 100.0 + 1.5 * frames
+    positions[0, 0, :, 1] = -7.0
+    cases = build_cases(positions, np.ones((1, 1), bool))
+    history = cases.condition[0, :18].reshape(9, 2)
+    future = cases.future[0].reshape(20, 2)
+    np.testing.assert_allclose(history[:, 0], 1.5 * (np.arange(1, 19, 2) - 19))
+    np.testing.assert_allclose(future[:, 0], 1.5 * np.arange(2, 41, 2))
+    np.testing.assert_allclose(history[:, 1], 0.0)
+    np.testing.assert_allclose(future[:, 1], 0.0)
+
+
+def test_eigenvectors_are_the_top_eigenvectors_of_a_step_by_step_laplacian():
+    config = DivergenceConfig()
+    positions, mask = windows(6, 8, seed=2, spread=3.0)
+    mask[1, 3:] = False
+    mask[2, 1:] = False
+    eigen = build_cases(positions, mask, config).condition[:, 18:].reshape(6, 3, 5).numpy()
+    for scene in range(6):
+        laplacian = reference_laplacian(positions[scene].astype(np.float64), mask[scene], config)
+        values, vectors = np.linalg.eigh(laplacian)
+        top_values, top_vectors = values[::-1][:3], vectors[:, ::-1][:, :3].T
+        gaps = np.abs(np.subtract.outer(values[::-1], values[::-1])) + np.eye(5)
+        for i, got in enumerate(eigen[scene]):
+            assert np.linalg.norm(got) == pytest.approx(1.0, abs=1e-5)
+            np.testing.assert_allclose(laplacian @ got, top_values[i] * got, atol=1e-5)
+            assert got[np.argmax(np.abs(got))] > 0
+            if gaps[i].min() > 1e-3:
+                assert abs(float(got @ top_vectors[i])) == pytest.approx(1.0, abs=1e-5)
+
+
+def test_condition_does_not_depend_on_neighbour_order_and_is_deterministic():
+    positions, mask = windows(8, 7, seed=3)
+    mask[:, 5:] = False
+    positions[:, 6] = np.nan
+    order = np.array([0, 4, 6, 2, 5, 1, 3])
+    base = build_cases(positions, mask)
+    shuffled = build_cases(positions[:, order], mask[:, order])
+    torch.testing.assert_close(shuffled.condition, base.condition, rtol=0, atol=1e-5)
+    again = build_cases(positions, mask)
+    assert torch.equal(again.condition, base.condition)
+
+
+def test_eigenvector_signs_survive_translation_and_rotation_of_the_scene():
+    positions, mask = windows(8, 6, seed=4)
+    angle = 0.7
+    rotation = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    moved = (positions @ rotation.T + np.array([500.0, -300.0])).astype(np.float32)
+    eigen = build_cases(positions, mask).condition[:, 18:]
+    eigen_moved = build_cases(moved, mask).condition[:, 18:]
+    torch.testing.assert_close(eigen_moved, eigen, rtol=0, atol=1e-4)
+
+
+def test_missing_neighbours_sit_at_the_missing_distance():
+    positions, mask = windows(4, 1, seed=5)
+    alone = build_cases(positions, mask)
+    padded_positions = np.concatenate([positions, np.full((4, 3, 60, 2), np.nan, np.float32)], 1)
+    padded_mask = np.concatenate([mask, np.zeros((4, 3), bool)], 1)
+    padded = build_cases(padded_positions, padded_mask)
+    torch.testing.assert_close(padded.condition, alone.condition)
+    far = DivergenceConfig(missing_distance=50.0)
+    assert not torch.allclose(build_cases(positions, mask, far).condition, alone.condition)
+
+
+def test_scenes_without_a_full_target_future_are_dropped():
+    positions, mask = windows(5, 3, seed=6)
+    positions[1, 0, 50] = np.nan
+    mask[3, 0] = False
+    cases = build_cases(positions, mask)
+    assert len(cases) == 3
+    torch.testing.assert_close(
+        cases.condition, build_cases(positions[[0, 2, 4]], mask[[0, 2, 4]]).condition
+    )
+
+
+@pytest.mark.parametrize(
+    ("shape", "mask_shape", "fragment"),
+    [
+        ((2, 3, 59, 2), (2, 3), "positions"),
+        ((2, 3, 60, 3), (2, 3), "positions"),
+        ((2, 3, 60, 2), (2, 4), "mask"),
+    ],
+)
+def test_bad_windows_raise(shape, mask_shape, fragment):
+    with pytest.raises(DgsmError, match=fragment):
+        build_cases(np.zeros(shape, np.float32), np.ones(mask_shape, bool))
+
+
+def random_mixture(n: int, k: int, d: int, seed: int) -> GaussianMixture:
+    generator = torch.Generator().manual_seed(seed)
+    return GaussianMixture(
+        torch.log_softmax(torch.randn(n, k, generator=generator), -1),
+        3 * torch.randn(n, k, d, generator=generator),
+        0.2 + torch.rand(n, k, d, generator=generator),
+    )
+
+
+def test_mixture_log_density_matches_torch_distributions_both_ways():
+    mixture = random_mixture(5, 4, 3, seed=0)
+    y = torch.randn(5, 7, 3) * 3
+    reference = (
+        torch.distributions.MixtureSameFamily(
+            torch.distributions.Categorical(logits=mixture.log_weights),
+            torch.distributions.Independent(
+                torch.distributions.Normal(mixture.means, mixture.scales), 1
+            ),
+        )
+        .log_prob(y.transpose(0, 1))
+        .transpose(0, 1)
+    )
+    torch.testing.assert_close(mixture.log_prob(y), reference, rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(mixture.log_prob_many(y).float(), reference, rtol=1e-5, atol=1e-4)
+
+
+def test_mixture_samples_have_the_mixture_mean():
+    mixture = random_mixture(2, 3, 2, seed=1)
+    draws = mixture.sample(40_000, torch.Generator().manual_seed(0))
+    expected = (mixture.log_weights.exp()[..., None] * mixture.means).sum(1)
+    torch.testing.assert_close(draws.mean(1), expected, rtol=0, atol=0.06)
+
+
+def test_monte_carlo_kld_of_two_gaussians_matches_the_analytic_value():
+    mean_p, scale_p = torch.tensor([[0.0, 1.0, -2.0]]), torch.tensor([[1.0, 0.5, 2.0]])
+    mean_q, scale_q = torch.tensor([[0.5, 0.0, -1.0]]), torch.tensor([[1.5, 0.7, 1.0]])
+    p = GaussianMixture(torch.zeros(1, 1), mean_p[:, None], scale_p[:, None])
+    q = GaussianMixture(torch.zeros(1, 1), mean_q[:, None], scale_q[:, None])
+    analytic = (
+        0.5
+        * (
+            2 * torch.log(scale_q / scale_p)
+            + (scale_p**2 + (mean_p - mean_q) ** 2) / scale_q**2
+            - 1
+        ).sum()
+    )
+    estimate = monte_carlo_kld(p, q, 200_000, torch.Generator().manual_seed(0))
+    assert float(estimate[0]) == pytest.approx(float(analytic), rel=0.02)
+    assert float(monte_carlo_kld(p, p, 100, torch.Generator().manual_seed(0))[0]) == 0.0
+
+
+def linear_cases(n: int, seed: int, shift: float = 0.0, scale: float = 1.0) -> DivergenceCases:
+    """Conditions [n, 3] ~ N(0, 1); futures [n, 4] = a linear map of them (+ shift) + noise."""
+    rng = np.random.default_rng(seed)
+    condition = rng.normal(size=(n, 3))
+    mixing = np.array([[1.0, 0.5, 0.0, 2.0], [0.0, 1.0, -1.0, 0.5], [0.3, 0.0, 1.0, 1.0]])
+    future = scale * (condition @ mixing + 0.3 * rng.normal(size=(n, 4))) + shift
+    return DivergenceCases(torch.tensor(condition), torch.tensor(future))
+
+
+def test_ckld_of_a_scenario_with_itself_is_zero_and_grows_with_a_shift_of_futures():
+    base = fit_scenario(linear_cases(600, seed=0), SMALL, seed=0)
+    assert ckld(base, base, SMALL, seed=0) == 0.0
+    resample = fit_scenario(linear_cases(600, seed=1), SMALL, seed=1)
+    shifted = [fit_scenario(linear_cases(600, seed=1, shift=s), SMALL, seed=1) for s in (1.0, 3.0)]
+    scaled = fit_scenario(linear_cases(600, seed=1, scale=2.0), SMALL, seed=1)
+    floor = ckld(base, resample, SMALL, seed=0)
+    near, far = (ckld(base, other, SMALL, seed=0) for other in shifted)
+    assert 0 <= floor < 0.2 * near
+    assert near < far
+    assert ckld(base, scaled, SMALL, seed=0) > 5 * floor
+
+
+def test_same_seed_gives_identical_results_and_another_seed_differs():
+    cases = linear_cases(300, seed=0)
+    first, second, other = (fit_mdn(cases, SMALL, seed) for seed in (7, 7, 8))
+    for name, value in first.state_dict().items():
+        assert torch.equal(value, second.state_dict()[name]), name
+    assert not torch.equal(first.head.weight, other.head.weight)
+    past = [linear_cases(300, seed=1, shift=1.0)]
+    reports = [measure_divergence(cases, past, SMALL, seed) for seed in (3, 3, 4)]
+    assert reports[0].weighted.tobytes() == reports[1].weighted.tobytes()
+    assert reports[0].weighted.tobytes() != reports[2].weighted.tobytes()
+
+
+def test_weighted_ckld_weighs_the_two_directions():
+    current = fit_scenario(linear_cases(400, seed=0), SMALL, seed=0)
+    past = fit_scenario(linear_cases(400, seed=1, scale=1.5), SMALL, seed=1)
+    precise = DivergenceConfig(**{**SMALL.__dict__, "n_mc": 2000})
+    forward = ckld(current, past, precise, seed=5)
+    backward = ckld(past, current, precise, seed=6)
+    assert forward != pytest.approx(backward, rel=0.1)
+    for weight in (1.0, 0.0, 0.6):
+        config = DivergenceConfig(**{**precise.__dict__, "weight_current": weight})
+        expected = weight * forward + (1 - weight) * backward
+        assert weighted_ckld(current, past, config, seed=9) == pytest.approx(expected, rel=0.02)
+
+
+def test_ckld_matrix_holds_both_directions_with_zero_diagonal():
+    estimates = [fit_scenario(linear_cases(300, seed=s, shift=s), SMALL, seed=s) for s in range(3)]
+    matrix = ckld_matrix(estimates, SMALL, seed=0)
+    assert matrix.shape == (3, 3)
+    np.testing.assert_array_equal(np.diag(matrix), 0.0)
+    assert (matrix[~np.eye(3, dtype=bool)] > 0).all()
+    assert matrix[0, 2] > matrix[0, 1]
+
+
+def test_too_few_cases_warn_and_flag_the_result_unreliable():
+    config = DivergenceConfig(**{**SMALL.__dict__, "min_cases": 500, "epochs": 2})
+    with pytest.warns(DivergenceWarning, match="min_cases=500"):
+        report = measure_divergence(linear_cases(200, 0), [linear_cases(600, 1)], config, seed=0)
+    assert not report.reliable
+    assert report.n_cases == (200, 600)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DivergenceWarning)
+        report = measure_divergence(linear_cases(600, 0), [linear_cases(600, 1)], config, seed=0)
+    assert report.reliable
+    assert report.weighted.shape == report.to_past.shape == report.from_past.shape == (1,)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("n_eigenvectors", 6),
+        ("decay", 0.0),
+        ("weight_current", 1.5),
+        ("epochs", 0),
+        ("hidden_sizes", (0,)),
+    ],
+)
+def test_bad_config_raises_naming_the_field(field, value):
+    with pytest.raises(DgsmError, match=field):
+        DivergenceConfig(**{field: value})

@@ -1,0 +1,182 @@
+"""The continual runner: results layout, resume, strategies, allocation and faults."""
+
+import json
+
+import numpy as np
+import pytest
+
+from dgsm import divergence as div
+from dgsm import trainer as trainer_module
+from dgsm.data import Scenes
+from dgsm.memory import DgsmError
+from dgsm.strategies import STRATEGIES, make_strategy
+from dgsm.trainer import ContinualRunner, ScenarioData, TrainConfig, finish_results
+
+
+def straight_scenes(n: int, speed: float, heading: float, seed: int, agents: int = 3) -> Scenes:
+    """Scenes of agents driving straight at ``speed`` m/s along ``heading``, with noise."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(60) * 0.1
+    direction = np.array([np.cos(heading), np.sin(heading)])
+    start = rng.uniform(-20, 20, size=(n, agents, 1, 2))
+    speeds = speed * rng.uniform(0.8, 1.2, size=(n, agents, 1, 1))
+    positions = start + speeds * t[None, None, :, None] * direction
+    positions += rng.normal(0, 0.02, size=positions.shape)
+    mask = np.ones((n, agents), dtype=bool)
+    mask[: n // 2, -1] = False
+    return Scenes.from_positions(positions.astype(np.float32), mask, 20)
+
+
+def scenario(name: str, speed: float, heading: float, seed: int, n: int = 40) -> ScenarioData:
+    return ScenarioData(
+        name,
+        straight_scenes(n, speed, heading, seed),
+        straight_scenes(8, speed, heading, seed + 1),
+        straight_scenes(8, speed, heading, seed + 2),
+    )
+
+
+STREAM = [scenario("a", 5.0, 0.0, 0), scenario("b", 12.0, 1.5, 10)]
+FAST = dict(epochs=2, batch_size=16, memory=200, memory_cl=20, min_cases=0, k_samples=5)
+
+
+def run(tmp_path, strategy="gsm", scenarios=STREAM, **options):
+    cfg = TrainConfig(strategy=strategy, **(FAST | options))
+    return ContinualRunner(scenarios, cfg).run(tmp_path)
+
+
+def test_results_have_the_documented_layout(tmp_path):
+    metrics = run(tmp_path, "vanilla")
+    for key in ("ade", "fde", "min_ade", "min_fde"):
+        matrix = metrics[key]
+        assert matrix[0][1] is None and all(v is not None for v in (matrix[0][0], *matrix[1]))
+    assert metrics["scenarios"] == ["a", "b"]
+    assert metrics["avg_ade"] == pytest.approx(np.mean(metrics["ade"][1]), abs=1e-4)
+    assert len(metrics["forgetting"]) == 1
+    assert metrics["min_ade"][1][1] <= metrics["ade"][1][1] + 1e-6
+    json.dumps(metrics)
+
+
+def test_same_seed_same_results_other_seed_differs(tmp_path):
+    first = run(tmp_path / "1", seed=3)
+    second = run(tmp_path / "2", seed=3)
+    other = run(tmp_path / "3", seed=4)
+    assert first["ade"] == second["ade"] and first["min_ade"] == second["min_ade"]
+    assert first["ade"] != other["ade"]
+
+
+def test_resume_after_a_kill_ends_with_the_same_results(tmp_path, monkeypatch):
+    scenarios = [*STREAM, scenario("c", 8.0, -1.0, 20)]
+    whole = run(tmp_path / "whole", "gsm", scenarios)
+    original = trainer_module.save_checkpoint
+    calls = []
+
+    def killed_after_first(out, state):
+        original(out, state)
+        calls.append(state.done)
+        if state.done == 1:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(trainer_module, "save_checkpoint", killed_after_first)
+    with pytest.raises(KeyboardInterrupt):
+        run(tmp_path / "killed", "gsm", scenarios)
+    monkeypatch.setattr(trainer_module, "save_checkpoint", original)
+    cfg = TrainConfig(strategy="gsm", **FAST)
+    resumed = ContinualRunner(scenarios, cfg).run(tmp_path / "killed", resume=True)
+    for key in ("ade", "fde", "min_ade", "min_fde", "allocation", "memory_samples_used"):
+        assert resumed[key] == whole[key]
+
+
+def test_resume_errors_are_clear(tmp_path):
+    cfg = TrainConfig(strategy="gsm", **FAST)
+    with pytest.raises(DgsmError, match="no checkpoint"):
+        ContinualRunner(STREAM, cfg).run(tmp_path / "none", resume=True)
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "checkpoint.pt").write_bytes(b"garbage")
+    with pytest.raises(DgsmError, match="is corrupt"):
+        ContinualRunner(STREAM, cfg).run(tmp_path / "bad", resume=True)
+    assert (tmp_path / "bad" / "checkpoint.pt").read_bytes() == b"garbage"
+    run(tmp_path / "other", "gsm")
+    with pytest.raises(DgsmError, match="made with other options"):
+        ContinualRunner(STREAM, TrainConfig(strategy="agem", **FAST)).run(
+            tmp_path / "other", resume=True
+        )
+
+
+def test_unknown_strategy_and_tiny_scenarios_fail_before_training():
+    with pytest.raises(DgsmError, match="unknown strategy 'gem'; valid strategies: vanilla"):
+        TrainConfig(strategy="gem")
+    tiny = ScenarioData("t", STREAM[0].train[:1], STREAM[0].val, STREAM[0].test)
+    with pytest.raises(DgsmError, match="scenario t: 1 train samples, need at least 2"):
+        ContinualRunner([tiny], TrainConfig(**FAST))
+
+
+@pytest.mark.parametrize("name", sorted(STRATEGIES))
+def test_every_strategy_runs_and_uses_memory_as_documented(tmp_path, name):
+    metrics = run(tmp_path, name)
+    used = metrics["memory_samples_used"]
+    if make_strategy(name).uses_memory:
+        assert used == [0, 20]
+    else:
+        assert used == [0, 0]
+
+
+def test_dgsm_allocation_follows_the_measured_divergence(tmp_path, monkeypatch):
+    scenarios = [*STREAM, scenario("c", 8.0, -1.0, 20)]
+
+    def fake_measure(current, past, config, seed):
+        weighted = np.array([2.0, 0.5])[: len(past)]
+        return div.DivergenceReport(weighted, weighted, weighted, (1,) * (len(past) + 1), True)
+
+    monkeypatch.setattr(div, "measure_divergence", fake_measure)
+    metrics = run(tmp_path, "dgsm", scenarios, memory_cl=40)
+    assert metrics["allocation"][2] == [20, 5]
+    assert metrics["weighted_ckld"][2] == [2.0, 0.5]
+    assert metrics["divergence_fallback"] == [False, False, False]
+
+
+def test_dgsm_falls_back_to_equal_memory_below_min_cases(tmp_path):
+    scenarios = [*STREAM, scenario("c", 8.0, -1.0, 20)]
+    metrics = run(
+        tmp_path,
+        "dgsm",
+        scenarios,
+        memory_cl=40,
+        min_cases=1000,
+        divergence={"epochs": 1, "n_mc": 8, "n_components": 2},
+    )
+    assert metrics["allocation"][2] == [20, 20]
+    assert metrics["divergence_fallback"][2] is True
+    assert len(metrics["weighted_ckld"][2]) == 2
+
+
+def test_non_finite_losses_are_skipped_counted_then_stop(tmp_path, monkeypatch):
+    from dgsm.model import SocialSTGCNN
+
+    original = SocialSTGCNN.loss
+    state = {"n": 0}
+
+    def sometimes_nan(self, scenes):
+        state["n"] += 1
+        loss = original(self, scenes)
+        return loss * float("nan") if state["n"] % 3 == 0 else loss
+
+    monkeypatch.setattr(SocialSTGCNN, "loss", sometimes_nan)
+    metrics = run(tmp_path / "some", "vanilla")
+    assert metrics["skipped_steps"] > 0
+    monkeypatch.setattr(SocialSTGCNN, "loss", lambda self, s: original(self, s) * float("inf"))
+    with pytest.raises(DgsmError, match="in a row with a non-finite loss"):
+        run(tmp_path / "all", "vanilla", max_bad_steps=3)
+
+
+def test_forgetting_and_bwt_follow_their_definitions():
+    results = {
+        "ade": [[1.0, None, None], [1.5, 2.0, None], [1.2, 2.5, 3.0]],
+        "fde": [[1.0, None, None], [1.0, 1.0, None], [1.0, 1.0, 1.0]],
+        "min_ade": [[1.0, None, None], [1.0, 1.0, None], [1.0, 1.0, 1.0]],
+        "min_fde": [[1.0, None, None], [1.0, 1.0, None], [1.0, 1.0, 1.0]],
+    }
+    final = finish_results(results)
+    assert final["forgetting"] == [pytest.approx(0.2), pytest.approx(0.5)]
+    assert final["bwt"] == pytest.approx(((1.2 - 1.0) + (2.5 - 2.0)) / 2)
+    assert final["avg_ade"] == pytest.approx((1.2 + 2.5 + 3.0) / 3, abs=1e-5)
