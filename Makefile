@@ -14,14 +14,13 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/simloop generate 'highway:merge,sumo:roundabout,highway:intersection,highway:merge' \
-		--samples 500 --seed 0 --out runs/demo/samples.npz
+	$(VENV)/bin/simloop demo --out runs/demo
 
 test: $(STAMP)
 	$(PY) -m pytest tests
 
 bench: $(STAMP)
-	$(PY) -m bench generate --json
+	for name in generate train gem divergence loop rerun; do $(PY) -m bench $$name --json; done
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

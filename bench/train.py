@@ -13,12 +13,10 @@ forward passes do.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -163,18 +161,6 @@ def _measure(seconds: float) -> dict:
     }
 
 
-def main() -> None:
-    """Run the benchmark and print (and optionally write) its JSON result."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=20.0)
-    parser.add_argument("--threads", type=int)
-    parser.add_argument("--out", type=Path)
-    args = parser.parse_args()
-    text = json.dumps(measure(args.seconds, args.threads), indent=2)
-    print(text)
-    if args.out:
-        args.out.write_text(text + "\n")
-
-
-if __name__ == "__main__":
-    main()
+def run(args: argparse.Namespace) -> dict:
+    """``python -m bench train``: the figures of ``measure`` with the given time budget."""
+    return measure(args.seconds if args.seconds is not None else 20.0)

@@ -30,7 +30,7 @@ from scenarios.errors import ScenarioError
 from scenarios.samples import FORMAT_VERSION, SampleSet
 from scenarios.spec import Spec, Value, get_source, parse_spec, scenario_def
 from scenarios.tracks import Tracks
-from scenarios.windows import WindowConfig, count_windows, make_samples
+from scenarios.windows import WindowConfig, make_samples, split_counts
 
 ENDLESS_MODES = ("cycle", "random", "drift")
 Progress = Callable[[int, int], None]
@@ -215,7 +215,7 @@ def build_samples(
 
 
 def _simulate_enough(run: Iterator[Tracks], cfg: WindowConfig, progress: Progress | None) -> Tracks:
-    """Chunks of a simulated run, concatenated once enough windows exist for the cap."""
+    """Chunks of a simulated run, concatenated once every split holds its share of the cap."""
     target = cfg.samples_per_scenario
     chunks: list[Tracks] = []
     next_check = 1
@@ -224,10 +224,11 @@ def _simulate_enough(run: Iterator[Tracks], cfg: WindowConfig, progress: Progres
         if len(chunks) < next_check:
             continue
         tracks = Tracks.concat(chunks)
-        have = count_windows(tracks, cfg)
+        counts = split_counts(tracks, cfg)
+        have = int(counts.sum())
         if progress:
             progress(min(have, target), target)
-        if have >= target:
+        if (counts >= np.ceil(np.asarray(cfg.split) * target)).all():
             return tracks
         per_chunk = max(have / len(chunks), 1e-3)
         needed = int(np.ceil(target / per_chunk * 1.05))

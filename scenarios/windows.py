@@ -10,7 +10,8 @@ Splits are contiguous in time within each recording: the first 70 % of a recordi
 are train, the next 10 % val, the last 20 % test, and a window straddling a boundary is
 dropped, so overlapping windows never leak test frames into training. A recording too short
 for that (under ``split_min_windows`` windows long, e.g. the 4 s cases of INTERACTION v1.2)
-goes whole to one split instead, in recording order (first 70 % of such recordings train...).
+goes whole to one split instead, in recording order (first 70 % of such recordings train...),
+provided there are at least ``split_min_windows`` such recordings to share out.
 """
 
 from __future__ import annotations
@@ -101,9 +102,14 @@ def _candidates(tracks: Tracks, cfg: WindowConfig, recording_split: int | None) 
     return _Candidates(starts[usable], split[usable], start[pairs], segment[pairs])
 
 
+def split_counts(tracks: Tracks, cfg: WindowConfig) -> np.ndarray:
+    """Usable windows per split (train, val, test) of a recording split in time, before the cap."""
+    return np.bincount(_candidates(tracks, cfg, None).split, minlength=3)
+
+
 def count_windows(tracks: Tracks, cfg: WindowConfig) -> int:
     """Number of usable windows (split boundaries respected) one recording gives, before the cap."""
-    return len(_candidates(tracks, cfg, None).starts)
+    return int(split_counts(tracks, cfg).sum())
 
 
 def _recording_splits(recordings: list[Tracks], cfg: WindowConfig) -> list[int | None]:
@@ -115,6 +121,8 @@ def _recording_splits(recordings: list[Tracks], cfg: WindowConfig) -> list[int |
         for t in recordings
     ]
     n_short = sum(short)
+    if n_short < cfg.split_min_windows:
+        return [None] * len(recordings)
     edges = np.cumsum(cfg.split)[:2] * n_short
     result: list[int | None] = []
     rank = 0

@@ -116,6 +116,10 @@ def experiment_forgetting(
     first = scenarios[0]
     div_cfg = _divergence_config(cfg, first)
     for j, other in enumerate(scenarios[1:], start=2):
+        if other.name == first.name:
+            if log:
+                log(f"d{j} is {other.name} again, the same scenario as d1: no pair")
+            continue
         pair_dir = out / f"d1_d{j}"
         metrics = train_stream([first, other], replace(cfg, strategy="vanilla"), pair_dir, log=log)
         measured = divergence_between([first, other], div_cfg, cfg.seed, log)
@@ -124,6 +128,8 @@ def experiment_forgetting(
         metrics["ckld"] = measured["ckld"]
         write_json(pair_dir / "metrics.json", metrics)
         runs.append(metrics)
+    if not runs:
+        raise SimloopError("experiment forgetting: every later scenario is d1 again")
     return report.write_forgetting_report(runs, out)
 
 

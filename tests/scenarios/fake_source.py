@@ -16,7 +16,10 @@ from scenarios.tracks import Tracks
 class _Run:
     """Endless chunks: a vehicle enters each frame with probability ``rate``, lives ``life``."""
 
-    def __init__(self, params: Mapping[str, Value], seed: int, chunk_frames: int) -> None:
+    def __init__(
+        self, params: Mapping[str, Value], seed: int, chunk_frames: int, weave: bool = False
+    ) -> None:
+        self.weave = weave
         self.rng = np.random.default_rng(seed)
         self.rate, self.speed = float(params["rate"]), float(params["speed"])
         self.fail_after = int(params["fail_after"])
@@ -49,7 +52,8 @@ class _Run:
                 cols["track_id"].append(tid)
                 cols["frame"].append(self.frame)
                 cols["x"].append(speed * 0.1 * (self.frame - born))
-                cols["y"].append(3.5 * (tid % 3))
+                age = self.frame - born
+                cols["y"].append(3.5 * (tid % 3) + (2.0 * np.sin(0.05 * age) if self.weave else 0))
             self.frame += 1
         n = len(cols["track_id"])
         rows = {k: np.asarray(v) for k, v in cols.items()}
@@ -64,7 +68,11 @@ class _Run:
         }
         lanes = tuple(np.array([[0.0, 3.5 * k], [300.0, 3.5 * k]]) for k in range(3))
         return Tracks.from_rows(
-            rows, scenario="lanes", source="fake", recording="run", map_lines=lanes
+            rows,
+            scenario="weave" if self.weave else "lanes",
+            source="fake",
+            recording="run",
+            map_lines=lanes,
         )
 
     def close(self) -> None:
@@ -82,10 +90,13 @@ class FakeSource:
             Param("mode", "a", "a label", choices=("a", "b")),
             Param("fail_after", 0, "raise after this many chunks (0: never)", 0, 1000),
         )
-        return {"lanes": ScenarioDef("lanes", "straight lanes", params)}
+        return {
+            "lanes": ScenarioDef("lanes", "straight lanes", params),
+            "weave": ScenarioDef("weave", "lanes whose vehicles drift sideways", params),
+        }
 
     def open(self, scenario, params, seed, options, chunk_frames) -> _Run:
-        return _Run(params, seed, chunk_frames)
+        return _Run(params, seed, chunk_frames, weave=scenario == "weave")
 
 
 SOURCE = FakeSource()

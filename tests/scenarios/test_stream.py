@@ -21,7 +21,7 @@ def test_spec_parses_parameters(fake_source):
     "text, message",
     [
         ("nosuch:lanes", "unknown source 'nosuch'; valid sources: highway, sumo, interaction"),
-        ("fake:circle", "unknown scenario fake:circle; valid names: lanes"),
+        ("fake:circle", "unknown scenario fake:circle; valid names: lanes, weave"),
         (
             "fake:lanes?speeed=3",
             "unknown parameter 'speeed'; valid parameters: rate, speed, mode, fail_after",
