@@ -38,6 +38,10 @@ class ModelConfig:
     prelu_init: float = 0.25
     norm_momentum: float = 0.1
     norm_eps: float = 1e-5
+    scene_norm_at_inference: bool = True
+    """Normalise by each scene's own statistics at inference too, as in training. In a
+    continual stream the running statistics follow the latest scenario and would skew
+    predictions on earlier ones; False gives classic eval-mode BatchNorm."""
     probability_floor: float = 1e-20
     learning_rate: float = 0.001
     batch_size: int = 128
@@ -46,7 +50,7 @@ class ModelConfig:
     def __post_init__(self) -> None:
         for field in fields(self):
             value = getattr(self, field.name)
-            if value <= 0:
+            if not isinstance(value, bool) and value <= 0:
                 raise ValueError(f"ModelConfig.{field.name}={value} must be positive")
         if self.kernel_size % 2 != 1:
             raise ValueError(f"ModelConfig.kernel_size={self.kernel_size} must be odd")
@@ -194,10 +198,13 @@ class SceneNorm(nn.Module):
     blow rounding noise up into the output and the gradients.
     """
 
-    def __init__(self, channels: int, momentum: float, eps: float) -> None:
+    def __init__(
+        self, channels: int, momentum: float, eps: float, scene_at_inference: bool = False
+    ) -> None:
         super().__init__()
         self.momentum = momentum
         self.eps = eps
+        self.scene_at_inference = scene_at_inference
         self.weight = nn.Parameter(torch.ones(channels))
         self.bias = nn.Parameter(torch.zeros(channels))
         self.register_buffer("running_mean", torch.zeros(channels))
@@ -205,6 +212,7 @@ class SceneNorm(nn.Module):
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         """Normalised ``x`` [C, T, A, S]; ``mask`` [1, 1, A, S] float, or None for one scene."""
+        scene_stats = self.training or self.scene_at_inference
         if mask is None:
             return F.batch_norm(
                 x[None],
@@ -212,11 +220,11 @@ class SceneNorm(nn.Module):
                 self.running_var,
                 self.weight,
                 self.bias,
-                self.training,
-                self.momentum,
+                scene_stats,
+                self.momentum if self.training else 0.0,
                 self.eps,
             )[0]
-        if not self.training:
+        if not scene_stats:
             scale = (self.running_var + self.eps).rsqrt() * self.weight
             return (x - _broadcast(self.running_mean)) * _broadcast(scale) + _broadcast(self.bias)
         count = mask.sum(dim=2, keepdim=True) * x.shape[1]
@@ -224,7 +232,8 @@ class SceneNorm(nn.Module):
         mean = reference + ((x - reference) * mask).sum(dim=(1, 2), keepdim=True) / count
         centred = x - mean
         var = (centred * centred * mask).sum(dim=(1, 2), keepdim=True) / count
-        self._advance_running_stats(mean.flatten(1), var.flatten(1), count.flatten())
+        if self.training:
+            self._advance_running_stats(mean.flatten(1), var.flatten(1), count.flatten())
         scale = (var + self.eps).rsqrt() * _broadcast(self.weight)
         return centred * scale + _broadcast(self.bias)
 
@@ -266,7 +275,7 @@ class STGCNBlock(nn.Module):
 
     def __init__(self, in_channels: int, out_channels: int, config: ModelConfig) -> None:
         super().__init__()
-        norm = (config.norm_momentum, config.norm_eps)
+        norm = (config.norm_momentum, config.norm_eps, config.scene_norm_at_inference)
         self.taps = config.kernel_size
         self.graph_conv = nn.Linear(in_channels, out_channels)
         self.norm_in = SceneNorm(out_channels, *norm)

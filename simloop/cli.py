@@ -178,7 +178,7 @@ def _add_run_options(parser: argparse.ArgumentParser, default_out: Path | None) 
         default=DEMO["reallocate_every"] if demo else 500,
         help="new windows between divergence re-measurements",
     )
-    parser.add_argument("--eval-every", type=_positive_int, default=300, help="ticks per test")
+    parser.add_argument("--eval-every", type=_positive_int, default=100, help="ticks per test")
     parser.add_argument("--mdn-epochs", type=_positive_int, default=60, help="MDN epochs")
     parser.add_argument("--solver", default="daqp", help="QP solver: daqp or quadprog")
     parser.add_argument("--device", default="cpu", help="torch device: cpu (default) or cuda")

@@ -10,8 +10,9 @@ Every tick (one frame, 0.1 s):
      ADE/FDE) and turn that window into a training sample (or a held-out one);
   5. every ``train_every`` ticks, one optimiser step of the learner;
   6. every ``eval_every`` ticks, test on the held-out windows of every scenario seen so far.
-Held-out windows come from blocks of ``block_ticks`` ticks, one block in ``holdout_every``;
-a window touching both a held-out and a training block is used for neither, so training
+Held-out windows come from blocks of ``block_ticks`` ticks counted from each scenario's start,
+the second block of every ``holdout_every`` (so each scenario is tested from its second block
+on); a window touching both a held-out and a training block is used for neither, so training
 never sees held-out frames.
 """
 
@@ -51,11 +52,11 @@ class LoopConfig:
     obs_frames: int = 20
     fut_frames: int = 40
     train_every: int = 5
-    eval_every: int = 300
+    eval_every: int = 100
     seconds_per_scenario: float = 60.0
     duration: float | None = None
     block_ticks: int = 100
-    holdout_every: int = 5
+    holdout_every: int = 4
     chunk_frames: int = 50
     max_agents: int = 16
     min_agents: int = 2
@@ -225,6 +226,7 @@ class OnlineLoop:
         self.learner = OnlineLearner(train, online, loop.obs_frames, loop.fut_frames, self.log)
         self.result = LoopResult()
         self.tick = 0
+        self.segment_start = 0
         self._process = psutil.Process()
 
     def run(self) -> LoopResult:
@@ -255,6 +257,7 @@ class OnlineLoop:
         if self.cfg.duration is not None:
             budget = min(budget, self.cfg.duration - self.result.sim_seconds)
         ticks = max(1, int(round(budget / 0.1)))
+        self.segment_start = self.tick
         segment = {
             "index": index,
             "scenario": name,
@@ -401,10 +404,10 @@ class OnlineLoop:
             score.agents += int(complete.sum())
             self.sink.log_ground_truth(made, made * 0.1, item.track_ids[complete], future)
             if complete.sum() >= cfg.min_agents:
-                first_block = (made - cfg.obs_frames + 1) // cfg.block_ticks
+                first = made - cfg.obs_frames + 1 - self.segment_start
                 kinds = {
-                    block % cfg.holdout_every == cfg.holdout_every - 1
-                    for block in (first_block, tick // cfg.block_ticks)
+                    (offset // cfg.block_ticks) % cfg.holdout_every == 1
+                    for offset in (first, tick - self.segment_start)
                 }
                 if len(kinds) > 1:
                     continue

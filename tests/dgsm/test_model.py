@@ -361,3 +361,17 @@ def test_cuda_matches_cpu():
     cpu_loss = model.scene_losses(scenes)
     cuda_loss = copy.deepcopy(model).to("cuda").scene_losses(scenes.to("cuda"))
     torch.testing.assert_close(cuda_loss.cpu(), cpu_loss, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("scene_stats", [True, False])
+def test_predictions_depend_on_running_statistics_only_when_asked(scene_stats):
+    scenes = _scenes([3, 4], width=4, seed=5)
+    model = SocialSTGCNN(ModelConfig(scene_norm_at_inference=scene_stats), seed=2)
+    before = model.predict(scenes, k=0).mean
+    model.train()
+    shifted = Scenes(scenes.obs * 3 + 50, scenes.fut * 3 + 50, scenes.mask)
+    with torch.no_grad():
+        for _ in range(20):
+            model.loss(shifted)
+    after = model.predict(scenes, k=0).mean
+    assert torch.equal(before, after) is scene_stats
