@@ -38,10 +38,12 @@ from dgsm.trainer import (
 
 @dataclass(frozen=True)
 class OnlineConfig:
-    """Tunables of online learning (window counts are per scenario)."""
+    """Tunables of online learning (window counts are per scenario). ``recent_windows`` is the
+    current scenario's training buffer: at least ``min_cases`` (6,000) so the divergence can
+    ever become reliable."""
 
     batch_size: int = 32
-    recent_windows: int = 2_000
+    recent_windows: int = 6_000
     memory_batch: int = 64
     holdout_windows: int = 300
     reallocate_every: int = 500
