@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from scenarios.cache import write_atomic
 from scenarios.errors import ScenarioError
 
 FORMAT_VERSION = 1
@@ -286,8 +287,6 @@ class SampleSet:
 
     def save(self, path: Path) -> None:
         """Write the file atomically (a temporary file renamed into place)."""
-        from scenarios.cache import write_atomic
-
         write_atomic(Path(path), self.to_bytes())
 
     @classmethod

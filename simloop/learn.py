@@ -3,7 +3,6 @@ divergence and run the paper's experiments on any stream."""
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -13,6 +12,7 @@ import numpy as np
 from dgsm import divergence as div
 from dgsm.data import Scenes
 from dgsm.trainer import ContinualRunner, ScenarioData, TrainConfig, derived_seed
+from scenarios.cache import write_json
 from scenarios.samples import SampleSet
 from simloop import report
 from simloop.errors import SimloopError
@@ -39,13 +39,6 @@ def scenario_data(samples: SampleSet, name: str, device: str = "cpu") -> Scenari
 def learner_stream(parts: Sequence[SampleSet], device: str = "cpu") -> list[ScenarioData]:
     """One ScenarioData per stream item, named ``source:name`` (a recurring scenario repeats)."""
     return [scenario_data(p, task_name(p), device) for p in parts]
-
-
-def write_json(path: Path, payload: dict) -> None:
-    """Write JSON atomically."""
-    from scenarios.cache import write_atomic
-
-    write_atomic(path, (json.dumps(payload, indent=2) + "\n").encode())
 
 
 def train_stream(

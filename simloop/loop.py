@@ -19,7 +19,6 @@ never sees held-out frames.
 from __future__ import annotations
 
 import io
-import json
 import math
 import time
 from collections import deque
@@ -33,7 +32,7 @@ import torch
 
 from dgsm.online import OnlineConfig, OnlineLearner
 from dgsm.trainer import TrainConfig, derived_seed
-from scenarios.cache import write_atomic
+from scenarios.cache import write_atomic, write_json
 from scenarios.spec import Spec, get_source
 from scenarios.stream import derive_seed
 from scenarios.tracks import Tracks
@@ -520,6 +519,6 @@ def run_online(
             "stream": label,
         }
         metrics = loop_metrics(loop, config)
-        write_atomic(out / "metrics.json", (json.dumps(metrics, indent=2) + "\n").encode())
+        write_json(out / "metrics.json", metrics)
         report.write_online_report(metrics, out)
     return metrics, sink
