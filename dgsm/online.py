@@ -77,6 +77,10 @@ class _WindowBuffer:
     def __len__(self) -> int:
         return min(self.seen, len(self.mask))
 
+    def clear(self) -> None:
+        """Forget every window; the storage is kept (re-allocating it fragments the heap)."""
+        self.seen = 0
+
     def add(self, positions: np.ndarray, mask: np.ndarray) -> None:
         """Store one window (agents beyond the buffer's width are dropped, focal first)."""
         capacity = len(self.mask)
@@ -134,7 +138,9 @@ class OnlineLearner:
         self.scenario_index = -1
         self.plan = MemoryPlan([], [])
         self.memories: list[Scenes] = []
-        self.recent: _WindowBuffer | None = None
+        self.recent = _WindowBuffer(
+            online.recent_windows, online.max_agents, self.frames, 0, reservoir=False
+        )
         self.holdout: dict[str, _WindowBuffer] = {}
         self.windows_since_plan = 0
         self.train_steps = 0
@@ -151,13 +157,7 @@ class OnlineLearner:
         self.end_scenario()
         self.scenario_index += 1
         self.current = name
-        self.recent = _WindowBuffer(
-            self.online.recent_windows,
-            self.online.max_agents,
-            self.frames,
-            derived_seed(self.cfg.seed, 8, self.scenario_index),
-            reservoir=False,
-        )
+        self.recent.clear()
         if name not in self.holdout:
             self.holdout[name] = _WindowBuffer(
                 self.online.holdout_windows,
@@ -170,7 +170,7 @@ class OnlineLearner:
 
     def end_scenario(self) -> None:
         """Store the current scenario's training windows and cases in the repository."""
-        if self.current is None or self.recent is None or len(self.recent) == 0:
+        if self.current is None or len(self.recent) == 0:
             return
         positions, mask = self.recent.arrays()
         samples = {
@@ -180,18 +180,18 @@ class OnlineLearner:
         }
         cases = div.build_cases(positions, mask, self.div_cfg).as_arrays()
         self.repository.add(self.current, samples, cases)
-        self.recent = None
+        self.recent.clear()
 
     def _current_cases(self) -> div.DivergenceCases:
-        positions, mask = self.recent.arrays() if self.recent else (None, None)
-        if positions is None or len(positions) == 0:
+        positions, mask = self.recent.arrays()
+        if len(positions) == 0:
             size = (0, self.div_cfg.condition_size), (0, self.div_cfg.future_size)
             return div.DivergenceCases(torch.zeros(size[0]), torch.zeros(size[1]))
         return div.build_cases(positions, mask, self.div_cfg)
 
     def _replan(self, measure: bool) -> None:
         """Allocate memory to the past scenarios; measure divergence only when asked."""
-        seen = self.recent.seen if self.recent else 0
+        seen = self.recent.seen
         self.plan = plan_memory(
             self.strategy,
             self.repository,
@@ -229,7 +229,7 @@ class OnlineLearner:
 
     def train_step(self) -> float | None:
         """One optimiser step on a seeded minibatch of recent windows; the loss or None."""
-        if self.recent is None or len(self.recent) < 2:
+        if len(self.recent) < 2:
             return None
         positions, mask = self.recent.arrays()
         pick = torch.randint(
