@@ -18,9 +18,9 @@ from simloop.loop import LoopConfig, run_online
 from simloop.viz import VizConfig
 
 SPECS = ("highway:merge", "sumo:roundabout")
-SOAK_MEMORY = 2_000
-"""Repository limit M of the soak, small so that every bounded store (repository, buffers)
-is full within the first fifth of the soak: growth after that is a leak, not filling up."""
+SOAK_MEMORY = 500
+"""Repository limit M of the soak, small so that the bounded stores (repository, window
+buffers) fill early in the soak: growth after that is not the stores filling up."""
 SOAK_REALTIME = 5.0
 """Simulated seconds per wall second assumed when sizing the soak from --soak-seconds."""
 TRAIN = TrainConfig(strategy="dgsm", learning_rate=0.05, clip_norm=1.0)
@@ -49,7 +49,7 @@ def soak(seconds: float, out: Path) -> dict:
         endless_variants(stream, "cycle", 0),
         loop,
         replace(TRAIN, memory=SOAK_MEMORY),
-        OnlineConfig(recent_windows=SOAK_MEMORY // 2),
+        OnlineConfig(recent_windows=SOAK_MEMORY // 2, holdout_windows=SOAK_MEMORY // 5),
         VizConfig(mode="save", out_dir=out),
         label="soak",
     )
