@@ -13,6 +13,8 @@ AGENT_TYPES = ("car", "pedestrian", "bicycle", "truck")
 
 FLOAT_COLUMNS = ("x", "y", "vx", "vy", "heading", "length", "width")
 INT_COLUMNS = ("track_id", "frame")
+COLUMNS = (*INT_COLUMNS, *FLOAT_COLUMNS, "agent_type", "ego")
+"""Every per-row column of Tracks, in order."""
 
 
 @dataclass(eq=False)
@@ -59,7 +61,7 @@ class Tracks:
 
     def _validate(self, n: int) -> None:
         where = f"tracks of {self.source}:{self.scenario} ({self.recording})"
-        for name in (*INT_COLUMNS, *FLOAT_COLUMNS, "agent_type", "ego"):
+        for name in COLUMNS:
             column = getattr(self, name)
             if column.shape != (n,):
                 raise ScenarioError(f"{where}: column {name} has shape {column.shape}, want ({n},)")
@@ -121,10 +123,7 @@ class Tracks:
         if not parts:
             raise ScenarioError("cannot concatenate zero chunks of tracks")
         first = parts[0]
-        columns = {
-            name: np.concatenate([getattr(p, name) for p in parts])
-            for name in (*INT_COLUMNS, *FLOAT_COLUMNS, "agent_type", "ego")
-        }
+        columns = {name: np.concatenate([getattr(p, name) for p in parts]) for name in COLUMNS}
         order = np.lexsort((columns["frame"], columns["track_id"]))
         columns = {name: values[order] for name, values in columns.items()}
         lines = next((p.map_lines for p in parts if p.map_lines), ())

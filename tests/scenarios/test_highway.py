@@ -10,21 +10,7 @@ from highway_env.vehicle.behavior import IDMVehicle
 from scenarios.errors import ScenarioError
 from scenarios.highway import SOURCE
 from scenarios.spec import get_source, parse_spec
-from scenarios.tracks import Tracks
-
-COLUMNS = (
-    "track_id",
-    "frame",
-    "x",
-    "y",
-    "vx",
-    "vy",
-    "heading",
-    "length",
-    "width",
-    "agent_type",
-    "ego",
-)
+from scenarios.tracks import COLUMNS, Tracks
 
 
 def take(scenario: str, params: dict, seed: int, chunks: int, chunk_frames: int) -> list[Tracks]:

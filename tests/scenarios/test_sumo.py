@@ -19,10 +19,9 @@ from scenarios.sumo import SOURCE, SumoSource, SumoStream, networks
 from scenarios.sumo.networks import Edge, Flow, Layout, Node, PlainNetwork
 from scenarios.sumo.source import DRIVER_PARAMS, Recipe
 from scenarios.sumo.worker import import_libsumo, sumo_command
-from scenarios.tracks import Tracks
+from scenarios.tracks import COLUMNS, Tracks
 
 CHUNK = 40
-COLUMNS = ("track_id", "frame", "x", "y", "vx", "vy", "heading", "length", "width", "ego")
 
 
 @pytest.fixture(scope="module", autouse=True)
