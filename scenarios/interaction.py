@@ -44,7 +44,7 @@ import pyarrow.csv as pacsv
 
 from scenarios.errors import ScenarioError
 from scenarios.spec import Param, ScenarioDef, Value
-from scenarios.tracks import AGENT_TYPES, Tracks
+from scenarios.tracks import AGENT_TYPES, FLOAT_COLUMNS, INT_COLUMNS, Tracks
 
 WGS84_A = 6378137.0
 """WGS84 semi-major axis, metres."""
@@ -285,7 +285,7 @@ class _Rows:
     agent_type: np.ndarray
     case: np.ndarray
 
-    COLUMNS = ("track_id", "frame", "x", "y", "vx", "vy", "heading", "length", "width")
+    COLUMNS = (*INT_COLUMNS, *FLOAT_COLUMNS)
 
     def take(self, index: np.ndarray | slice) -> _Rows:
         """The rows at ``index``."""

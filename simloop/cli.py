@@ -482,7 +482,9 @@ def _parts_of(args: argparse.Namespace, stream: Stream) -> list[SampleSet]:
     )
 
 
-def _train_config(args: argparse.Namespace, strategy: str) -> TrainConfig:
+def _train_config(
+    args: argparse.Namespace, strategy: str, epochs: int | None = None
+) -> TrainConfig:
     """The learner's config from the command line."""
     if not args.lr > 0:
         raise CliError(f"--lr {args.lr}: must be positive")
@@ -490,7 +492,7 @@ def _train_config(args: argparse.Namespace, strategy: str) -> TrainConfig:
         raise CliError(f"--min-cases {args.min_cases}: must be at least 0")
     return TrainConfig(
         strategy=strategy,
-        epochs=args.epochs,
+        epochs=epochs or args.epochs,
         batch_size=args.batch_size,
         learning_rate=args.lr,
         memory=args.memory,
@@ -617,8 +619,7 @@ def _online_configs(args: argparse.Namespace) -> tuple[LoopConfig, TrainConfig, 
         seconds_per_scenario=args.seconds_per_scenario,
         duration=args.duration,
     )
-    args.epochs = 1
-    train_cfg = _train_config(args, args.strategy)
+    train_cfg = _train_config(args, args.strategy, epochs=1)
     online_cfg = OnlineConfig(batch_size=args.batch_size, reallocate_every=args.reallocate_every)
     torch.set_num_threads(args.threads)
     return loop_cfg, train_cfg, online_cfg
