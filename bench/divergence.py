@@ -1,4 +1,8 @@
-"""Benchmark: weighted CKLD between two synthetic scenarios of 6,000 cases each, MDNs included.
+"""Benchmark: weighted CKLD between two synthetic scenarios of 6,000 windows each, MDNs included.
+
+Every complete agent of a window is a divergence case (up to 8 here, 4.5 on average), so each
+scenario holds about 27,000 cases and is subsampled to ``DivergenceConfig.max_cases``: the
+figure is the cost of one weighted CKLD at the default cap.
 
 Run ``python -m bench divergence`` (or ``python bench/divergence.py`` for JSON); ``measure()``
 returns the figures as a dict.
@@ -50,7 +54,7 @@ ROUNDABOUT = SyntheticTraffic(
 def synthetic_windows(
     traffic: SyntheticTraffic, n_scenes: int, frames: int, seed: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Positions [S, A, frames, 2] float32 (metres) and agent mask [S, A], agent 0 the target."""
+    """Positions [S, A, frames, 2] float32 (metres) and agent mask [S, A], agent 0 in the middle."""
     rng = np.random.default_rng(seed)
     shape = (n_scenes, traffic.n_agents)
     lane = rng.choice(np.asarray(traffic.headings), (n_scenes, 1))
@@ -76,8 +80,10 @@ def synthetic_windows(
     return positions.astype(np.float32), mask
 
 
-def measure(n_cases: int = 6000, seed: int = 0, config: DivergenceConfig | None = None) -> dict:
+def measure(n_windows: int = 6000, seed: int = 0, config: DivergenceConfig | None = None) -> dict:
     """Wall seconds for one weighted CKLD (both MDNs trained), its parts, settings and value.
+
+    ``n_cases`` are the cases each scenario's MDN is fitted on (after the ``max_cases`` cap).
 
     The machine is shared: ``load_average`` (1 min, at the start) and ``torch_threads`` say
     under what conditions the seconds were measured.
@@ -85,7 +91,7 @@ def measure(n_cases: int = 6000, seed: int = 0, config: DivergenceConfig | None 
     config = config or DivergenceConfig()
     frames = config.obs_len + config.fut_len
     cases = [
-        build_cases(*synthetic_windows(traffic, n_cases, frames, seed + i), config)
+        build_cases(*synthetic_windows(traffic, n_windows, frames, seed + i), config, seed + i)
         for i, traffic in enumerate((HIGHWAY, ROUNDABOUT))
     ]
     load_average = os.getloadavg()[0]
@@ -100,7 +106,9 @@ def measure(n_cases: int = 6000, seed: int = 0, config: DivergenceConfig | None 
         "fit_seconds": fitted - started,
         "monte_carlo_seconds": finished - fitted,
         "weighted_ckld_nats": value,
-        "n_cases": n_cases,
+        "n_windows": n_windows,
+        "n_cases": [len(c) for c in cases],
+        "max_cases": config.max_cases,
         "epochs": config.epochs,
         "batch_size": config.batch_size,
         "n_mc": config.n_mc,

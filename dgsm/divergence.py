@@ -1,11 +1,14 @@
 """Traffic divergence (paper, Sec. III-B): condition features, MDN, Monte-Carlo CKLD, weighted CKLD.
 
-A scenario's spatiotemporal dependency is the conditional density p(Y | X_cond) of the target's
+A scenario's spatiotemporal dependency is the conditional density p(Y | X_cond) of a target's
 future Y given X_cond = [target history X_0, k Laplacian eigenvectors over its N nearest
-vehicles]. Each scenario's p is a mixture of diagonal Gaussians predicted by a mixture
-density network (MDN); CKLD(p1 || p2) is the Monte-Carlo KL divergence averaged over the
-conditions of scenario 1, and the weighted CKLD of the current scenario c and a past one r is
-``w_c CKLD(p_c || p_r) + w_r CKLD(p_r || p_c)`` with w_c > w_r (the current one highlighted).
+vehicles]. Every agent complete over a window (in its mask and finite in every frame) is a
+target once, so a window of 16 agents gives up to 16 cases and the traffic, not only the ego
+(agent 0 of a simulated window), defines the density. Each scenario's p is a mixture of
+diagonal Gaussians predicted by a mixture density network (MDN); CKLD(p1 || p2) is the
+Monte-Carlo KL divergence averaged over the conditions of scenario 1, and the weighted CKLD of
+the current scenario c and a past one r is ``w_c CKLD(p_c || p_r) + w_r CKLD(p_r || p_c)``
+with w_c > w_r (the current one highlighted).
 
 Choices the paper leaves open (defaults in DivergenceConfig):
 - history and future are taken every ``history_stride`` / ``future_stride`` frames (10 Hz to
@@ -14,8 +17,8 @@ Choices the paper leaves open (defaults in DivergenceConfig):
 - the Laplacian distances are averaged over the same history points, decay lambda per point,
   the most recent point weighted 1; vehicles missing from the N nearest sit at
   ``missing_distance`` metres from every other vehicle;
-- nodes are ordered target first, then by distance at the last observed frame, so the
-  condition does not depend on the order of agents in the input; the k eigenvectors are those
+- nodes are ordered target first, then by distance to it at the last observed frame, so the
+  set of cases does not depend on the order of agents in the input; the k eigenvectors are those
   of the k largest eigenvalues (largest first), each signed so that its largest-magnitude
   component (the first such node on ties) is positive. Where eigenvalues coincide (a target
   without neighbours, several missing vehicles) the eigenvectors within that eigenspace are
@@ -23,6 +26,10 @@ Choices the paper leaves open (defaults in DivergenceConfig):
 - w_c = 0.6, w_r = 0.4 (the paper gives no values, only w_c > w_r);
 - the MDN works on standardised X and Y (statistics of its own training cases) and reports
   densities in metres, so two scenarios' MDNs are compared in the same units.
+- a scenario with more than ``max_cases`` cases uses a seeded uniform subsample of them (MDN
+  fitting costs time linear in the cases);
+- a past scenario's fitted MDN is kept by an EstimateCache and refitted only when its cases
+  change, with a seed derived from those cases, so caching never changes a result.
 Below ``min_cases`` cases (Appendix B: about 6,000) the CKLD is unreliable: a
 DivergenceWarning is issued and the result is flagged so that callers fall back to equal
 memory allocation.
@@ -30,6 +37,7 @@ memory allocation.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import warnings
 from collections.abc import Sequence
@@ -88,6 +96,14 @@ class DivergenceConfig:
     """w_c of the weighted CKLD; w_r = 1 - w_c."""
     min_cases: int = 6000
     """Fewest cases per scenario for a reliable CKLD (paper, Appendix B)."""
+    max_cases: int = 10_000
+    """Most cases per scenario: more are subsampled (seeded, uniform). MDN fitting and the
+    Monte-Carlo CKLD cost time linear in the cases: at 10,000 a weighted CKLD of two scenarios
+    stays within ``python -m bench divergence``'s 120 s on 2 CPU cores (10,000 windows of 16
+    agents give up to 160,000 cases)."""
+    case_chunk: int = 8192
+    """Cases built per pass of build_cases: bounds memory (~50 MB at 8192 with 16 agents per
+    window); changes no result."""
 
     def __post_init__(self) -> None:
         positive_ints = (
@@ -102,6 +118,8 @@ class DivergenceConfig:
             "epochs",
             "n_mc",
             "mc_chunk",
+            "max_cases",
+            "case_chunk",
         )
         for name in positive_ints:
             value = getattr(self, name)
@@ -131,6 +149,13 @@ class DivergenceConfig:
             raise DgsmError(f"DivergenceConfig.hidden_sizes={self.hidden_sizes} must be >= 1")
         if int(self.min_cases) != self.min_cases or self.min_cases < 0:
             raise DgsmError(f"DivergenceConfig.min_cases={self.min_cases} must be >= 0")
+        if self.max_cases < 2:
+            raise DgsmError(f"DivergenceConfig.max_cases={self.max_cases} must be >= 2")
+        if self.min_cases > self.max_cases:
+            raise DgsmError(
+                f"min cases {self.min_cases} exceeds DivergenceConfig.max_cases="
+                f"{self.max_cases}, the most cases a scenario's MDN uses: no CKLD could be reliable"
+            )
 
     @property
     def weight_past(self) -> float:
@@ -221,11 +246,16 @@ def build_cases(
     positions: np.ndarray | torch.Tensor,
     mask: np.ndarray | torch.Tensor,
     config: DivergenceConfig | None = None,
+    seed: int = 0,
 ) -> DivergenceCases:
-    """X_cond [n, Dx] and Y [n, Dy] (metres) from windows [S, A, To+Tf, 2] with agent 0 the target.
+    """X_cond [n, Dx] and Y [n, Dy] (metres): one case per complete agent of windows [S, A, T, 2].
 
-    Scenes whose target is masked out or has a non-finite position are dropped, so every Y is
-    a full future; other agents count only if present and finite over the history points.
+    An agent is a target when it is in ``mask`` and finite in every frame of the window; its
+    case is the single-target construction with it as agent 0 (its history and future relative
+    to its last observed position, the Laplacian over it and its N - 1 nearest usable
+    neighbours). Neighbours count only if present and finite over the history points. Cases
+    come in (window, agent) order; above ``config.max_cases`` a uniform subsample drawn with
+    ``seed`` is kept (the same input and seed give the same cases).
     """
     config = config or DivergenceConfig()
     windows = torch.as_tensor(positions)
@@ -239,30 +269,60 @@ def build_cases(
         raise DgsmError(
             f"build_cases: mask has shape {tuple(present.shape)}, want {tuple(windows.shape[:2])}"
         )
-    target = windows[:, 0].to(torch.float64)
-    target_ok = present[:, 0] & torch.isfinite(target).all(-1).all(-1)
-    target, present = target[target_ok], present[target_ok]
-    history = windows[:, :, config.history_frames][target_ok].to(torch.float64)
-    n_vehicles = config.n_vehicles
-    if history.shape[1] < n_vehicles:
-        pad = n_vehicles - history.shape[1]
-        history = F.pad(history, (0, 0, 0, 0, 0, pad))
-        present = F.pad(present, (0, pad))
+    scene, target = (present & torch.isfinite(windows).all(-1).all(-1)).nonzero(as_tuple=True)
+    if len(scene) > config.max_cases:
+        pick = np.random.default_rng(seed).choice(len(scene), config.max_cases, replace=False)
+        keep = torch.from_numpy(np.sort(pick))
+        scene, target = scene[keep], target[keep]
+    history = windows[:, :, config.history_frames]
     usable = present & torch.isfinite(history).all(-1).all(-1)
-    last = history[:, :, -1]
-    distance = torch.linalg.vector_norm(last - last[:, :1], dim=-1)
-    distance = torch.where(usable, distance, math.inf)
-    distance[:, 0] = -1.0
-    nearest = torch.sort(distance, dim=1, stable=True).indices[:, :n_vehicles]
-    near_history = history.gather(1, nearest[:, :, None, None].expand(-1, -1, *history.shape[2:]))
-    near_usable = usable.gather(1, nearest)
+    if history.shape[1] < config.n_vehicles:
+        pad = config.n_vehicles - history.shape[1]
+        history = F.pad(history, (0, 0, 0, 0, 0, pad))
+        usable = F.pad(usable, (0, pad))
+    chunks = zip(scene.split(config.case_chunk), target.split(config.case_chunk), strict=True)
+    parts = [_target_cases(windows, history, usable, s, t, config) for s, t in chunks]
+    if not parts:
+        return DivergenceCases(
+            torch.zeros(0, config.condition_size), torch.zeros(0, config.future_size)
+        )
+    condition, future = (torch.cat(part) for part in zip(*parts, strict=True))
+    return DivergenceCases(condition, future)
+
+
+def _target_cases(
+    windows: torch.Tensor,
+    history: torch.Tensor,
+    usable: torch.Tensor,
+    scene: torch.Tensor,
+    target: torch.Tensor,
+    config: DivergenceConfig,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Conditions [P, Dx] and futures [P, Dy] (float32, metres) of the (scene, target) pairs.
+
+    ``history`` [S, A', P_h, 2] holds every agent's history points (padded to N agents) and
+    ``usable`` [S, A'] which of them may be neighbours.
+    """
+    pairs = torch.arange(len(scene))
+    near_pool = history[scene].to(torch.float64)
+    pool_usable = usable[scene]
+    last = near_pool[:, :, -1]
+    distance = torch.linalg.vector_norm(last - last[pairs, target][:, None], dim=-1)
+    distance = torch.where(pool_usable, distance, math.inf)
+    distance[pairs, target] = -1.0
+    nearest = torch.sort(distance, dim=1, stable=True).indices[:, : config.n_vehicles]
+    near_history = near_pool.gather(
+        1, nearest[:, :, None, None].expand(-1, -1, *near_pool.shape[2:])
+    )
+    near_usable = pool_usable.gather(1, nearest)
     near_history = torch.where(near_usable[:, :, None, None], near_history, 0.0)
     eigenvectors = _laplacian_eigenvectors(near_history, near_usable, config)
-    origin = target[:, config.obs_len - 1]
-    past = target[:, config.history_frames[:-1]] - origin[:, None]
-    future = target[:, config.future_frames] - origin[:, None]
+    track = windows[scene, target].to(torch.float64)
+    origin = track[:, config.obs_len - 1]
+    past = track[:, config.history_frames[:-1]] - origin[:, None]
+    future = track[:, config.future_frames] - origin[:, None]
     condition = torch.cat([past.flatten(1), eigenvectors.flatten(1)], dim=1)
-    return DivergenceCases(condition.to(torch.float32), future.flatten(1).to(torch.float32))
+    return condition.to(torch.float32), future.flatten(1).to(torch.float32)
 
 
 @dataclass(eq=False)
@@ -429,6 +489,36 @@ def fit_scenario(
     return ScenarioEstimate(model, cases.condition, len(cases), reliable)
 
 
+class EstimateCache:
+    """Fitted estimates by scenario name, refitted only when a scenario's cases (or config) change.
+
+    The fit seed is derived from the cache's seed and a digest of the cases, so an estimate is
+    the same whether it comes from the cache or a fresh fit (a resumed run gets the same MDNs).
+    Only the latest estimate of each name is kept.
+    """
+
+    def __init__(self, seed: int) -> None:
+        self.seed = int(seed)
+        self._fits: dict[str, tuple[bytes, DivergenceConfig, ScenarioEstimate]] = {}
+
+    def estimate(
+        self, name: str, cases: DivergenceCases, config: DivergenceConfig
+    ) -> ScenarioEstimate:
+        """The estimate of scenario ``name`` from ``cases``: cached if fitted on the same cases."""
+        digest = hashlib.blake2b(digest_size=16)
+        for values in (cases.condition, cases.future):
+            digest.update(repr(tuple(values.shape)).encode())
+            digest.update(values.contiguous().numpy().tobytes())
+        key = digest.digest()
+        cached = self._fits.get(name)
+        if cached is not None and cached[0] == key and cached[1] == config:
+            return cached[2]
+        words = np.frombuffer(key, dtype=np.uint32).tolist()
+        estimate = fit_scenario(cases, config, _derived_seed(self.seed, *words), name)
+        self._fits[name] = (key, config, estimate)
+        return estimate
+
+
 def ckld(p: ScenarioEstimate, q: ScenarioEstimate, config: DivergenceConfig, seed: int) -> float:
     """CKLD(p || q) in nats: Monte-Carlo KL averaged over the conditions of ``p``."""
     generator = torch.Generator().manual_seed(_derived_seed(seed, 2))
@@ -487,18 +577,24 @@ class DivergenceReport:
 
 
 def measure_divergence(
-    current: DivergenceCases,
-    past: Sequence[DivergenceCases],
+    current: DivergenceCases | ScenarioEstimate,
+    past: Sequence[DivergenceCases | ScenarioEstimate],
     config: DivergenceConfig,
     seed: int,
 ) -> DivergenceReport:
-    """Weighted CKLD (nats) of the current scenario to each past one, with a reliability flag."""
+    """Weighted CKLD (nats) of the current scenario to each past one, with a reliability flag.
+
+    Each scenario is given as its cases (its MDN is fitted here, seeded from ``seed``) or as an
+    estimate fitted before (e.g. by an EstimateCache), which is used as it is.
+    """
     if not past:
         raise DgsmError("measure_divergence: need at least one past scenario")
     names = ["current scenario"] + [f"past scenario {r}" for r in range(len(past))]
     estimates = [
-        fit_scenario(cases, config, _derived_seed(seed, 0, index), name)
-        for index, (cases, name) in enumerate(zip([current, *past], names, strict=True))
+        given
+        if isinstance(given, ScenarioEstimate)
+        else fit_scenario(given, config, _derived_seed(seed, 0, index), name)
+        for index, (given, name) in enumerate(zip([current, *past], names, strict=True))
     ]
     directions = np.array(
         [

@@ -210,3 +210,57 @@ def past_gradients(
         total = sum(p.numel() for p in parameters)
         return torch.zeros(0, total)
     return torch.stack(rows)
+
+
+Constrain = Callable[[torch.Tensor], torch.Tensor]
+"""Maps a flat update direction [P] to the closest one that keeps the step's constraints."""
+
+
+class ProjectedAdam(torch.optim.Optimizer):
+    """Adam whose final update direction, not only its gradient, keeps the step's constraints.
+
+    Adam moves along m_hat / (sqrt(v_hat) + eps), a per-parameter rescaled average of past
+    gradients, so a projected gradient fed to torch's Adam does not give a projected step:
+    the parameters may still move against a past scenario's gradient. Here the moments are
+    updated with the (projected) gradient as in Adam, and the resulting direction is passed
+    through ``constrain`` (the same GEM or A-GEM projection, against the same past gradients)
+    before the step, so <direction, g_r> >= 0 holds for the step actually taken.
+    """
+
+    def __init__(
+        self,
+        params,
+        lr: float = 1e-3,
+        betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-8,
+    ) -> None:
+        super().__init__(params, {"lr": lr, "betas": betas, "eps": eps})
+
+    @torch.no_grad()
+    def step(self, constrain: Constrain | None = None) -> None:  # type: ignore[override]
+        """One Adam step; ``constrain`` projects the flat direction of every parameter."""
+        for group in self.param_groups:
+            params = [p for p in group["params"] if p.grad is not None]
+            if not params:
+                continue
+            beta1, beta2 = group["betas"]
+            directions = []
+            for p in params:
+                state = self.state[p]
+                if not state:
+                    state["step"] = 0
+                    state["m"] = torch.zeros_like(p)
+                    state["v"] = torch.zeros_like(p)
+                state["step"] += 1
+                state["m"].mul_(beta1).add_(p.grad, alpha=1 - beta1)
+                state["v"].mul_(beta2).addcmul_(p.grad, p.grad, value=1 - beta2)
+                m_hat = state["m"] / (1 - beta1 ** state["step"])
+                v_hat = state["v"] / (1 - beta2 ** state["step"])
+                directions.append(m_hat / (v_hat.sqrt() + group["eps"]))
+            flat = torch.cat([d.flatten() for d in directions])
+            if constrain is not None:
+                flat = constrain(flat)
+            offset = 0
+            for p in params:
+                p.add_(flat[offset : offset + p.numel()].view_as(p), alpha=-group["lr"])
+                offset += p.numel()

@@ -10,6 +10,22 @@ elementwise op and per-scene reduction runs over contiguous scenes; the TXP-CNN 
 [S, T, C, A] for the 2-D convolutions, stored channels-last (oneDNN runs these tiny maps
 faster so). On CPU, torch's kernels are slow on tensors whose innermost axis is a handful of
 agents or channels, and on boolean tensors; masks here are float.
+
+Two variants (``ModelConfig.variant``):
+- ``paper``: the reference's function exactly: the last TXP-CNN feature maps go through one 3x3
+  output convolution over the 5 Gaussian parameters, in world axes.
+- ``cv-residual`` (the default of the online commands): the same ST-GCNN and TXP-CNN, then a
+  per-agent head that sees the TXP-CNN features of the agent and its own observed
+  displacements in its heading frame at a fixed scale (``motion_scale``), so the absolute
+  speed reaches the network past the per-scene normalisation, which makes the paper's model
+  blind to it. It predicts a Gaussian of each future position (not of each step's
+  displacement, whose errors the paper's loss lets accumulate unchecked along the path): its
+  mean is the constant-velocity position plus a residual, and the residual layer starts at
+  zero, so an untrained model predicts exactly constant velocity. The mean residual and the
+  (sigma, rho) come from separate output layers, and the Gaussian is expressed in the agent's
+  heading frame (x along its recent motion), where along-track and cross-track spreads are
+  what the head learns. Sampled paths draw one standard normal per path, so each is a
+  coherent path whose marginals are the predicted Gaussians.
 """
 
 from __future__ import annotations
@@ -22,6 +38,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from dgsm.data import FUT_LEN, OBS_LEN, Scenes
+
+MODEL_VARIANTS = ("paper", "cv-residual")
+"""``paper``: the reference's Social-STGCNN; ``cv-residual``: residual over constant velocity."""
 
 
 @dataclass(frozen=True)
@@ -46,12 +65,52 @@ class ModelConfig:
     learning_rate: float = 0.001
     batch_size: int = 128
     epochs: int = 250
+    variant: str = "paper"
+    """One of MODEL_VARIANTS; the fields below apply to ``cv-residual`` only."""
+    motion_scale: float = 1.0
+    """Metres per step (0.1 s) that make one unit of the head's motion input: 1 m/step is
+    10 m/s, so highway speeds enter as about 1-3."""
+    head_hidden: int = 128
+    """Width of the per-agent head's two hidden layers."""
+    neighbours: int = 4
+    """Nearest other agents (at the last observed frame) whose offset and relative velocity in
+    the agent's heading frame the head sees; 0 for none."""
+    neighbour_scale: float = 20.0
+    """Metres that make one unit of a neighbour's offset."""
+    position_scale: float = 0.0
+    """Metres that make one unit of the agent's map position (world axes) and heading that the
+    head sees, so it can learn where in a scenario's map motion changes; 0 leaves them out."""
+    frame_steps: int = 4
+    """The heading frame points along the displacement over the last this many steps."""
+    frame_min_distance: float = 0.1
+    """Below this displacement (m) over ``frame_steps`` the agent counts as standing and its
+    frame is the world axes."""
+    distance_weight: float = 1.0
+    """Weight of the mean's distance to the truth (m, averaged like the NLL) in the loss: the
+    NLL alone fits the mean to the easy agents first, whose small sigma weighs them most,
+    and moves the average displacement error away from constant velocity early on."""
+    initial_log_sigma: float = 0.0
+    """log sigma (m) of every future position of an untrained head, along and across."""
 
     def __post_init__(self) -> None:
+        if self.variant not in MODEL_VARIANTS:
+            raise ValueError(
+                f"ModelConfig.variant={self.variant!r} must be one of {', '.join(MODEL_VARIANTS)}"
+            )
         for field in fields(self):
             value = getattr(self, field.name)
+            if field.name in ("variant", "initial_log_sigma"):
+                continue
+            if field.name in ("neighbours", "position_scale"):
+                if value < 0:
+                    raise ValueError(f"ModelConfig.{field.name}={value} must be >= 0")
+                continue
             if not isinstance(value, bool) and value <= 0:
                 raise ValueError(f"ModelConfig.{field.name}={value} must be positive")
+        if self.variant == "cv-residual" and self.frame_steps >= self.obs_len:
+            raise ValueError(
+                f"ModelConfig.frame_steps={self.frame_steps} must be < obs_len={self.obs_len}"
+            )
         if self.kernel_size % 2 != 1:
             raise ValueError(f"ModelConfig.kernel_size={self.kernel_size} must be odd")
         if self.output_size != 5:
@@ -65,11 +124,12 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class Prediction:
-    """Predicted future of every agent: Gaussian per step, mean path and samples, in metres.
+    """Predicted future of every agent: mean path, samples and spread, in metres, world axes.
 
-    ``mean`` [S, A, Tf, 2] and ``samples`` [K, S, A, Tf, 2] are absolute positions; ``mu``,
-    ``sigma`` [S, A, Tf, 2] and ``rho`` [S, A, Tf] describe each step's displacement.
-    Padded agents hold zeros.
+    ``mean`` [S, A, Tf, 2] and ``samples`` [K, S, A, Tf, 2] are absolute positions; ``mu``
+    [S, A, Tf, 2] is the mean path's displacement in each step; ``sigma`` [S, A, Tf, 2] and
+    ``rho`` [S, A, Tf] are the marginal Gaussian of each future position. Padded agents hold
+    zeros.
     """
 
     mean: torch.Tensor
@@ -113,6 +173,70 @@ def model_inputs(scenes: Scenes) -> tuple[torch.Tensor, torch.Tensor]:
     return steps.permute(3, 2, 1, 0).contiguous(), graph_kernel(steps, scenes.mask)
 
 
+def heading_frames(steps: torch.Tensor, config: ModelConfig) -> torch.Tensor:
+    """Unit heading (cos, sin) [S, A, 2] of each agent from observed displacements [S, A, To, 2].
+
+    The heading points along the displacement over the last ``config.frame_steps`` steps; an
+    agent that moved less than ``config.frame_min_distance`` metres (standing, or padding) gets
+    the world axes (1, 0).
+    """
+    recent = steps[:, :, -config.frame_steps :].sum(dim=2)
+    length = torch.linalg.vector_norm(recent, dim=-1, keepdim=True)
+    moving = length >= config.frame_min_distance
+    world = torch.tensor([1.0, 0.0], dtype=steps.dtype, device=steps.device)
+    return torch.where(moving, recent / length.clamp_min(config.frame_min_distance), world)
+
+
+def to_frame(vectors: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
+    """``vectors`` [S, A, T, 2] in world axes expressed in each agent's ``frame`` [S, A, 2]."""
+    c, s = frame[:, :, None, 0], frame[:, :, None, 1]
+    x, y = vectors[..., 0], vectors[..., 1]
+    return torch.stack((c * x + s * y, c * y - s * x), dim=-1)
+
+
+def from_frame(vectors: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
+    """``vectors`` [..., S, A, T, 2] in each agent's ``frame`` [S, A, 2] back in world axes."""
+    c, s = frame[:, :, None, 0], frame[:, :, None, 1]
+    x, y = vectors[..., 0], vectors[..., 1]
+    return torch.stack((c * x - s * y, s * x + c * y), dim=-1)
+
+
+def world_spread(
+    sigma: torch.Tensor, rho: torch.Tensor, frame: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """World-axis sigma [S, A, T, 2] (m) and rho [S, A, T] of Gaussians given in ``frame``."""
+    c, s = frame[:, :, None, 0], frame[:, :, None, 1]
+    a, b = sigma[..., 0], sigma[..., 1]
+    cross = rho * a * b
+    xx = c * c * a * a - 2 * c * s * cross + s * s * b * b
+    yy = s * s * a * a + 2 * c * s * cross + c * c * b * b
+    xy = c * s * (a * a - b * b) + (c * c - s * s) * cross
+    sigma_x, sigma_y = xx.clamp_min(0).sqrt(), yy.clamp_min(0).sqrt()
+    world_rho = (xy / (sigma_x * sigma_y).clamp_min(1e-12)).clamp(-1.0, 1.0)
+    return torch.stack((sigma_x, sigma_y), dim=-1), world_rho
+
+
+def _gaussian_draws(
+    mu: torch.Tensor, sigma: torch.Tensor, rho: torch.Tensor, noise: torch.Tensor
+) -> torch.Tensor:
+    """Draws [K, ..., 2] of bivariate Gaussians from standard normal ``noise`` [K, ..., 2]."""
+    x = mu[..., 0] + sigma[..., 0] * noise[..., 0]
+    across = torch.sqrt(1 - rho * rho) * noise[..., 1]
+    y = mu[..., 1] + sigma[..., 1] * (rho * noise[..., 0] + across)
+    return torch.stack((x, y), dim=-1)
+
+
+def _accumulated_spread(
+    sigma: torch.Tensor, rho: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """sigma [S, A, T, 2] and rho [S, A, T] of the positions reached by summing independent
+    Gaussian steps of spread ``sigma``, ``rho`` (the paper's sampling)."""
+    variance = (sigma * sigma).cumsum(dim=2)
+    covariance = (rho * sigma[..., 0] * sigma[..., 1]).cumsum(dim=2)
+    spread = variance.sqrt()
+    return spread, covariance / (spread[..., 0] * spread[..., 1])
+
+
 def bivariate_nll(params: torch.Tensor, target: torch.Tensor, floor: float) -> torch.Tensor:
     """-log max(p, floor) of ``target`` [..., 2] under raw Gaussian ``params`` [..., 5], [...].
 
@@ -140,15 +264,24 @@ def bivariate_nll(params: torch.Tensor, target: torch.Tensor, floor: float) -> t
 
 
 def scene_nll(
-    params: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, floor: float
+    params: torch.Tensor,
+    target: torch.Tensor,
+    mask: torch.Tensor,
+    floor: float,
+    distance_weight: float = 0.0,
 ) -> torch.Tensor:
-    """Loss per scene [S]: mean of the NLL over steps and present agents of each scene.
+    """Loss per scene [S]: mean over steps and present agents of each scene of the NLL, plus
+    ``distance_weight`` times the distance (m) between the mean and the target.
 
-    ``params`` [S, A, Tf, 5] raw, ``target`` [S, A, Tf, 2] displacements (m), ``mask`` [S, A].
+    ``params`` [S, A, Tf, 5] raw, ``target`` [S, A, Tf, 2] (m), ``mask`` [S, A].
     """
     present = mask.to(params.dtype)
     params = params * present[:, :, None, None]
-    nll = bivariate_nll(params, target, floor).sum(dim=2) * present
+    per_step = bivariate_nll(params, target, floor)
+    if distance_weight:
+        distance = torch.linalg.vector_norm(params[..., :2] - target, dim=-1)
+        per_step = per_step + distance_weight * distance
+    nll = per_step.sum(dim=2) * present
     return nll.sum(dim=1) / (present.sum(dim=1) * target.shape[2])
 
 
@@ -251,6 +384,115 @@ class SceneNorm(nn.Module):
         self.running_var.mul_(decay).add_((unbiased * weights).sum(dim=1))
 
 
+LOG_SIGMA_BOUND = 6.0
+"""|log sigma| of the cv-residual head stays below this (sigma in 2.5 mm .. 400 m)."""
+RAW_RHO_BOUND = 3.0
+"""|raw rho| of the cv-residual head stays below this (|rho| <= tanh 3 = 0.995), so the
+density never degenerates onto a line, where the NLL and its gradient overflow."""
+
+
+def _soft_bound(x: torch.Tensor, bound: torch.Tensor) -> torch.Tensor:
+    """``bound * tanh(x / bound)``: x near zero, smoothly limited to (-bound, bound)."""
+    return bound * torch.tanh(x / bound)
+
+
+class ResidualHead(nn.Module):
+    """Per-agent head of ``cv-residual``: Gaussian of each future position in the heading frame.
+
+    Input per agent: its TXP-CNN features and its observed displacements in its heading frame
+    divided by ``motion_scale``. The mean of the position t steps ahead, relative to the last
+    observed one, is t times the last observed displacement (constant velocity) plus a residual
+    from ``mean``; ``spread`` gives log sigma along and across the heading and the raw rho.
+    Both output layers start with zero weights, so an untrained head predicts constant
+    velocity with sigma exp(initial_log_sigma) and rho 0.
+    """
+
+    def __init__(self, context_size: int, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.steps, self.scale = config.pred_len, config.motion_scale
+        width = config.head_hidden
+        inputs = context_size + 2 * config.obs_len + 5 * config.neighbours
+        inputs += 4 if config.position_scale else 0
+        self.hidden = nn.Sequential(
+            nn.Linear(inputs, width),
+            PReLU(init=config.prelu_init),
+            nn.Linear(width, width),
+            PReLU(init=config.prelu_init),
+        )
+        self.mean = nn.Linear(width, 2 * config.pred_len)
+        self.spread = nn.Linear(width, 3 * config.pred_len)
+        with torch.no_grad():
+            for layer in (self.mean, self.spread):
+                layer.weight.zero_()
+            self.mean.bias.zero_()
+            initial = torch.tensor([config.initial_log_sigma] * 2 + [0.0])
+            self.spread.bias.copy_(initial.repeat(config.pred_len))
+        self.register_buffer("bounds", torch.tensor([LOG_SIGMA_BOUND] * 2 + [RAW_RHO_BOUND]))
+
+    def forward(
+        self,
+        context: torch.Tensor,
+        steps: torch.Tensor,
+        last: torch.Tensor,
+        mask: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """Raw Gaussian parameters [S, A, Tf, 5] of the future positions relative to the last
+        observed one, in the heading frame.
+
+        ``context`` [S, A, F] from the TXP-CNN, ``steps`` [S, A, To, 2] observed displacements
+        (m per step, world axes), ``last`` [S, A, 2] last observed positions (m), ``mask``
+        [S, A] (None: every agent present).
+        """
+        cfg = self.config
+        n_scenes, n_agents = context.shape[:2]
+        frame = heading_frames(steps, cfg)
+        local_steps = to_frame(steps, frame)
+        parts = [context, local_steps.flatten(2) / self.scale]
+        if cfg.neighbours:
+            parts.append(self._neighbours(steps[:, :, -1], last, frame, mask))
+        if cfg.position_scale:
+            parts += [last / cfg.position_scale, frame]
+        h = self.hidden(torch.cat(parts, dim=-1))
+        residual = self.mean(h).view(n_scenes, n_agents, self.steps, 2)
+        ahead = torch.arange(1, self.steps + 1, dtype=h.dtype, device=h.device)[:, None]
+        mu = local_steps[:, :, -1:] * ahead + residual
+        spread = self.spread(h).view(n_scenes, n_agents, self.steps, 3)
+        return torch.cat([mu, _soft_bound(spread, self.bounds)], dim=-1)
+
+    def _neighbours(
+        self, velocity: torch.Tensor, last: torch.Tensor, frame: torch.Tensor, mask
+    ) -> torch.Tensor:
+        """[S, A, 5 K]: offset / neighbour_scale, relative velocity / motion_scale (heading
+        frame) and a presence flag of each agent's K nearest present others, nearest first."""
+        cfg = self.config
+        n_scenes, n_agents = last.shape[:2]
+        present = (
+            torch.ones(n_scenes, n_agents, dtype=torch.bool, device=last.device)
+            if mask is None
+            else mask
+        )
+        gap = torch.cdist(last, last)
+        other = present[:, None, :] & ~torch.eye(n_agents, dtype=torch.bool, device=last.device)
+        gap = torch.where(other, gap, math.inf)
+        k = min(cfg.neighbours, n_agents)
+        distance, index = gap.topk(k, dim=-1, largest=False)
+        found = torch.isfinite(distance)
+        gather = index[..., None].expand(-1, -1, -1, 2)
+        offset = last[:, None].expand(-1, n_agents, -1, -1).gather(2, gather) - last[:, :, None]
+        relative = velocity[:, None].expand(-1, n_agents, -1, -1).gather(2, gather)
+        relative = relative - velocity[:, :, None]
+        local = to_frame(torch.cat([offset, relative], dim=2), frame)
+        offset, relative = local[:, :, :k], local[:, :, k:]
+        flag = found.to(last.dtype)[..., None]
+        features = torch.cat(
+            [offset / cfg.neighbour_scale * flag, relative / self.scale * flag, flag], dim=-1
+        )
+        if k < cfg.neighbours:
+            features = F.pad(features, (0, 0, 0, cfg.neighbours - k))
+        return features.flatten(2)
+
+
 def _channel_linear(x: torch.Tensor, layer: nn.Linear) -> torch.Tensor:
     """``layer`` applied to the channel axis (first) of ``x`` [C, ...]."""
     out = torch.addmm(layer.bias[:, None], layer.weight, x.reshape(x.shape[0], -1))
@@ -346,26 +588,39 @@ class SocialSTGCNN(nn.Module):
                 for i in range(cfg.n_txpcnn)
             )
             self.txp_prelus = nn.ModuleList(PReLU(init=cfg.prelu_init) for _ in range(cfg.n_txpcnn))
-            self.txp_output = nn.Conv2d(
-                cfg.pred_len, cfg.pred_len, cfg.kernel_size, padding=padding
-            )
+            self.txp_output = None
+            self.head = None
+            if cfg.variant == "paper":
+                self.txp_output = nn.Conv2d(
+                    cfg.pred_len, cfg.pred_len, cfg.kernel_size, padding=padding
+                )
+            else:
+                self.head = ResidualHead(cfg.pred_len * cfg.output_size, cfg)
         for conv in (*self.txpcnns, self.txp_output):
-            conv.to(memory_format=torch.channels_last)
+            if conv is not None:
+                conv.to(memory_format=torch.channels_last)
         self.to(device)
 
     @property
     def device(self) -> torch.device:
         """The device the parameters live on."""
-        return self.txp_output.weight.device
+        return self.txpcnns[0].weight.device
 
     def forward(
-        self, features: torch.Tensor, kernel: torch.Tensor, mask: torch.Tensor | None = None
+        self,
+        features: torch.Tensor,
+        kernel: torch.Tensor,
+        mask: torch.Tensor | None = None,
+        last_positions: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Raw Gaussian parameters [S, A, Tf, 5] of each agent's future step displacements.
 
         ``features`` [2, To, A, S] and ``kernel`` [To, A, A, S] from ``model_inputs``, ``mask``
         [S, A] bool. With ``mask=None`` the input must be one unpadded scene, run with torch's
-        BatchNorm exactly as the reference does.
+        BatchNorm exactly as the reference does. ``paper`` gives them in world axes;
+        ``cv-residual`` (which needs ``last_positions`` [S, A, 2], the last observed positions
+        in m) gives each future position relative to the last observed one, in each agent's
+        heading frame (``output_frame``).
         """
         n_scenes, n_agents = features.shape[-1], features.shape[-2]
         if mask is None:
@@ -390,23 +645,39 @@ class SocialSTGCNN(nn.Module):
         x = _masked(self.txp_prelus[0](self.txpcnns[0](x)), txp_mask)
         for conv, prelu in zip(self.txpcnns[1:], self.txp_prelus[1:], strict=True):
             x = _masked(prelu(conv(x)) + x, txp_mask)
-        return self.txp_output(x).permute(0, 3, 1, 2)
+        if self.head is None:
+            return self.txp_output(x).permute(0, 3, 1, 2)
+        context = x.permute(0, 3, 1, 2).reshape(n_scenes, n_agents, -1)
+        if last_positions is None:
+            raise ValueError("SocialSTGCNN.forward: cv-residual needs last_positions")
+        return self.head(context, features.permute(3, 2, 1, 0), last_positions, mask)
 
     def gaussian(self, scenes: Scenes) -> torch.Tensor:
-        """Raw Gaussian parameters [S, A, Tf, 5] for every agent and future step of ``scenes``."""
+        """Raw Gaussian parameters [S, A, Tf, 5] for every agent and future step of ``scenes``,
+        in the axes ``output_frame`` gives."""
         self._check_lengths(scenes)
         scenes = scenes.to(self.device)
         features, kernel = model_inputs(scenes)
-        return self(features, kernel, scenes.mask)
+        return self(features, kernel, scenes.mask, scenes.obs[:, :, -1])
+
+    def output_frame(self, scenes: Scenes) -> torch.Tensor | None:
+        """Each agent's heading frame [S, A, 2] the Gaussian is given in; None for world axes."""
+        if self.head is None:
+            return None
+        return heading_frames(observed_displacements(scenes.to(self.device)), self.config)
 
     def scene_losses(self, scenes: Scenes) -> torch.Tensor:
-        """Loss per scene [S]: NLL averaged over its future steps and present agents."""
+        """Loss per scene [S]: NLL averaged over its future steps and present agents, of each
+        step's displacement (``paper``) or each future position (``cv-residual``)."""
         scenes = scenes.to(self.device)
+        frame = self.output_frame(scenes)
+        if frame is None:
+            target = future_displacements(scenes)
+        else:
+            target = to_frame(scenes.fut - scenes.obs[:, :, -1:], frame)
+        weight = 0.0 if frame is None else self.config.distance_weight
         return scene_nll(
-            self.gaussian(scenes),
-            future_displacements(scenes),
-            scenes.mask,
-            self.config.probability_floor,
+            self.gaussian(scenes), target, scenes.mask, self.config.probability_floor, weight
         )
 
     def loss(self, scenes: Scenes) -> torch.Tensor:
@@ -442,16 +713,24 @@ class SocialSTGCNN(nn.Module):
         last = scenes.obs[:, :, -1:]
         if generator is None:
             generator = torch.Generator(device=self.device).manual_seed(seed)
-        noise = torch.randn((k, *mu.shape), generator=generator, device=self.device, dtype=mu.dtype)
-        step_x = mu[..., 0] + sigma[..., 0] * noise[..., 0]
-        step_y = mu[..., 1] + sigma[..., 1] * (
-            rho * noise[..., 0] + torch.sqrt(1 - rho * rho) * noise[..., 1]
-        )
-        steps = torch.stack((step_x, step_y), dim=-1)
+        frame = self.output_frame(scenes)
+        if frame is None:
+            shape = (k, *mu.shape)
+            noise = torch.randn(shape, generator=generator, device=self.device, dtype=mu.dtype)
+            offsets = mu.cumsum(dim=2)
+            sample_offsets = _gaussian_draws(mu, sigma, rho, noise).cumsum(dim=3)
+            sigma, rho = _accumulated_spread(sigma, rho)
+        else:
+            shape = (k, *mu.shape[:2], 1, 2)
+            noise = torch.randn(shape, generator=generator, device=self.device, dtype=mu.dtype)
+            offsets = from_frame(mu, frame)
+            sample_offsets = from_frame(_gaussian_draws(mu, sigma, rho, noise), frame)
+            sigma, rho = world_spread(sigma, rho, frame)
+        mean = last + offsets
         return Prediction(
-            mean=(last + mu.cumsum(dim=2)) * present,
-            samples=(last + steps.cumsum(dim=3)) * present,
-            mu=mu * present,
+            mean=mean * present,
+            samples=(last + sample_offsets) * present,
+            mu=torch.diff(mean, dim=2, prepend=last) * present,
             sigma=sigma * present,
             rho=rho * present[..., 0],
         )

@@ -5,8 +5,15 @@ Differences from the offline runner, on purpose:
 - memory is allocated at each scenario's start with the equal-split fallback (the new scenario
   has no cases yet) and re-allocated from the measured weighted CKLD every
   ``reallocate_every`` new windows once the scenario holds ``min_cases`` divergence cases;
+  past scenarios' MDNs are cached and refitted only if they change;
+- the divergence cases come from the traffic (``add_traffic``): every tick, every agent the
+  simulation runs whose last window is complete is a case, not only the few the ego perceives
+  and predicts (2-4 per tick in the demo's scenarios, which would need 25-50 simulated minutes
+  per scenario to reach the paper's 6,000 cases); a seeded reservoir keeps ``max_cases``;
 - a constrained step uses a seeded minibatch of ``memory_batch`` samples of each past
   scenario's allocated memory (not the whole memory) so a step costs the same at any M_cl;
+- Joint keeps every ended scenario's training windows (all visits, at most ``recent_windows``
+  per scenario) and adds ``memory_batch`` of each past scenario's to every step's minibatch;
 - forgetting is tested on held-out windows (a bounded seeded reservoir per scenario).
 """
 
@@ -14,6 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import torch
@@ -25,11 +33,12 @@ from dgsm.memory import DgsmError
 from dgsm.metrics import EvalConfig, evaluate
 from dgsm.model import ModelConfig, Prediction, SocialSTGCNN
 from dgsm.repository import ScenarioRepository
-from dgsm.strategies import StepContext, make_strategy
+from dgsm.strategies import StepContext, concat_scenes, make_strategy
 from dgsm.trainer import (
     MemoryPlan,
     TrainConfig,
     derived_seed,
+    load_model_weights,
     make_optimizer,
     optimizer_step,
     plan_memory,
@@ -62,6 +71,20 @@ class OnlineConfig:
         ):
             if getattr(self, name) < 1:
                 raise DgsmError(f"online option {name.replace('_', '-')} must be at least 1")
+
+
+ONLINE_TRAINING = TrainConfig(
+    epochs=1,
+    learning_rate=0.001,
+    optimizer="adam",
+    clip_norm=1.0,
+    model="cv-residual",
+)
+"""The learner's defaults online (``simloop run``, ``demo``, ``stress``), where they differ
+from the paper's offline ones: a model that starts at constant velocity, and Adam, whose
+per-parameter step sizes move the mean residual within a few hundred steps where SGD (at 0.05
+with the gradient clipped to 1, or 0.5) stayed at constant velocity; ``ProjectedAdam``
+projects Adam's own step, so GEM's guarantee holds for the step taken."""
 
 
 class _WindowBuffer:
@@ -106,6 +129,34 @@ class _WindowBuffer:
         return self.positions[:n], self.mask[:n]
 
 
+class _CaseReservoir:
+    """A seeded uniform reservoir of at most ``capacity`` divergence cases (rows)."""
+
+    def __init__(self, capacity: int, condition_size: int, future_size: int, seed: int):
+        self.condition = np.zeros((capacity, condition_size), dtype=np.float32)
+        self.future = np.zeros((capacity, future_size), dtype=np.float32)
+        self.seen = 0
+        self.rng = np.random.default_rng(seed)
+
+    def clear(self) -> None:
+        """Forget every case."""
+        self.seen = 0
+
+    def add(self, cases: div.DivergenceCases) -> None:
+        """Offer every case; each of the ``seen`` so far stays with the same probability."""
+        capacity = len(self.condition)
+        for condition, future in zip(cases.condition.numpy(), cases.future.numpy(), strict=True):
+            slot = self.seen if self.seen < capacity else int(self.rng.integers(self.seen + 1))
+            self.seen += 1
+            if slot < capacity:
+                self.condition[slot], self.future[slot] = condition, future
+
+    def cases(self) -> div.DivergenceCases:
+        """The kept cases."""
+        n = min(self.seen, len(self.condition))
+        return div.DivergenceCases(self.condition[:n].copy(), self.future[:n].copy())
+
+
 class OnlineLearner:
     """Model, strategy, repository and buffers of one online run (see the module docstring)."""
 
@@ -123,9 +174,16 @@ class OnlineLearner:
         self.strategy = make_strategy(cfg.strategy)
         torch.manual_seed(derived_seed(cfg.seed, 0))
         self.model = SocialSTGCNN(
-            ModelConfig(obs_len=obs_len, pred_len=fut_len, learning_rate=cfg.learning_rate),
+            ModelConfig(
+                obs_len=obs_len,
+                pred_len=fut_len,
+                learning_rate=cfg.learning_rate,
+                variant=cfg.model,
+            ),
             device=cfg.device,
         )
+        if cfg.init_from:
+            load_model_weights(cfg.init_from, self.model)
         self.optimizer = make_optimizer(cfg, self.model)
         self.repository = ScenarioRepository(cfg.memory, derived_seed(cfg.seed, 1))
         self.div_cfg = div.DivergenceConfig(
@@ -142,6 +200,12 @@ class OnlineLearner:
             online.recent_windows, online.max_agents, self.frames, 0, reservoir=False
         )
         self.holdout: dict[str, _WindowBuffer] = {}
+        self.traffic = _CaseReservoir(
+            self.div_cfg.max_cases,
+            self.div_cfg.condition_size,
+            self.div_cfg.future_size,
+            derived_seed(cfg.seed, 12),
+        )
         self.windows_since_plan = 0
         self.train_steps = 0
         self.skipped_steps = 0
@@ -158,6 +222,7 @@ class OnlineLearner:
         self.scenario_index += 1
         self.current = name
         self.recent.clear()
+        self.traffic.clear()
         if name not in self.holdout:
             self.holdout[name] = _WindowBuffer(
                 self.online.holdout_windows,
@@ -169,7 +234,8 @@ class OnlineLearner:
         self._replan(measure=False)
 
     def end_scenario(self) -> None:
-        """Store the current scenario's training windows and cases in the repository."""
+        """Store the current scenario's training windows and cases in the repository (and,
+        for Joint, keep its training windows whole)."""
         if self.current is None or len(self.recent) == 0:
             return
         positions, mask = self.recent.arrays()
@@ -178,16 +244,52 @@ class OnlineLearner:
             "fut": positions[:, :, self.obs_len :],
             "mask": mask,
         }
-        cases = div.build_cases(positions, mask, self.div_cfg).as_arrays()
-        self.repository.add(self.current, samples, cases)
+        self.repository.add(self.current, samples, self._current_cases().as_arrays())
+        if self.strategy.trains_on_past:
+            self._keep_training_windows(_scenes(positions, mask, self.obs_len, self.cfg.device))
         self.recent.clear()
 
+    @cached_property
+    def estimates(self) -> div.EstimateCache:
+        """Fitted MDNs of the past scenarios: a re-measurement refits only changed cases."""
+        return div.EstimateCache(derived_seed(self.cfg.seed, 8))
+
+    @cached_property
+    def past_training(self) -> dict[str, Scenes]:
+        """Joint only: every ended scenario's training windows, all visits, by name."""
+        return {}
+
+    def _keep_training_windows(self, scenes: Scenes) -> None:
+        """Add the ended visit's windows to its scenario's; a seeded uniform subset of at most
+        ``recent_windows`` windows when its visits hold more."""
+        earlier = self.past_training.get(self.current)
+        if earlier is not None:
+            scenes = concat_scenes([earlier, scenes])
+        bound = self.online.recent_windows
+        if len(scenes) > bound:
+            rng = np.random.default_rng(derived_seed(self.cfg.seed, 11, self.scenario_index))
+            pick = torch.from_numpy(np.sort(rng.choice(len(scenes), bound, replace=False)))
+            scenes = scenes[pick].trimmed()
+        self.past_training[self.current] = scenes
+
+    def _past_training_minibatches(self) -> list[Scenes]:
+        """A seeded minibatch of ``memory_batch`` kept training windows of each past scenario
+        (Joint only: no other strategy keeps any)."""
+        return [self._minibatch(scenes) for scenes in self.past_training.values()]
+
     def _current_cases(self) -> div.DivergenceCases:
-        positions, mask = self.recent.arrays()
-        if len(positions) == 0:
-            size = (0, self.div_cfg.condition_size), (0, self.div_cfg.future_size)
-            return div.DivergenceCases(torch.zeros(size[0]), torch.zeros(size[1]))
-        return div.build_cases(positions, mask, self.div_cfg)
+        """The current scenario's divergence cases (a seeded reservoir of ``max_cases``)."""
+        return self.traffic.cases()
+
+    def add_traffic(self, positions: np.ndarray) -> None:
+        """Divergence cases of one tick: one per agent of the traffic [n, T, 2] complete over a
+        window ending now, each with its nearest among them. Only strategies that measure the
+        divergence keep them."""
+        if not self.strategy.uses_divergence or len(positions) == 0:
+            return
+        mask = np.ones((1, len(positions)), dtype=bool)
+        self.traffic.add(div.build_cases(positions[None], mask, self.div_cfg))
+        self._reallocate_when_due()
 
     def _replan(self, measure: bool) -> None:
         """Allocate memory to the past scenarios; measure divergence only when asked."""
@@ -201,6 +303,7 @@ class OnlineLearner:
             self.div_cfg,
             derived_seed(self.cfg.seed, 2, self.scenario_index, seen),
             self.log,
+            self.estimates,
         )
         self.memories = [
             _scenes(*_window_arrays(self.repository.memory(r, m)), self.obs_len, self.cfg.device)
@@ -216,12 +319,16 @@ class OnlineLearner:
             return
         self.recent.add(positions, mask)
         self.windows_since_plan += 1
-        enough = len(self.recent) >= self.cfg.min_cases
+        self._reallocate_when_due()
+
+    def _reallocate_when_due(self) -> None:
+        """Measure the divergence and re-allocate memory once ``reallocate_every`` training
+        windows have arrived since the last plan and the scenario holds ``min_cases`` cases."""
         if (
             self.strategy.uses_divergence
             and self.plan.past
-            and enough
             and self.windows_since_plan >= self.online.reallocate_every
+            and self.traffic.seen >= self.cfg.min_cases
         ):
             self._replan(measure=True)
             if not self.plan.fallback:
@@ -237,7 +344,7 @@ class OnlineLearner:
         ).numpy()
         batch = _scenes(positions[pick], mask[pick], self.obs_len, self.cfg.device)
         memories = [self._minibatch(m) for m in self.memories]
-        past_train = memories if self.strategy.name == "joint" else []
+        past_train = self._past_training_minibatches()
         batch = self.strategy.training_set(batch, past_train)
         ctx = StepContext(memories, self.gem, self.counters, self.generator, len(batch))
         self.model.train()
@@ -249,7 +356,7 @@ class OnlineLearner:
         if not torch.isfinite(loss) or not grads_ok:
             self.skipped_steps += 1
             return None
-        optimizer_step(self.cfg, self.model, self.optimizer)
+        optimizer_step(self.cfg, self.model, self.optimizer, ctx)
         self.train_steps += 1
         self.last_loss = float(loss.detach())
         return self.last_loss
@@ -270,9 +377,10 @@ class OnlineLearner:
         )
         return self.model.predict(scenes, k=0)
 
-    def evaluate_holdout(self, seed: int) -> dict[str, float]:
-        """ADE (m) of the mean prediction on every scenario's held-out windows seen so far."""
-        result = {}
+    def evaluate_holdout(self, seed: int) -> dict[str, dict[str, float]]:
+        """Held-out ADE (m) of the mean prediction (``ade``) and of constant velocity
+        (``cv_ade``) on every scenario's held-out windows seen so far: figure -> scenario -> m."""
+        result: dict[str, dict[str, float]] = {"ade": {}, "cv_ade": {}}
         for name, buffer in self.holdout.items():
             if len(buffer) == 0:
                 continue
@@ -282,7 +390,8 @@ class OnlineLearner:
                 _scenes(positions, mask, self.obs_len, self.cfg.device),
                 EvalConfig(n_samples=self.online.eval_samples, seed=seed),
             )
-            result[name] = round(float(scores["ade"]), 4)
+            for key, by_scenario in result.items():
+                by_scenario[name] = round(float(scores[key]), 4)
         return result
 
     def memory_per_past(self) -> dict[str, int]:
@@ -303,6 +412,7 @@ class OnlineLearner:
         """Model and repository state for a checkpoint."""
         return {
             "model": {k: v.detach().cpu() for k, v in self.model.state_dict().items()},
+            "variant": self.model.config.variant,
             "repository": self.repository.state_dict(),
             "current": self.current,
         }

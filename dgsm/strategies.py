@@ -14,6 +14,7 @@ import torch
 
 from dgsm.data import Scenes
 from dgsm.gem import (
+    Constrain,
     GemConfig,
     ProjectionCounters,
     agem_project,
@@ -51,6 +52,9 @@ class StepContext:
     counters: ProjectionCounters
     generator: torch.Generator
     batch_size: int
+    constrain: Constrain | None = None
+    """Set by a projecting strategy's ``backward``: the same projection for the optimiser's
+    final update direction (``ProjectedAdam``), against this step's past gradients."""
 
 
 @dataclass
@@ -60,6 +64,8 @@ class Strategy:
     name: str = "vanilla"
     uses_memory: bool = False
     uses_divergence: bool = False
+    trains_on_past: bool = False
+    """True when ``training_set`` takes the past scenarios' full training sets (joint)."""
     notes: list[str] = field(default_factory=list)
 
     def allocate(self, n_past: int, m_cl: int, weighted_ckld: Sequence[float] | None) -> list[int]:
@@ -82,6 +88,7 @@ class Joint(Strategy):
     """Joint training: every seen scenario's full training set (an upper bound, no memory limit)."""
 
     name: str = "joint"
+    trains_on_past: bool = True
 
     def training_set(self, current: Scenes, past_train: Sequence[Scenes]) -> Scenes:
         """All training samples of every scenario seen so far."""
@@ -131,6 +138,7 @@ class AGem(Replay):
         if torch.dot(g, past[0]) < 0:
             ctx.counters.projections += 1
             write_flat_gradient(params, agem_project(g, past))
+        ctx.constrain = lambda direction: agem_project(direction, past)
         return loss
 
 
@@ -154,6 +162,9 @@ class Gsm(Replay):
         )
         if projected is not g:
             write_flat_gradient(params, projected)
+        ctx.constrain = lambda direction: project_gradient(
+            direction, past, ctx.gem.margin, ctx.gem.eps, ctx.gem.solver
+        )
         return loss
 
 

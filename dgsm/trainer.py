@@ -26,10 +26,10 @@ import torch
 
 from dgsm import divergence as div
 from dgsm.data import Scenes
-from dgsm.gem import GemConfig, ProjectionCounters
+from dgsm.gem import GemConfig, ProjectedAdam, ProjectionCounters
 from dgsm.memory import DgsmError
 from dgsm.metrics import EvalConfig, evaluate
-from dgsm.model import ModelConfig, SocialSTGCNN
+from dgsm.model import MODEL_VARIANTS, ModelConfig, SocialSTGCNN
 from dgsm.repository import ScenarioRepository
 from dgsm.strategies import StepContext, Strategy, make_strategy
 
@@ -41,6 +41,9 @@ class TrainConfig:
     """Every tunable of a continual run; defaults are the paper's where it gives one."""
 
     strategy: str = "dgsm"
+    model: str = "paper"
+    """Base model variant (``dgsm.model.MODEL_VARIANTS``): the paper's Social-STGCNN, or
+    ``cv-residual``, a residual over constant velocity."""
     epochs: int = 250
     batch_size: int = 128
     learning_rate: float = 0.001
@@ -60,9 +63,14 @@ class TrainConfig:
     margin: float = GemConfig.margin
     eps: float = GemConfig.eps
     divergence: dict = field(default_factory=dict)
+    init_from: str | None = None
+    """A checkpoint.pt of ``simloop train`` or ``simloop run`` whose model weights the run
+    starts from (None: a fresh seeded model)."""
 
     def __post_init__(self) -> None:
         make_strategy(self.strategy)
+        if self.model not in MODEL_VARIANTS:
+            raise DgsmError(f"option model {self.model!r} not one of {', '.join(MODEL_VARIANTS)}")
         for name in ("epochs", "batch_size", "memory", "memory_cl", "k_samples", "eval_batch"):
             if getattr(self, name) < 1:
                 raise DgsmError(f"option {name.replace('_', '-')} must be at least 1")
@@ -79,17 +87,26 @@ class TrainConfig:
         GemConfig(self.margin, self.eps, self.solver)
 
 
-OPTIMIZERS = {"sgd": torch.optim.SGD, "adam": torch.optim.Adam}
-"""The paper trains with SGD. Adam is offered for offline runs; with GEM-style constraints
-prefer SGD: Adam's moments move the step away from the projected gradient."""
+OPTIMIZERS = {"sgd": torch.optim.SGD, "adam": ProjectedAdam}
+"""The paper trains with SGD, whose step is the projected gradient itself. Adam rescales and
+averages gradients, so its step is projected again (``ProjectedAdam``): both keep GEM's and
+A-GEM's constraints for the step actually taken."""
 
 
-def optimizer_step(cfg: TrainConfig, model: torch.nn.Module, optimizer) -> None:
-    """Clip the (projected) gradient's norm when configured, then step; clipping keeps its
-    direction, so the projection's constraints still hold."""
+def optimizer_step(
+    cfg: TrainConfig, model: torch.nn.Module, optimizer, ctx: StepContext | None = None
+) -> None:
+    """Clip the (projected) gradient's norm when configured, then step under the constraints
+    the strategy left in ``ctx`` (consumed); clipping keeps the direction, so they still hold."""
     if cfg.clip_norm is not None:
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip_norm)
-    optimizer.step()
+    constrain = None
+    if ctx is not None:
+        constrain, ctx.constrain = ctx.constrain, None
+    if isinstance(optimizer, ProjectedAdam):
+        optimizer.step(constrain)
+    else:
+        optimizer.step()
 
 
 def make_optimizer(cfg: TrainConfig, model: torch.nn.Module) -> torch.optim.Optimizer:
@@ -201,6 +218,34 @@ def load_checkpoint(out: Path, names: Sequence[str], cfg: TrainConfig) -> RunSta
     return state
 
 
+def load_model_weights(path: str | Path, model: SocialSTGCNN) -> None:
+    """Load the model weights of a train or run checkpoint into ``model``; DgsmError naming
+    the file when it is missing, unreadable, of another variant or of other shapes."""
+    where = f"--init-from {path}"
+    try:
+        raw = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise DgsmError(f"{where}: no such file") from None
+    except Exception as exc:  # noqa: BLE001 - any unreadable file is the same user error
+        raise DgsmError(f"{where}: not a checkpoint ({type(exc).__name__})") from None
+    if not isinstance(raw, dict) or not isinstance(raw.get("model"), dict):
+        raise DgsmError(f"{where}: holds no model weights")
+    results = raw.get("results")
+    config = results.get("config", {}) if isinstance(results, dict) else {}
+    variant = raw.get("variant", config.get("model", "paper"))
+    if variant != model.config.variant:
+        raise DgsmError(
+            f"{where}: weights of the {variant} model; this run uses {model.config.variant} "
+            f"(pass --model {variant})"
+        )
+    try:
+        model.load_state_dict(raw["model"])
+    except RuntimeError:
+        raise DgsmError(
+            f"{where}: weights do not fit the model (other observed/future frames?)"
+        ) from None
+
+
 def _check_scenarios(scenarios: Sequence[ScenarioData], cfg: TrainConfig) -> None:
     """A clear error before any training for empty or too-small scenarios."""
     if not scenarios:
@@ -229,6 +274,7 @@ class ContinualRunner:
         self.cfg = cfg
         first = scenarios[0].train
         self.model_config = model_config or ModelConfig(
+            variant=cfg.model,
             obs_len=first.obs_len,
             pred_len=first.fut_len,
             learning_rate=cfg.learning_rate,
@@ -245,6 +291,7 @@ class ContinualRunner:
         self.log = log or (lambda message: None)
         self.epoch_progress = epoch_progress
         self.names = list(dict.fromkeys(s.name for s in scenarios))
+        self.estimates = div.EstimateCache(derived_seed(cfg.seed, 8))
         self.width = max(
             max(getattr(s, split).obs.shape[1] for split in ("train", "val", "test"))
             for s in scenarios
@@ -262,6 +309,8 @@ class ContinualRunner:
         torch.manual_seed(derived_seed(self.cfg.seed, 0))
         model = SocialSTGCNN(self.model_config, device=self.cfg.device)
         repository = ScenarioRepository(self.cfg.memory, derived_seed(self.cfg.seed, 1))
+        if self.cfg.init_from and not state.done:
+            load_model_weights(self.cfg.init_from, model)
         if state.done:
             model.load_state_dict(state.model)
             repository = ScenarioRepository.from_state_dict(state.repository)
@@ -282,7 +331,9 @@ class ContinualRunner:
         cfg = self.cfg
         arrays = _scene_arrays(data.train, self.width)
         positions = np.concatenate([arrays["obs"], arrays["fut"]], axis=2)
-        cases = div.build_cases(positions, arrays["mask"], self.div_cfg).as_arrays()
+        cases = div.build_cases(
+            positions, arrays["mask"], self.div_cfg, derived_seed(cfg.seed, 10, c)
+        ).as_arrays()
         repository.add(data.name, arrays, cases)
         slot = repository.index(data.name)
         plan = plan_memory(
@@ -294,6 +345,7 @@ class ContinualRunner:
             self.div_cfg,
             derived_seed(cfg.seed, 2, c),
             self.log,
+            self.estimates,
         )
         past, allocation = plan.past, plan.allocation
         if plan.to_past:
@@ -309,7 +361,11 @@ class ContinualRunner:
             if m > 0
         ]
         results["memory_samples_used"][c] = int(sum(allocation))
-        past_train = [_scenes_of(repository.samples(r), cfg.device) for r in past]
+        past_train = (
+            [self.scenarios[j].train.to(cfg.device) for j in range(c)]
+            if self.strategy.trains_on_past
+            else []
+        )
         train_set = self.strategy.training_set(data.train.to(cfg.device), past_train)
         self.log(
             f"[{c + 1}/{len(self.scenarios)}] {data.name}: {len(train_set)} training samples, "
@@ -382,6 +438,7 @@ class ContinualRunner:
                     p.grad is None or torch.isfinite(p.grad).all() for p in model.parameters()
                 )
                 if not torch.isfinite(loss) or not grads_ok:
+                    ctx.constrain = None
                     results["skipped_steps"] += 1
                     bad_run += 1
                     if bad_run >= cfg.max_bad_steps:
@@ -391,7 +448,7 @@ class ContinualRunner:
                         )
                     continue
                 bad_run = 0
-                optimizer_step(cfg, model, optimizer)
+                optimizer_step(cfg, model, optimizer, ctx)
             val_loss = _mean_loss(model, val, cfg.eval_batch)
             if val_loss < best_loss:
                 best_loss, best_epoch = val_loss, epoch + 1
@@ -431,11 +488,16 @@ def plan_memory(
     div_cfg: div.DivergenceConfig,
     seed: int,
     log: Log | None = None,
+    estimates: div.EstimateCache | None = None,
 ) -> MemoryPlan:
     """Measure divergence (D-GSM) and allocate memory to every stored scenario but ``current``.
 
     Without ``current_cases`` nothing is measured and D-GSM takes its equal-split fallback.
+    Past scenarios' MDNs come from ``estimates`` (a fresh cache when None: the same result,
+    since an estimate's seed derives from its cases), so only changed cases are refitted.
     """
+    if estimates is None:
+        estimates = div.EstimateCache(derived_seed(cfg.seed, 8))
     log = log or (lambda message: None)
     past = [r for r, name in enumerate(repository.names) if name != current]
     plan = MemoryPlan(past, [], fallback=bool(past) and strategy.uses_divergence)
@@ -445,7 +507,12 @@ def plan_memory(
             warnings.simplefilter("always", div.DivergenceWarning)
             report = div.measure_divergence(
                 current_cases,
-                [div.DivergenceCases(**repository.cases(r)) for r in past],
+                [
+                    estimates.estimate(
+                        repository.names[r], div.DivergenceCases(**repository.cases(r)), div_cfg
+                    )
+                    for r in past
+                ],
                 div_cfg,
                 seed,
             )

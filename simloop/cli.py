@@ -14,7 +14,8 @@ import torch
 
 from dgsm.divergence import DivergenceConfig, DivergenceWarning
 from dgsm.memory import DgsmError
-from dgsm.online import OnlineConfig
+from dgsm.model import MODEL_VARIANTS
+from dgsm.online import ONLINE_TRAINING, OnlineConfig
 from dgsm.strategies import STRATEGIES, make_strategy
 from dgsm.trainer import OPTIMIZERS, TrainConfig
 from scenarios.errors import ScenarioError
@@ -100,12 +101,30 @@ def _add_data_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
+def _add_model_option(parser: argparse.ArgumentParser, default: str) -> None:
+    """``--model`` (the base model variant) and ``--init-from`` (its starting weights)."""
+    parser.add_argument(
+        "--model",
+        choices=MODEL_VARIANTS,
+        default=default,
+        help="base model: paper (the paper's Social-STGCNN) or cv-residual (a residual over "
+        f"constant velocity that starts at it; default {default})",
+    )
+    parser.add_argument(
+        "--init-from",
+        type=Path,
+        metavar="CHECKPOINT",
+        help="start from the model weights of a `simloop train` or `simloop run` checkpoint.pt",
+    )
+
+
 def _add_train_options(parser: argparse.ArgumentParser, strategy: bool = True) -> None:
     """Options of the learner (paper defaults)."""
     if strategy:
         parser.add_argument(
             "--strategy", default="dgsm", help=f"one of {', '.join(STRATEGIES)} (default dgsm)"
         )
+    _add_model_option(parser, TrainConfig.model)
     parser.add_argument("--epochs", type=_positive_int, default=250, help="epochs per scenario")
     parser.add_argument("--batch-size", type=_positive_int, default=128, help="scenes per step")
     parser.add_argument("--lr", type=float, default=0.001, help="learning rate")
@@ -150,17 +169,38 @@ def _add_run_options(parser: argparse.ArgumentParser, default_out: Path | None) 
         help="simulated seconds in each scenario",
     )
     parser.add_argument("--strategy", default="dgsm", help=f"one of {', '.join(STRATEGIES)}")
-    parser.add_argument("--train-every", type=_positive_int, default=5, help="ticks per step")
-    parser.add_argument("--batch-size", type=_positive_int, default=32, help="scenes per step")
+    _add_model_option(parser, ONLINE_TRAINING.model)
+    parser.add_argument(
+        "--train-every",
+        type=_positive_int,
+        default=LoopConfig.train_every,
+        help=f"ticks per optimiser step (default {LoopConfig.train_every})",
+    )
+    parser.add_argument(
+        "--batch-size",
+        type=_positive_int,
+        default=OnlineConfig.batch_size,
+        help=f"scenes per step (default {OnlineConfig.batch_size})",
+    )
     parser.add_argument(
         "--lr",
         type=float,
-        default=0.05,
-        help="SGD learning rate (default 0.05 with --clip-norm 1: online learning has hundreds "
-        "of steps, not the paper's thousands at 0.001)",
+        default=ONLINE_TRAINING.learning_rate,
+        help=f"learning rate (default {ONLINE_TRAINING.learning_rate}: online learning has "
+        "hundreds of steps, not the paper's thousands at 0.001)",
     )
-    parser.add_argument("--clip-norm", type=float, default=1.0, help="gradient norm limit")
-    parser.add_argument("--optimizer", choices=sorted(OPTIMIZERS), default="sgd", help="sgd|adam")
+    parser.add_argument(
+        "--clip-norm",
+        type=float,
+        default=ONLINE_TRAINING.clip_norm,
+        help=f"gradient norm limit (default {ONLINE_TRAINING.clip_norm})",
+    )
+    parser.add_argument(
+        "--optimizer",
+        choices=sorted(OPTIMIZERS),
+        default=ONLINE_TRAINING.optimizer,
+        help=f"sgd or adam (default {ONLINE_TRAINING.optimizer})",
+    )
     parser.add_argument(
         "--perception-radius", type=float, default=50.0, help="metres around the ego"
     )
@@ -178,7 +218,13 @@ def _add_run_options(parser: argparse.ArgumentParser, default_out: Path | None) 
         default=DEMO["reallocate_every"] if demo else 500,
         help="new windows between divergence re-measurements",
     )
-    parser.add_argument("--eval-every", type=_positive_int, default=100, help="ticks per test")
+    parser.add_argument(
+        "--eval-every",
+        type=_positive_int,
+        default=LoopConfig.eval_every,
+        help="ticks between held-out tests, also at each scenario's end "
+        f"(default {LoopConfig.eval_every})",
+    )
     parser.add_argument("--mdn-epochs", type=_positive_int, default=60, help="MDN epochs")
     parser.add_argument("--solver", default="daqp", help="QP solver: daqp or quadprog")
     parser.add_argument("--device", default="cpu", help="torch device: cpu (default) or cuda")
@@ -492,6 +538,7 @@ def _train_config(
         raise CliError(f"--min-cases {args.min_cases}: must be at least 0")
     return TrainConfig(
         strategy=strategy,
+        model=args.model,
         epochs=epochs or args.epochs,
         batch_size=args.batch_size,
         learning_rate=args.lr,
@@ -504,6 +551,7 @@ def _train_config(
         optimizer=args.optimizer,
         clip_norm=args.clip_norm,
         divergence={"epochs": args.mdn_epochs},
+        init_from=str(args.init_from) if args.init_from else None,
     )
 
 

@@ -65,13 +65,19 @@ def divergence_between(
     """CKLD matrix and weighted CKLD (nats) between the scenarios, from their training windows.
 
     ``ckld[i][j]`` = CKLD(p_i || p_j); ``weighted_ckld[i][j]`` weighs scenario i as the
-    current one (w_c) against j (w_r).
+    current one (w_c) against j (w_r). Each scenario's MDN is fitted once.
     """
     cases = []
-    for data in scenarios:
+    for i, data in enumerate(scenarios):
         positions = np.concatenate([data.train.obs.numpy(), data.train.fut.numpy()], axis=2)
-        cases.append(div.build_cases(positions, data.train.mask.numpy(), cfg))
+        mask = data.train.mask.numpy()
+        cases.append(div.build_cases(positions, mask, cfg, derived_seed(seed, 10, i)))
     n = len(scenarios)
+    estimates = [
+        div.fit_scenario(c, cfg, derived_seed(seed, 8, i), data.name)
+        for i, (c, data) in enumerate(zip(cases, scenarios, strict=True))
+        if n > 1
+    ]
     ckld = [[0.0] * n for _ in range(n)]
     weighted = [[0.0] * n for _ in range(n)]
     reliable = True
@@ -80,7 +86,7 @@ def divergence_between(
         if not others:
             break
         measured = div.measure_divergence(
-            cases[i], [cases[j] for j in others], cfg, derived_seed(seed, 7, i)
+            estimates[i], [estimates[j] for j in others], cfg, derived_seed(seed, 7, i)
         )
         reliable &= measured.reliable
         for j, to_j, w in zip(others, measured.to_past, measured.weighted, strict=True):

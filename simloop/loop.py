@@ -7,13 +7,17 @@ Every tick (one frame, 0.1 s):
   3. predict the next ``fut_frames`` of every perceived agent with ``obs_frames`` of history,
      in one batched forward pass (one scene: the ego's neighbourhood);
   4. score the prediction made ``fut_frames`` ticks ago against what happened (prequential
-     ADE/FDE) and turn that window into a training sample (or a held-out one);
+     ADE/FDE), and constant velocity (CV) on the same agents and future, and turn that window
+     into a training sample (or a held-out one);
   5. every ``train_every`` ticks, one optimiser step of the learner;
-  6. every ``eval_every`` ticks, test on the held-out windows of every scenario seen so far.
-Held-out windows come from blocks of ``block_ticks`` ticks counted from each scenario's start,
-the second block of every ``holdout_every`` (so each scenario is tested from its second block
-on); a window touching both a held-out and a training block is used for neither, so training
-never sees held-out frames.
+  6. every ``eval_every`` ticks and on each scenario's last tick, test on the held-out windows
+     of every scenario seen so far (model and CV).
+Held-out windows come from blocks counted from each scenario's start, the second block of every
+``holdout_every`` (so each scenario is tested from its second block on). A block is
+``block_ticks`` long, or half the scenario where that is shorter, but never shorter than one
+window plus ``min_holdout_windows - 1`` ticks; a scenario must hold two such blocks. A window
+touching both a held-out and a training block is used for neither, so training never sees
+held-out frames.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ import numpy as np
 import psutil
 import torch
 
+from dgsm.metrics import constant_velocity
 from dgsm.online import OnlineConfig, OnlineLearner
 from dgsm.trainer import TrainConfig, derived_seed
 from scenarios.cache import write_atomic, write_json
@@ -38,9 +43,15 @@ from scenarios.stream import derive_seed
 from scenarios.tracks import Tracks
 from simloop import report
 from simloop.errors import SimloopError
+from simloop.report import TICK_SECONDS
 from simloop.viz import AgentsFrame, PredictionsFrame, RerunSink, VizConfig
 
 Log = Callable[[str], None]
+
+
+def _ticks(seconds: float) -> int:
+    """Whole ticks in ``seconds`` of simulated time (at least 1)."""
+    return max(1, int(round(seconds / TICK_SECONDS)))
 
 
 @dataclass(frozen=True)
@@ -50,12 +61,19 @@ class LoopConfig:
     perception_radius: float = 50.0
     obs_frames: int = 20
     fut_frames: int = 40
-    train_every: int = 5
+    train_every: int = 2
     eval_every: int = 100
+    """Ticks between held-out evaluations; each scenario's last tick is evaluated too."""
     seconds_per_scenario: float = 60.0
     duration: float | None = None
     block_ticks: int = 100
+    """Longest block (ticks) of held-out or training windows; shorter scenarios get blocks of
+    half their length (see ``block_length``)."""
     holdout_every: int = 4
+    """The second block of every ``holdout_every`` is held out (at least 2)."""
+    min_holdout_windows: int = 5
+    """Windows a block holds at least: the shortest block is one window plus this minus 1
+    ticks, and a scenario must last two such blocks (12.8 s at the defaults)."""
     chunk_frames: int = 50
     max_agents: int = 16
     min_agents: int = 2
@@ -75,20 +93,42 @@ class LoopConfig:
             "train_every",
             "eval_every",
             "block_ticks",
-            "holdout_every",
+            "min_holdout_windows",
             "chunk_frames",
             "max_agents",
             "scalars_every",
         ):
             if getattr(self, name) < 1:
                 raise SimloopError(f"--{name.replace('_', '-')} must be at least 1")
-        if self.block_ticks < self.obs_frames + self.fut_frames:
-            raise SimloopError("block_ticks must be at least one window long")
+        if self.holdout_every < 2:
+            raise SimloopError(f"holdout_every {self.holdout_every}: must be at least 2")
+        if self.block_ticks < self.min_block:
+            raise SimloopError(
+                f"block_ticks {self.block_ticks}: must be at least {self.min_block} (one window "
+                f"plus min_holdout_windows - 1)"
+            )
+        if _ticks(self.seconds_per_scenario) < 2 * self.min_block:
+            raise SimloopError(
+                f"--seconds-per-scenario {self.seconds_per_scenario:g}: at least "
+                f"{2 * self.min_block * TICK_SECONDS:.1f} s are needed to hold out "
+                f"{self.min_holdout_windows} windows of {self.window * TICK_SECONDS:.1f} s "
+                f"after a training block"
+            )
 
     @property
     def window(self) -> int:
         """Frames per window: observed plus future."""
         return self.obs_frames + self.fut_frames
+
+    @property
+    def min_block(self) -> int:
+        """The shortest block, ticks: ``min_holdout_windows`` windows fit in it."""
+        return self.window + self.min_holdout_windows - 1
+
+    def block_length(self, ticks: int) -> int:
+        """Block length (ticks) of a scenario of ``ticks`` ticks: half of it, clamped to
+        [``min_block``, ``block_ticks``], so its second block, the held-out one, is complete."""
+        return max(self.min_block, min(self.block_ticks, ticks // 2))
 
 
 @dataclass
@@ -97,6 +137,8 @@ class ScenarioScore:
 
     ade_sum: float = 0.0
     fde_sum: float = 0.0
+    cv_ade_sum: float = 0.0
+    cv_fde_sum: float = 0.0
     agents: int = 0
     predictions: int = 0
     train_steps: int = 0
@@ -105,10 +147,13 @@ class ScenarioScore:
     seconds: float = 0.0
 
     def as_dict(self) -> dict:
-        """The figures metrics.json reports: mean ADE/FDE (m) over scored agents, counts."""
+        """The figures metrics.json reports: mean ADE/FDE (m) of the model and of constant
+        velocity over the scored agents, counts."""
         return {
-            "ade": round(self.ade_sum / self.agents, 4) if self.agents else None,
-            "fde": round(self.fde_sum / self.agents, 4) if self.agents else None,
+            "ade": self.mean(self.ade_sum),
+            "fde": self.mean(self.fde_sum),
+            "cv_ade": self.mean(self.cv_ade_sum),
+            "cv_fde": self.mean(self.cv_fde_sum),
             "predictions": self.predictions,
             "scored_agents": self.agents,
             "train_steps": self.train_steps,
@@ -117,14 +162,19 @@ class ScenarioScore:
             "sim_seconds": round(self.seconds, 1),
         }
 
+    def mean(self, total: float) -> float | None:
+        """``total`` (m) per scored agent, rounded to 0.1 mm; None before any was scored."""
+        return round(total / self.agents, 4) if self.agents else None
+
 
 @dataclass
 class _Pending:
-    """A prediction waiting for its future: the agents' ids, slots and mean paths."""
+    """A prediction waiting for its future: the agents' ids, slots, mean and CV paths."""
 
     track_ids: np.ndarray
     slots: np.ndarray
     mean: np.ndarray
+    cv: np.ndarray
     within: np.ndarray
 
 
@@ -226,6 +276,7 @@ class OnlineLoop:
         self.result = LoopResult()
         self.tick = 0
         self.segment_start = 0
+        self.block = loop.block_ticks
         self._process = psutil.Process()
 
     def run(self) -> LoopResult:
@@ -255,17 +306,19 @@ class OnlineLoop:
         budget = self.cfg.seconds_per_scenario
         if self.cfg.duration is not None:
             budget = min(budget, self.cfg.duration - self.result.sim_seconds)
-        ticks = max(1, int(round(budget / 0.1)))
+        ticks = _ticks(budget)
         self.segment_start = self.tick
+        self.block = self.cfg.block_length(ticks)
         segment = {
             "index": index,
             "scenario": name,
             "spec": str(spec),
             "seed": seed,
             "start_tick": self.tick,
+            "block_ticks": self.block,
             "params": params,
         }
-        self.sink.log_event(self.tick, self.tick * 0.1, f"scenario {index + 1}: {spec}")
+        self.sink.log_event(self.tick, self.tick * TICK_SECONDS, f"scenario {index + 1}: {spec}")
         self.log(
             f"[{index + 1}] {spec} (seed {seed}): {budget:.0f} s, memory "
             f"{self.learner.memory_per_past() or '-'}"
@@ -290,7 +343,8 @@ class OnlineLoop:
                         recording = chunk.recording
                         history, ego_id = _History(self.cfg.window), None
                         pending.clear()
-                    ego_id = self._tick(name, chunk, rows, history, pending, ego_id, score)
+                    last = done + 1 >= ticks
+                    ego_id = self._tick(name, chunk, rows, history, pending, ego_id, score, last)
                     done += 1
                     if done >= ticks:
                         break
@@ -311,7 +365,7 @@ class OnlineLoop:
                 close = getattr(run, "close", None)
                 if close:
                     close()
-        score.seconds += done * 0.1
+        score.seconds += done * TICK_SECONDS
         segment |= {
             "end_tick": self.tick,
             "ticks": done,
@@ -330,12 +384,15 @@ class OnlineLoop:
         pending: deque,
         ego_id: int | None,
         score: ScenarioScore,
+        last: bool,
     ) -> int | None:
         cfg, tick = self.cfg, self.tick
-        sim_time = tick * 0.1
+        sim_time = tick * TICK_SECONDS
         ids = chunk.track_id[rows]
         xy = np.stack([chunk.x[rows], chunk.y[rows]], axis=1)
         slots = history.write(tick, ids, xy)
+        traffic = history.paths(tick, slots, cfg.window)
+        self.learner.add_traffic(traffic[np.isfinite(traffic).all(axis=(1, 2))])
         ego_rows = np.flatnonzero(chunk.ego[rows])
         if len(ego_rows):
             ego = int(ego_rows[0])
@@ -356,7 +413,8 @@ class OnlineLoop:
             obs = observed[order].astype(np.float32)
             predicted = self.learner.predict(obs)
             mean = predicted.mean[0].cpu().numpy()
-            pending.append((tick, _Pending(ids[order], slots[order], mean, order)))
+            cv = constant_velocity(torch.from_numpy(obs[None]), cfg.fut_frames)[0].numpy()
+            pending.append((tick, _Pending(ids[order], slots[order], mean, cv, order)))
             score.predictions += 1
             prediction_frame = PredictionsFrame(
                 ids[order], mean, predicted.sigma[0].cpu().numpy(), predicted.rho[0].cpu().numpy()
@@ -376,16 +434,19 @@ class OnlineLoop:
         if tick % cfg.train_every == 0:
             if self.learner.train_step() is not None:
                 score.train_steps += 1
-        if tick % cfg.eval_every == 0 and tick:
+        if (tick % cfg.eval_every == 0 and tick) or last:
             self._evaluate(name)
         if tick % cfg.scalars_every == 0:
             self._scalars(name, score)
+        if score.agents and (tick % (10 * cfg.scalars_every) == 0 or last):
+            self._online_point(name, score)
         self.tick += 1
-        self.result.sim_seconds = self.tick * 0.1
+        self.result.sim_seconds = self.tick * TICK_SECONDS
         return ego_id
 
     def _resolve(self, name: str, pending: deque, history: _History, score: ScenarioScore) -> None:
-        """Score and learn from the prediction whose future has just become known."""
+        """Score the prediction whose future has just become known, and CV on the same agents
+        and future; learn from it (or hold it out)."""
         cfg, tick = self.cfg, self.tick
         while pending and pending[0][0] <= tick - cfg.fut_frames:
             made, item = pending.popleft()
@@ -397,15 +458,19 @@ class OnlineLoop:
             if not complete.any():
                 continue
             future = window[complete, cfg.obs_frames :]
-            errors = np.hypot(*(item.mean[complete] - future).transpose(2, 0, 1))
-            score.ade_sum += float(errors.mean(axis=1).sum())
-            score.fde_sum += float(errors[:, -1].sum())
+            paths = np.stack([item.mean[complete], item.cv[complete]])
+            errors = np.linalg.norm(paths - future, axis=-1)
+            ade, fde = errors.mean(axis=2).sum(axis=1), errors[:, :, -1].sum(axis=1)
+            score.ade_sum += float(ade[0])
+            score.fde_sum += float(fde[0])
+            score.cv_ade_sum += float(ade[1])
+            score.cv_fde_sum += float(fde[1])
             score.agents += int(complete.sum())
-            self.sink.log_ground_truth(made, made * 0.1, item.track_ids[complete], future)
+            self.sink.log_ground_truth(made, made * TICK_SECONDS, item.track_ids[complete], future)
             if complete.sum() >= cfg.min_agents:
                 first = made - cfg.obs_frames + 1 - self.segment_start
                 kinds = {
-                    (offset // cfg.block_ticks) % cfg.holdout_every == 1
+                    (offset // self.block) % cfg.holdout_every == 1
                     for offset in (first, tick - self.segment_start)
                 }
                 if len(kinds) > 1:
@@ -417,18 +482,26 @@ class OnlineLoop:
                 score.windows += int(not holdout)
 
     def _evaluate(self, name: str) -> None:
-        """A point of the forgetting curve: held-out ADE (m) of every scenario seen so far."""
-        ade = self.learner.evaluate_holdout(derived_seed(self.train_cfg.seed, 11, self.tick))
+        """A point of the forgetting curve: held-out ADE (m) of the model and of CV on every
+        scenario seen so far."""
+        scores = self.learner.evaluate_holdout(derived_seed(self.train_cfg.seed, 11, self.tick))
         point = {
             "tick": self.tick,
-            "sim_time": round(self.tick * 0.1, 1),
+            "sim_time": round(self.tick * TICK_SECONDS, 1),
             "current": name,
-            "ade": ade,
+            "ade": scores["ade"],
+            "cv_ade": scores["cv_ade"],
         }
         self.result.forgetting_curve.append(point)
         self.result.rss_mb.append(self._process.memory_info().rss / 2**20)
         self.sink.log_scalars(
-            self.tick, self.tick * 0.1, {f"holdout_ade/{k}": v for k, v in ade.items()}
+            self.tick,
+            self.tick * TICK_SECONDS,
+            {
+                f"holdout_{key}/{scenario}": value
+                for key in ("ade", "cv_ade")
+                for scenario, value in scores[key].items()
+            },
         )
 
     def _scalars(self, name: str, score: ScenarioScore) -> None:
@@ -436,22 +509,27 @@ class OnlineLoop:
         if score.agents:
             values[f"online_ade/{name}"] = score.ade_sum / score.agents
             values[f"online_fde/{name}"] = score.fde_sum / score.agents
+            values[f"online_cv_ade/{name}"] = score.cv_ade_sum / score.agents
+            values[f"online_cv_fde/{name}"] = score.cv_fde_sum / score.agents
         if math.isfinite(self.learner.last_loss):
             values["loss"] = self.learner.last_loss
         for past, m in self.learner.memory_per_past().items():
             values[f"memory/{past}"] = float(m)
         for past, w in self.learner.weighted_ckld_per_past().items():
             values[f"weighted_ckld/{past}"] = float(w)
-        self.sink.log_scalars(self.tick, self.tick * 0.1, values)
-        if score.agents and self.tick % (10 * self.cfg.scalars_every) == 0:
-            self.result.online_curve.append(
-                {
-                    "tick": self.tick,
-                    "sim_time": round(self.tick * 0.1, 1),
-                    "scenario": name,
-                    "ade": round(score.ade_sum / score.agents, 4),
-                }
-            )
+        self.sink.log_scalars(self.tick, self.tick * TICK_SECONDS, values)
+
+    def _online_point(self, name: str, score: ScenarioScore) -> None:
+        """A point of the online curve: the scenario's online ADE (m) so far, and CV's."""
+        self.result.online_curve.append(
+            {
+                "tick": self.tick,
+                "sim_time": round(self.tick * TICK_SECONDS, 1),
+                "scenario": name,
+                "ade": score.mean(score.ade_sum),
+                "cv_ade": score.mean(score.cv_ade_sum),
+            }
+        )
 
 
 def loop_metrics(loop: OnlineLoop, config: dict) -> dict:

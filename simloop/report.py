@@ -43,6 +43,7 @@ MEMORY_PNG = "memory.png"
 COMPARE_PNG = "compare.png"
 
 MATRIX_KEYS = ("ade", "fde", "min_ade", "min_fde")
+CV_KEYS = ("cv_ade", "cv_fde")
 AVERAGE_KEYS = ("avg_ade", "avg_fde", "avg_min_ade", "avg_min_fde")
 PER_SCENARIO_KEYS = (
     "weighted_ckld",
@@ -68,9 +69,14 @@ REQUIRED_KEYS = (
 TRAINED_TESTED = "after training on \\ tested on"
 ERROR_LABELS = {"ade": "ADE", "fde": "FDE", "min_ade": "minADE", "min_fde": "minFDE"}
 
+CV_NOTE = (
+    "CV = constant velocity, the baseline that extrapolates each agent's last observed per-step "
+    "displacement, scored on the same windows; a ratio model / CV below 1.00x means the model "
+    "beats it."
+)
 UNITS_NOTE = (
     "Units: ADE, FDE, minADE, minFDE, forgetting and BWT in metres (m); times in seconds (s); "
-    "CKLD and weighted CKLD in nats; memory in samples."
+    "CKLD and weighted CKLD in nats; memory in samples. " + CV_NOTE
 )
 BWT_NOTE = (
     "BWT = mean over earlier scenarios j of (ADE of j after the last scenario - ADE of j right "
@@ -96,6 +102,8 @@ class ReportStyle:
     name_width: int = 22
     colormap: str = "viridis"
     palette: str = "tab10"
+    ratio_floor: float = 1e-3
+    """A baseline error below this (m) gives no ratio ("n/a"): CV is exact there."""
 
     def metres(self, value: float | None) -> str:
         """``value`` in metres as text ("" for null)."""
@@ -120,6 +128,13 @@ class ReportStyle:
     def ratio(self, value: float | None) -> str:
         """A ratio as text, e.g. ``0.45x`` ("n/a" for null)."""
         return "n/a" if value is None else f"{value:.2f}x"
+
+    def versus(self, value: float | None, baseline: float | None) -> str:
+        """``value / baseline`` of two errors in metres as a ratio text ("n/a" when either is
+        null or the baseline is below ``ratio_floor``)."""
+        if value is None or baseline is None or baseline < self.ratio_floor:
+            return self.ratio(None)
+        return self.ratio(value / baseline)
 
     def short(self, name: str) -> str:
         """``name`` cut to ``name_width`` characters for plot labels."""
@@ -244,6 +259,10 @@ def _check_metrics(metrics: object, where: str) -> dict:
     for key in (*AVERAGE_KEYS, "bwt", "projections", "qp_failures"):
         if not _is_number(metrics[key]):
             raise SimloopError(f"{where}: key {key!r} is {metrics[key]!r}, not a number")
+    for key in CV_KEYS:
+        for i, value in enumerate(metrics[key][: _last_row(metrics, where) + 1]):
+            if not _is_number(value):
+                raise SimloopError(f"{where}: {key}[{i}] is {value!r}, not a number")
     forgetting = metrics["forgetting"]
     if not (isinstance(forgetting, list) and all(_is_number(v) for v in forgetting)):
         raise SimloopError(f"{where}: key 'forgetting' must be a list of numbers")
@@ -442,8 +461,9 @@ def _cost_figure(metrics: Mapping, style: ReportStyle) -> Figure:
     return figure
 
 
-def _matrix_table(metrics: Mapping, key: str, fmt, corner: str) -> str:
-    """The c x c matrix ``key`` as a markdown table, blank above the diagonal."""
+def _matrix_table(metrics: Mapping, key: str, fmt, corner: str, baseline: str | None = None) -> str:
+    """The c x c matrix ``key`` as a markdown table, blank above the diagonal; with
+    ``baseline`` (a per-scenario key such as ``cv_ade``) a last row of that baseline."""
     names = metrics["scenarios"]
     values = metrics[key]
     headers = [corner, *(f"d{j + 1} {n}" for j, n in enumerate(names))]
@@ -451,7 +471,40 @@ def _matrix_table(metrics: Mapping, key: str, fmt, corner: str) -> str:
         [f"d{i + 1} {name}", *(fmt(values[i][j]) if j <= i else "" for j in range(len(names)))]
         for i, name in enumerate(names)
     ]
+    if baseline is not None:
+        rows.append(["CV (constant velocity)", *(fmt(v) for v in metrics[baseline])])
     return format_table(headers, rows)
+
+
+def _cv_average(metrics: Mapping, key: str) -> float | None:
+    """Mean CV error (m) of ``key`` (cv_ade or cv_fde) over the scenarios up to the last
+    finished one: the baseline of avg_ade / avg_fde."""
+    return _mean_or_none(metrics[key][: _last_row(metrics, "metrics") + 1])
+
+
+AVERAGE_HEADERS = (
+    "avg ADE (m)",
+    "avg CV ADE (m)",
+    "avg ADE / CV",
+    "avg FDE (m)",
+    "avg CV FDE (m)",
+    "avg minADE (m)",
+    "avg minFDE (m)",
+)
+
+
+def _average_cells(metrics: Mapping, style: ReportStyle) -> list[str]:
+    """The averages of one run under ``AVERAGE_HEADERS``: model and CV side by side (m)."""
+    cv_ade, cv_fde = _cv_average(metrics, "cv_ade"), _cv_average(metrics, "cv_fde")
+    return [
+        style.metres(metrics["avg_ade"]),
+        style.metres(cv_ade),
+        style.versus(metrics["avg_ade"], cv_ade),
+        style.metres(metrics["avg_fde"]),
+        style.metres(cv_fde),
+        style.metres(metrics["avg_min_ade"]),
+        style.metres(metrics["avg_min_fde"]),
+    ]
 
 
 def _pairs_text(names: Sequence[str], values: Sequence[float], fmt) -> str:
@@ -462,18 +515,20 @@ def _pairs_text(names: Sequence[str], values: Sequence[float], fmt) -> str:
 
 
 def _per_scenario_rows(metrics: Mapping, style: ReportStyle) -> list[list[str]]:
-    """Per scenario: ADE right after it, ADE at the end, forgetting, baseline, memory, time."""
+    """Per scenario: ADE right after it, ADE at the end, forgetting, CV, memory, time."""
     last = _last_row(metrics, "metrics")
     rows = []
     for i, name in enumerate(metrics["scenarios"]):
         forgetting = metrics["forgetting"][i] if i < len(metrics["forgetting"]) else None
+        final = metrics["ade"][last][i] if i <= last else None
         rows.append(
             [
                 f"d{i + 1} {name}",
                 style.metres(metrics["ade"][i][i]),
-                style.metres(metrics["ade"][last][i]) if i <= last else "",
+                style.metres(final),
                 style.signed_metres(forgetting),
                 style.metres(metrics["cv_ade"][i]),
+                style.versus(final, metrics["cv_ade"][i]) if i <= last else "",
                 style.metres(metrics["cv_fde"][i]),
                 str(metrics["memory_samples_used"][i]),
                 style.seconds(metrics["seconds_per_epoch"][i]),
@@ -503,9 +558,9 @@ def _allocation_rows(metrics: Mapping, style: ReportStyle) -> list[list[str]]:
 
 
 def _summary_row(metrics: Mapping, style: ReportStyle) -> list[str]:
-    """Averages, BWT, projection counts and total training time of one run."""
+    """Averages (model beside CV), BWT, projection counts and total training time of one run."""
     return [
-        *(style.metres(metrics[key]) for key in AVERAGE_KEYS),
+        *_average_cells(metrics, style),
         style.signed_metres(metrics["bwt"]),
         str(metrics["projections"]),
         str(metrics["qp_failures"]),
@@ -514,10 +569,7 @@ def _summary_row(metrics: Mapping, style: ReportStyle) -> list[str]:
 
 
 SUMMARY_HEADERS = (
-    "avg ADE (m)",
-    "avg FDE (m)",
-    "avg minADE (m)",
-    "avg minFDE (m)",
+    *AVERAGE_HEADERS,
     "BWT (m, + = error grew)",
     "projections",
     "QP failures",
@@ -546,9 +598,10 @@ def write_run_report(metrics: dict, out_dir: Path, style: ReportStyle = DEFAULT_
         "## Summary\n\nAverages over the scenarios seen, tested after the last scenario "
         f"(d{last + 1}).\n\n" + format_table(SUMMARY_HEADERS, [_summary_row(metrics, style)]),
         "## ADE matrix (m)\n\nRow i: after training on scenario i; column j: tested on "
-        "scenario j; blank above the diagonal.\n\n"
-        + _matrix_table(metrics, "ade", style.metres, TRAINED_TESTED),
-        "## FDE matrix (m)\n\n" + _matrix_table(metrics, "fde", style.metres, TRAINED_TESTED),
+        "scenario j; blank above the diagonal. Last row: CV on scenario j's test windows.\n\n"
+        + _matrix_table(metrics, "ade", style.metres, TRAINED_TESTED, "cv_ade"),
+        "## FDE matrix (m)\n\n"
+        + _matrix_table(metrics, "fde", style.metres, TRAINED_TESTED, "cv_fde"),
         "## Per scenario\n\n"
         + format_table(
             [
@@ -556,8 +609,9 @@ def write_run_report(metrics: dict, out_dir: Path, style: ReportStyle = DEFAULT_
                 "ADE right after it (m)",
                 f"ADE after d{last + 1} (m)",
                 "forgetting (m)",
-                "const.-vel. ADE (m)",
-                "const.-vel. FDE (m)",
+                "CV ADE (m)",
+                f"ADE after d{last + 1} / CV",
+                "CV FDE (m)",
                 "memory samples used",
                 "s per epoch",
                 "train (s)",
@@ -609,7 +663,10 @@ def summary_table(metrics: dict, style: ReportStyle = DEFAULT_STYLE) -> str:
     headers = [
         "scenario",
         "ADE m",
+        "CV ADE m",
+        "ADE/CV",
         "FDE m",
+        "CV FDE m",
         "minADE m",
         "minFDE m",
         "forget m",
@@ -619,22 +676,29 @@ def summary_table(metrics: dict, style: ReportStyle = DEFAULT_STYLE) -> str:
     rows = []
     for i, name in enumerate(metrics["scenarios"][: last + 1]):
         forgetting = metrics["forgetting"][i] if i < last else None
+        ade, cv_ade = metrics["ade"][last][i], metrics["cv_ade"][i]
         rows.append(
             [
                 f"d{i + 1} {name}",
-                *(style.metres(metrics[key][last][i]) for key in MATRIX_KEYS),
+                style.metres(ade),
+                style.metres(cv_ade),
+                style.versus(ade, cv_ade),
+                style.metres(metrics["fde"][last][i]),
+                style.metres(metrics["cv_fde"][i]),
+                style.metres(metrics["min_ade"][last][i]),
+                style.metres(metrics["min_fde"][last][i]),
                 style.signed_metres(forgetting),
                 str(metrics["memory_samples_used"][i]),
                 style.seconds(metrics["seconds_per_epoch"][i]),
             ]
         )
-    rows.append(["average", *(style.metres(metrics[key]) for key in AVERAGE_KEYS), "", "", ""])
+    rows.append(["average", *_average_cells(metrics, style), "", "", ""])
     footer = (
         f"BWT {style.signed_metres(metrics['bwt'])} m (positive = error grew); "
         f"projections {metrics['projections']}, QP failures {metrics['qp_failures']}; "
         f"train {style.seconds(float(sum(metrics['train_seconds'])))} s"
     )
-    title = f"{_run_label(metrics)}: errors after d{last + 1}"
+    title = f"{_run_label(metrics)}: errors after d{last + 1} (CV: constant velocity)"
     return "\n".join([title, _plain_table(headers, rows), footer])
 
 
@@ -675,6 +739,9 @@ class PairForgetting:
     fde_after: float
     weighted_ckld: float | None
     reliable: bool
+    cv_ade: float | None = None
+    cv_fde: float | None = None
+    """CV (constant-velocity) ADE and FDE of d1's test windows, metres."""
 
     @property
     def forgetting_ade(self) -> float:
@@ -736,6 +803,8 @@ def forgetting_pairs(runs: Sequence[dict]) -> list[PairForgetting]:
                 fde_after=float(run["fde"][1][0]),
                 weighted_ckld=wckld,
                 reliable=reliable,
+                cv_ade=run["cv_ade"][0],
+                cv_fde=run["cv_fde"][0],
             )
         )
     return rows
@@ -812,10 +881,12 @@ def write_forgetting_report(
             "weighted CKLD (nats)",
             "ADE after d1 (m)",
             "ADE after d_j (m)",
+            "d1 CV ADE (m)",
             "ADE forgetting (m)",
             "ADE increase (%)",
             "FDE after d1 (m)",
             "FDE after d_j (m)",
+            "d1 CV FDE (m)",
             "FDE forgetting (m)",
             "FDE increase (%)",
         ],
@@ -828,10 +899,12 @@ def write_forgetting_report(
                 + ("" if r.reliable or r.weighted_ckld is None else " (unreliable)"),
                 style.metres(r.ade_before),
                 style.metres(r.ade_after),
+                style.metres(r.cv_ade),
                 style.signed_metres(r.forgetting_ade),
                 style.percent(100 * r.forgetting_ade / r.ade_before if r.ade_before else None),
                 style.metres(r.fde_before),
                 style.metres(r.fde_after),
+                style.metres(r.cv_fde),
                 style.signed_metres(r.forgetting_fde),
                 style.percent(100 * r.forgetting_fde / r.fde_before if r.fde_before else None),
             ]
@@ -956,10 +1029,7 @@ def write_memory_report(
                 [
                     "memory per past scenario (samples)",
                     "strategy",
-                    "avg ADE (m)",
-                    "avg FDE (m)",
-                    "avg minADE (m)",
-                    "avg minFDE (m)",
+                    *AVERAGE_HEADERS,
                     "BWT (m)",
                     "mean s per epoch",
                 ],
@@ -967,7 +1037,7 @@ def write_memory_report(
                     [
                         str(memory_per_past_task(r)),
                         r["strategy"],
-                        *(style.metres(r[key]) for key in AVERAGE_KEYS),
+                        *_average_cells(r, style),
                         style.signed_metres(r["bwt"]),
                         style.seconds(_mean(r["seconds_per_epoch"])),
                     ]
@@ -1053,10 +1123,7 @@ def write_compare_report(
         section = f"## {_stream_label(stream)}\n\n" + format_table(
             [
                 "strategy",
-                "avg ADE (m)",
-                "avg FDE (m)",
-                "avg minADE (m)",
-                "avg minFDE (m)",
+                *AVERAGE_HEADERS,
                 "BWT (m)",
                 "mean s per epoch",
                 "memory samples used",
@@ -1065,7 +1132,7 @@ def write_compare_report(
             [
                 [
                     r["strategy"],
-                    *(style.metres(r[key]) for key in AVERAGE_KEYS),
+                    *_average_cells(r, style),
                     style.signed_metres(r["bwt"]),
                     style.seconds(_mean(r["seconds_per_epoch"])),
                     str(int(sum(r["memory_samples_used"]))),
@@ -1113,7 +1180,8 @@ ONLINE_UNITS_NOTE = (
     "Units: ADE and FDE, forgetting and BWT in metres (m); simulated and wall-clock times in "
     "seconds (s); weighted CKLD in nats; memory in samples. Online ADE/FDE are prequential: "
     "each prediction is scored once its 4 s future has happened, before the learner trains on "
-    "it. Held-out ADE is measured periodically on held-out windows of every scenario seen."
+    "it. Held-out ADE is measured periodically and at each scenario's end on held-out windows of "
+    "every scenario seen. " + CV_NOTE
 )
 ONLINE_FORGETTING_NOTE = (
     "Earlier scenarios are those seen before, other than the scenario running at the end. "
@@ -1189,7 +1257,14 @@ def _check_online_metrics(metrics: object, where: str) -> dict:
     for name, score in metrics["online"].items():
         _check_fields(
             score,
-            {"ade": optional, "fde": optional, "predictions": _COUNT, "train_steps": _COUNT},
+            {
+                "ade": optional,
+                "fde": optional,
+                "cv_ade": optional,
+                "cv_fde": optional,
+                "predictions": _COUNT,
+                "train_steps": _COUNT,
+            },
             f"{where}: online[{name!r}]",
         )
     _check_list(
@@ -1210,13 +1285,19 @@ def _check_online_metrics(metrics: object, where: str) -> dict:
     _check_list(
         metrics,
         "forgetting_curve",
-        {"tick": _COUNT, "sim_time": _NUMBER, "current": _TEXT, "ade": _NUMBER_MAP},
+        {
+            "tick": _COUNT,
+            "sim_time": _NUMBER,
+            "current": _TEXT,
+            "ade": _NUMBER_MAP,
+            "cv_ade": _NUMBER_MAP,
+        },
         where,
     )
     _check_list(
         metrics,
         "online_curve",
-        {"tick": _COUNT, "sim_time": _NUMBER, "scenario": _TEXT, "ade": _NUMBER},
+        {"tick": _COUNT, "sim_time": _NUMBER, "scenario": _TEXT, "ade": _NUMBER, "cv_ade": _NUMBER},
         where,
     )
     _check_fields(
@@ -1264,12 +1345,14 @@ class _Span:
 
 @dataclass(frozen=True)
 class _Holdout:
-    """Held-out ADE history of one scenario (m; None where never measured)."""
+    """Held-out ADE history of one scenario (m; None where never measured); ``last_cv`` is
+    CV's held-out ADE at the same (last) measurement."""
 
     first: float | None
     lowest_before_last: float | None
     at_first_segment_end: float | None
     last: float | None
+    last_cv: float | None = None
 
     @property
     def forgetting(self) -> float | None:
@@ -1349,13 +1432,16 @@ def _final_scenario(metrics: Mapping) -> str | None:
     return curve[-1]["current"] if curve else None
 
 
-def _holdout_matrix(metrics: Mapping, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
-    """(ticks [p], held-out ADE [p, scenarios] in m with NaN where not measured)."""
+def _holdout_matrix(
+    metrics: Mapping, names: Sequence[str], key: str = "ade"
+) -> tuple[np.ndarray, np.ndarray]:
+    """(ticks [p], held-out ``key`` (ade, or cv_ade for CV) [p, scenarios] in m, NaN where not
+    measured)."""
     curve = metrics["forgetting_curve"]
     column = {name: j for j, name in enumerate(names)}
     values = np.full((len(curve), len(names)), np.nan)
     for row, point in enumerate(curve):
-        for name, ade in point["ade"].items():
+        for name, ade in point[key].items():
             values[row, column[name]] = ade
     return np.array([p["tick"] for p in curve], dtype=np.int64), values
 
@@ -1363,6 +1449,7 @@ def _holdout_matrix(metrics: Mapping, names: Sequence[str]) -> tuple[np.ndarray,
 def _holdout_histories(metrics: Mapping, names: Sequence[str]) -> dict[str, _Holdout]:
     """Per scenario: first, lowest before the last, end of its first segment and last ADE (m)."""
     ticks, values = _holdout_matrix(metrics, names)
+    _, cv = _holdout_matrix(metrics, names, "cv_ade")
     first_segment = {}
     for segment in metrics["segments"]:
         first_segment.setdefault(segment["scenario"], segment)
@@ -1386,6 +1473,7 @@ def _holdout_histories(metrics: Mapping, names: Sequence[str]) -> dict[str, _Hol
             lowest_before_last=float(column[:-1].min()) if len(column) > 1 else None,
             at_first_segment_end=at_end,
             last=float(column[-1]),
+            last_cv=float(cv[measured[-1], j]) if np.isfinite(cv[measured[-1], j]) else None,
         )
     return histories
 
@@ -1403,6 +1491,7 @@ def stress_figures(metrics: dict) -> dict:
     measurement; ``bwt`` = mean over earlier scenarios j of (last held-out ADE of j minus the one
     at the end of j's first segment); earlier scenarios are all seen but the one running at the
     end. Positive means the error grew. Means skip scenarios without a value (None if none).
+    The ``*_cv_ade`` figures are constant velocity's on the same windows.
     """
     metrics = _check_online_metrics(metrics, "stress figures")
     names = _online_names(metrics)
@@ -1412,6 +1501,7 @@ def stress_figures(metrics: dict) -> dict:
     forgetting = {name: histories[name].forgetting for name in earlier}
     transfer = {name: histories[name].backward_transfer for name in earlier}
     final_ade = {name: h.last for name, h in histories.items() if h.last is not None}
+    final_cv = {name: h.last_cv for name, h in histories.items() if h.last_cv is not None}
     return {
         "strategy": _online_strategy(metrics),
         "stream": [s["scenario"] for s in metrics["segments"]],
@@ -1423,7 +1513,10 @@ def stress_figures(metrics: dict) -> dict:
         "bwt": _mean_or_none(transfer.values()),
         "final_holdout_ade": final_ade,
         "mean_final_holdout_ade": _mean_or_none(final_ade.values()),
+        "final_holdout_cv_ade": final_cv,
+        "mean_final_holdout_cv_ade": _mean_or_none(final_cv.values()),
         "mean_online_ade": _mean_or_none(s["ade"] for s in metrics["online"].values()),
+        "mean_online_cv_ade": _mean_or_none(s["cv_ade"] for s in metrics["online"].values()),
         "interrupted": metrics["interrupted"],
     }
 
@@ -1468,8 +1561,19 @@ def _time_axis(ax, metrics: Mapping, spans: Sequence[_Span]) -> None:
     ax.set_xlabel("simulated time (s)")
 
 
+CV_LINE = {"linestyle": "--", "linewidth": 1.0, "marker": "x", "markersize": 4}
+"""How a CV (constant-velocity) reference line is drawn, in its scenario's colour (the markers
+show a single measurement too)."""
+
+
+def _cv_legend_entry(ax) -> None:
+    """One legend entry "CV" for the dashed reference lines (drawn in each scenario's colour)."""
+    ax.plot([], [], color="grey", label="CV (dashed, per scenario)", **CV_LINE)
+
+
 def _forgetting_curve_figure(metrics: Mapping, names: Sequence[str], style: ReportStyle) -> Figure:
-    """Held-out ADE of every scenario (and their mean) against simulated time, segments shaded."""
+    """Held-out ADE of every scenario (and their mean) against simulated time, segments shaded;
+    CV's held-out ADE of each scenario dashed in its colour."""
     figure = _figure(style, 1.5 * style.figure_width, style.figure_height)
     ax = figure.subplots()
     spans = _spans(metrics)
@@ -1477,6 +1581,7 @@ def _forgetting_curve_figure(metrics: Mapping, names: Sequence[str], style: Repo
     _shade_spans(ax, spans, colour_of, style)
     times = np.array([p["sim_time"] for p in metrics["forgetting_curve"]], dtype=float)
     _, values = _holdout_matrix(metrics, names)
+    _, cv = _holdout_matrix(metrics, names, "cv_ade")
     for j, name in enumerate(names):
         measured = np.isfinite(values[:, j])
         if measured.any():
@@ -1488,19 +1593,23 @@ def _forgetting_curve_figure(metrics: Mapping, names: Sequence[str], style: Repo
                 color=colour_of[name],
                 label=style.short(name),
             )
+        baseline = np.isfinite(cv[:, j])
+        if baseline.any():
+            ax.plot(times[baseline], cv[baseline, j], color=colour_of[name], **CV_LINE)
     ax.plot(
         times,
         _row_means(values),
         color="black",
-        linestyle="--",
+        linestyle="-.",
         linewidth=1.0,
         label="mean over scenarios seen",
     )
+    _cv_legend_entry(ax)
     _time_axis(ax, metrics, spans)
     ax.set_ylabel("held-out ADE (m)")
     ax.set_ylim(bottom=0.0)
     ax.set_title(f"Forgetting curve: {_online_strategy(metrics)}", fontsize=10)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="best")
     return figure
 
 
@@ -1513,7 +1622,8 @@ def _row_means(values: np.ndarray) -> np.ndarray:
 
 
 def _online_ade_figure(metrics: Mapping, names: Sequence[str], style: ReportStyle) -> Figure:
-    """Running online ADE of the current scenario against simulated time, one colour each."""
+    """Running online ADE of the current scenario against simulated time, one colour each;
+    CV's running online ADE on the same agents dashed."""
     figure = _figure(style, 1.5 * style.figure_width, style.figure_height)
     ax = figure.subplots()
     spans = _spans(metrics)
@@ -1528,20 +1638,24 @@ def _online_ade_figure(metrics: Mapping, names: Sequence[str], style: ReportStyl
     ]
     for start, stop in zip(breaks[:-1], breaks[1:], strict=True):
         name = curve[start]["scenario"]
+        times = [p["sim_time"] for p in curve[start:stop]]
         ax.plot(
-            [p["sim_time"] for p in curve[start:stop]],
+            times,
             [p["ade"] for p in curve[start:stop]],
             marker="o",
             markersize=3,
             color=colour_of[name],
             label=None if name in labelled else style.short(name),
         )
+        ax.plot(times, [p["cv_ade"] for p in curve[start:stop]], color=colour_of[name], **CV_LINE)
         labelled.add(name)
+    if curve:
+        _cv_legend_entry(ax)
     _time_axis(ax, metrics, spans)
     ax.set_ylabel("online ADE so far, current scenario (m)")
     ax.set_ylim(bottom=0.0)
     ax.set_title(f"Online (prequential) ADE: {_online_strategy(metrics)}", fontsize=10)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="best")
     return figure
 
 
@@ -1606,6 +1720,9 @@ def _online_summary_rows(metrics: Mapping, figures: Mapping, style: ReportStyle)
         ["gradient projections", str(metrics["projections"])],
         ["QP failures", str(metrics["qp_failures"])],
         ["mean online ADE over scenarios (m)", style.metres(figures["mean_online_ade"])],
+        ["mean online CV ADE over scenarios (m)", style.metres(figures["mean_online_cv_ade"])],
+        ["mean last held-out ADE (m)", style.metres(figures["mean_final_holdout_ade"])],
+        ["mean last held-out CV ADE (m)", style.metres(figures["mean_final_holdout_cv_ade"])],
         ["mean forgetting (m)", style.signed_metres(figures["mean_forgetting"])],
         ["BWT (m, + = error grew)", style.signed_metres(figures["bwt"])],
         ["interrupted", "yes" if metrics["interrupted"] else "no"],
@@ -1618,7 +1735,8 @@ def _online_summary_rows(metrics: Mapping, figures: Mapping, style: ReportStyle)
 def _online_score_rows(
     metrics: Mapping, names: Sequence[str], style: ReportStyle
 ) -> list[list[str]]:
-    """Per scenario: online ADE/FDE, predictions, scored agents, train steps, windows, time."""
+    """Per scenario: online ADE/FDE beside CV's, predictions, scored agents, train steps,
+    windows, time."""
     rows = []
     for name in names:
         score = metrics["online"].get(name)
@@ -1628,7 +1746,10 @@ def _online_score_rows(
             [
                 name,
                 style.metres(score["ade"]),
+                style.metres(score["cv_ade"]),
+                style.versus(score["ade"], score["cv_ade"]),
                 style.metres(score["fde"]),
+                style.metres(score["cv_fde"]),
                 str(score["predictions"]),
                 str(score.get("scored_agents", "")),
                 str(score["train_steps"]),
@@ -1684,7 +1805,8 @@ def _segment_rows(metrics: Mapping, style: ReportStyle) -> list[list[str]]:
 def _holdout_rows(
     metrics: Mapping, names: Sequence[str], figures: Mapping, style: ReportStyle
 ) -> list[list[str]]:
-    """Per scenario: first, lowest, end-of-first-segment and last held-out ADE, forgetting, BWT."""
+    """Per scenario: first, lowest, end-of-first-segment and last held-out ADE (with CV's
+    beside the last), forgetting, BWT."""
     histories = _holdout_histories(metrics, names)
     rows = []
     for name in names:
@@ -1697,6 +1819,8 @@ def _holdout_rows(
                 style.metres(history.lowest_before_last),
                 style.metres(history.at_first_segment_end),
                 style.metres(history.last),
+                style.metres(history.last_cv),
+                style.versus(history.last, history.last_cv),
                 style.signed_metres(history.forgetting) if earlier else "",
                 style.signed_metres(history.backward_transfer) if earlier else "",
             ]
@@ -1757,7 +1881,10 @@ def write_online_report(metrics: dict, out_dir: Path, style: ReportStyle = DEFAU
             [
                 "scenario",
                 "online ADE (m)",
+                "online CV ADE (m)",
+                "ADE / CV",
                 "online FDE (m)",
+                "online CV FDE (m)",
                 "predictions",
                 "scored agents",
                 "train steps",
@@ -1797,6 +1924,8 @@ def write_online_report(metrics: dict, out_dir: Path, style: ReportStyle = DEFAU
                     "lowest before the last (m)",
                     "at the end of its first segment (m)",
                     "last held-out ADE (m)",
+                    "last held-out CV ADE (m)",
+                    "last ADE / CV",
                     "forgetting (m)",
                     "BWT term (m)",
                 ],
@@ -1818,16 +1947,30 @@ def online_summary(metrics: dict, style: ReportStyle = DEFAULT_STYLE) -> str:
         [
             name,
             style.metres(score["ade"]),
+            style.metres(score["cv_ade"]),
             style.metres(score["fde"]),
+            style.metres(score["cv_fde"]),
             str(score["predictions"]),
             str(score["train_steps"]),
             style.metres(figures["final_holdout_ade"].get(name)),
+            style.metres(figures["final_holdout_cv_ade"].get(name)),
         ]
         for name in names
         if (score := metrics["online"].get(name)) is not None
     ]
     table = _plain_table(
-        ["scenario", "ADE m", "FDE m", "predictions", "train steps", "last held-out ADE m"], rows
+        [
+            "scenario",
+            "ADE m",
+            "CV ADE m",
+            "FDE m",
+            "CV FDE m",
+            "predictions",
+            "train steps",
+            "held-out ADE m",
+            "held-out CV ADE m",
+        ],
+        rows,
     )
     faults = metrics["faults"]
     footer = (
@@ -1836,7 +1979,8 @@ def online_summary(metrics: dict, style: ReportStyle = DEFAULT_STYLE) -> str:
         f"{style.seconds(metrics['seconds'])} s); faults: {faults['simulator_restarts']} "
         f"simulator restarts, {faults['sink_failures']} sink failures; mean forgetting "
         f"{style.signed_metres(figures['mean_forgetting']) or 'n/a'} m, BWT "
-        f"{style.signed_metres(figures['bwt']) or 'n/a'} m"
+        f"{style.signed_metres(figures['bwt']) or 'n/a'} m; CV = constant velocity on the same "
+        "windows, held-out = last evaluation"
     )
     title = (
         f"{_online_strategy(metrics)} online: "
@@ -1883,7 +2027,9 @@ def _same_segments(runs: Iterable[Mapping]) -> bool:
 def _stress_curve_figure(
     perturbation: str, by_strategy: Mapping[str, dict], style: ReportStyle
 ) -> Figure:
-    """Held-out ADE averaged over the scenarios seen against simulated time, one line each."""
+    """Held-out ADE averaged over the scenarios seen against simulated time, one line each;
+    CV's, dashed: one black line when every strategy had the same held-out windows (the usual
+    case: the simulation does not depend on the learner), else one per strategy."""
     figure = _figure(style, 1.5 * style.figure_width, style.figure_height)
     ax = figure.subplots()
     runs = list(by_strategy.values())
@@ -1891,25 +2037,37 @@ def _stress_curve_figure(
         names = _online_names(runs[0])
         _shade_spans(ax, _spans(runs[0]), _scenario_colours(names, style), style)
     colours = matplotlib.colormaps[style.palette]
+    baselines = []
     for number, (strategy, run) in enumerate(by_strategy.items()):
-        _, values = _holdout_matrix(run, _online_names(run))
-        means = _row_means(values)
+        names = _online_names(run)
+        means = _row_means(_holdout_matrix(run, names)[1])
         times = np.array([p["sim_time"] for p in run["forgetting_curve"]], dtype=float)
         keep = np.isfinite(means)
-        ax.plot(
-            times[keep],
-            means[keep],
-            marker="o",
-            markersize=3,
-            color=colours(number % colours.N),
-            label=strategy,
-        )
+        colour = colours(number % colours.N)
+        ax.plot(times[keep], means[keep], marker="o", markersize=3, color=colour, label=strategy)
+        cv = _row_means(_holdout_matrix(run, names, "cv_ade")[1])
+        keep = np.isfinite(cv)
+        baselines.append((times[keep], cv[keep], colour))
+    first = np.stack(baselines[0][:2])
+    same = all(
+        np.stack((t, v)).shape == first.shape and np.allclose(np.stack((t, v)), first)
+        for t, v, _ in baselines
+    )
+    for times, cv, colour in baselines[:1] if same else baselines:
+        ax.plot(times, cv, color="black" if same else colour, **CV_LINE)
+    ax.plot(
+        [],
+        [],
+        color="black" if same else "grey",
+        label="CV (dashed)" if same else "CV (dashed, per strategy)",
+        **CV_LINE,
+    )
     ax.set_xlim(0.0, max(max(float(run["sim_seconds"]) for run in runs), TICK_SECONDS))
     ax.set_xlabel("simulated time (s)")
     ax.set_ylabel("held-out ADE, mean over scenarios seen (m)")
     ax.set_ylim(bottom=0.0)
     ax.set_title(f"Stress test {perturbation!r}: held-out ADE over time", fontsize=10)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="best")
     return figure
 
 
@@ -1992,7 +2150,9 @@ def write_stress_report(
                     style.signed_metres(figure["mean_forgetting"]),
                     style.signed_metres(figure["bwt"]),
                     style.metres(figure["mean_online_ade"]),
+                    style.metres(figure["mean_online_cv_ade"]),
                     style.metres(figure["mean_final_holdout_ade"]),
+                    style.metres(figure["mean_final_holdout_cv_ade"]),
                     _pairs_text(
                         list(figure["forgetting"]),
                         list(figure["forgetting"].values()),
@@ -2020,7 +2180,8 @@ def write_stress_report(
         "# Stress tests: online runs under perturbations",
         ONLINE_UNITS_NOTE + " " + ONLINE_FORGETTING_NOTE,
         "Mean online ADE = mean over scenarios of their online ADE; final held-out ADE = mean "
-        f"over scenarios of their last held-out ADE. The figures are also in `{STRESS_JSON}`.",
+        "over scenarios of their last held-out ADE; the CV columns are the same means of the "
+        f"constant-velocity baseline. The figures are also in `{STRESS_JSON}`.",
         "## Figures per perturbation and strategy\n\n"
         + format_table(
             [
@@ -2029,7 +2190,9 @@ def write_stress_report(
                 "mean forgetting (m)",
                 "BWT (m)",
                 "mean online ADE (m)",
+                "mean online CV ADE (m)",
                 "final held-out ADE (m)",
+                "final held-out CV ADE (m)",
                 "forgetting per earlier scenario (m)",
                 "realtime factor",
                 "simulator restarts",

@@ -6,10 +6,12 @@ import numpy as np
 import pytest
 import torch
 
+from dgsm import divergence as div
 from dgsm.divergence import (
     DivergenceCases,
     DivergenceConfig,
     DivergenceWarning,
+    EstimateCache,
     GaussianMixture,
     build_cases,
     ckld,
@@ -81,13 +83,88 @@ def test_condition_and_future_shapes():
     positions, mask = windows(10, 7, seed=0)
     cases = build_cases(positions, mask)
     config = DivergenceConfig()
-    assert cases.condition.shape == (10, 2 * 9 + 3 * 5) == (10, config.condition_size)
-    assert cases.future.shape == (10, 40) == (10, config.future_size)
+    assert cases.condition.shape == (70, 2 * 9 + 3 * 5) == (70, config.condition_size)
+    assert cases.future.shape == (70, 40) == (70, config.future_size)
     assert cases.condition.dtype == cases.future.dtype == torch.float32
     other = DivergenceConfig(obs_len=10, fut_len=20, n_vehicles=4, n_eigenvectors=2)
     small = build_cases(*windows(3, 2, seed=1, frames=30), other)
-    assert small.condition.shape == (3, 2 * 4 + 2 * 4)
-    assert small.future.shape == (3, 20)
+    assert small.condition.shape == (6, 2 * 4 + 2 * 4)
+    assert small.future.shape == (6, 20)
+    empty = build_cases(*windows(0, 3, seed=2))
+    assert empty.condition.shape == (0, config.condition_size)
+    assert empty.future.shape == (0, config.future_size)
+
+
+def reference_case(positions: np.ndarray, mask: np.ndarray, config: DivergenceConfig):
+    """The single-target case of agent 0 of one window [A, T, 2], written out step by step."""
+    history_frames = list(range(config.obs_len - 1, -1, -config.history_stride))[::-1]
+    future_frames = list(range(config.obs_len + 1, config.obs_len + config.fut_len, 2))
+    origin = positions[0, config.obs_len - 1]
+    past = positions[0, history_frames[:-1]] - origin
+    future = positions[0, future_frames] - origin
+    values, vectors = np.linalg.eigh(reference_laplacian(positions, mask, config))
+    assert np.diff(values).min() > 1e-6, "a test window with repeated eigenvalues"
+    top = vectors[:, ::-1][:, : config.n_eigenvectors].T
+    top = top * np.sign(top[np.arange(len(top)), np.abs(top).argmax(1)])[:, None]
+    return np.concatenate([past.ravel(), top.ravel()]), future.ravel()
+
+
+def moved_first(positions: np.ndarray, mask: np.ndarray, agent: int):
+    """One window with ``agent`` moved to index 0, the others in their order."""
+    order = [agent] + [a for a in range(len(mask)) if a != agent]
+    return positions[order].astype(np.float64), mask[order]
+
+
+def test_every_agent_is_a_target_with_the_single_target_construction_around_it():
+    config = DivergenceConfig()
+    positions, mask = windows(3, 7, seed=7, spread=3.0)
+    mask[2, 5:] = False
+    cases = build_cases(positions, mask, config)
+    expected = [(s, a) for s in range(3) for a in range(7) if mask[s, a]]
+    assert len(cases) == len(expected) == 7 + 7 + 5
+    for row, (scene, agent) in enumerate(expected):
+        window = moved_first(positions[scene], mask[scene], agent)
+        condition, future = reference_case(*window, config)
+        np.testing.assert_allclose(cases.condition[row], condition, rtol=0, atol=1e-4)
+        np.testing.assert_allclose(cases.future[row], future, rtol=0, atol=1e-4)
+
+
+def test_an_agent_with_a_nan_or_masked_out_frame_gives_no_case():
+    config = DivergenceConfig()
+    positions, mask = windows(1, 6, seed=8, spread=3.0)
+    positions[0, 2, 50] = np.nan
+    positions[0, 5, 3] = np.nan
+    mask[0, 4] = False
+    cases = build_cases(positions, mask, config)
+    assert len(cases) == 3
+    # agent 2 (NaN in its future only) is still a neighbour; agent 5 (NaN in its history) is not
+    neighbours = mask[0].copy()
+    neighbours[5] = False
+    for row, agent in enumerate((0, 1, 3)):
+        condition, future = reference_case(*moved_first(positions[0], neighbours, agent), config)
+        np.testing.assert_allclose(cases.condition[row], condition, rtol=0, atol=1e-4)
+        np.testing.assert_allclose(cases.future[row], future, rtol=0, atol=1e-4)
+
+
+def same_rows(a: torch.Tensor, b: torch.Tensor, atol: float) -> bool:
+    """Whether the rows of ``a`` and ``b`` are the same multiset (up to ``atol``)."""
+    if a.shape != b.shape:
+        return False
+    nearest = torch.cdist(a.double(), b.double()).min(dim=1)
+    return bool((nearest.values < atol).all()) and len(set(nearest.indices.tolist())) == len(a)
+
+
+def test_the_order_of_agents_does_not_change_the_set_of_cases():
+    positions, mask = windows(8, 7, seed=3)
+    mask[:, 5:] = False
+    mask[3, 2] = False
+    positions[:, 6] = np.nan
+    order = np.array([4, 0, 6, 2, 5, 1, 3])
+    base = build_cases(positions, mask)
+    shuffled = build_cases(positions[:, order], mask[:, order])
+    assert len(base) == 8 * 5 - 1
+    both = [torch.cat([c.condition, c.future], 1) for c in (base, shuffled)]
+    assert same_rows(both[0], both[1], atol=1e-4)
 
 
 def test_history_and_future_are_relative_to_the_last_observed_position():
@@ -109,7 +186,9 @@ def test_eigenvectors_are_the_top_eigenvectors_of_a_step_by_step_laplacian():
     positions, mask = windows(6, 8, seed=2, spread=3.0)
     mask[1, 3:] = False
     mask[2, 1:] = False
-    eigen = build_cases(positions, mask, config).condition[:, 18:].reshape(6, 3, 5).numpy()
+    cases = build_cases(positions, mask, config)
+    first_of_window = np.cumsum(mask.sum(1)) - mask.sum(1)
+    eigen = cases.condition[first_of_window, 18:].reshape(6, 3, 5).numpy()
     for scene in range(6):
         laplacian = reference_laplacian(positions[scene].astype(np.float64), mask[scene], config)
         values, vectors = np.linalg.eigh(laplacian)
@@ -123,16 +202,34 @@ def test_eigenvectors_are_the_top_eigenvectors_of_a_step_by_step_laplacian():
                 assert abs(float(got @ top_vectors[i])) == pytest.approx(1.0, abs=1e-5)
 
 
-def test_condition_does_not_depend_on_neighbour_order_and_is_deterministic():
+def test_cases_are_deterministic_and_do_not_depend_on_the_chunk_size():
     positions, mask = windows(8, 7, seed=3)
     mask[:, 5:] = False
-    positions[:, 6] = np.nan
-    order = np.array([0, 4, 6, 2, 5, 1, 3])
     base = build_cases(positions, mask)
-    shuffled = build_cases(positions[:, order], mask[:, order])
-    torch.testing.assert_close(shuffled.condition, base.condition, rtol=0, atol=1e-5)
-    again = build_cases(positions, mask)
-    assert torch.equal(again.condition, base.condition)
+    assert torch.equal(build_cases(positions, mask).condition, base.condition)
+    chunked = build_cases(positions, mask, DivergenceConfig(case_chunk=3))
+    assert torch.equal(chunked.condition, base.condition)
+    assert torch.equal(chunked.future, base.future)
+
+
+def test_more_cases_than_max_cases_are_a_seeded_uniform_subsample():
+    positions, mask = windows(10, 4, seed=9)
+    config = DivergenceConfig(max_cases=12, min_cases=0)
+    full = build_cases(positions, mask)
+    capped = build_cases(positions, mask, config, seed=5)
+    assert len(full) == 40 and len(capped) == 12
+    again = build_cases(positions, mask, config, seed=5)
+    assert torch.equal(again.condition, capped.condition)
+    assert torch.equal(again.future, capped.future)
+    other = build_cases(positions, mask, config, seed=6)
+    assert not torch.equal(other.future, capped.future)
+    rows = {tuple(row) for row in full.future.tolist()}
+    assert all(tuple(row) in rows for row in capped.future.tolist())
+    picked = [r for r, row in enumerate(full.future.tolist()) if row in capped.future.tolist()]
+    assert picked == sorted(picked) and len(picked) == 12
+    assert torch.equal(full.future[picked], capped.future)
+    uncapped = build_cases(positions, mask, DivergenceConfig(max_cases=40, min_cases=0), seed=5)
+    assert torch.equal(uncapped.future, full.future)
 
 
 def test_eigenvector_signs_survive_translation_and_rotation_of_the_scene():
@@ -154,17 +251,6 @@ def test_missing_neighbours_sit_at_the_missing_distance():
     torch.testing.assert_close(padded.condition, alone.condition)
     far = DivergenceConfig(missing_distance=50.0)
     assert not torch.allclose(build_cases(positions, mask, far).condition, alone.condition)
-
-
-def test_scenes_without_a_full_target_future_are_dropped():
-    positions, mask = windows(5, 3, seed=6)
-    positions[1, 0, 50] = np.nan
-    mask[3, 0] = False
-    cases = build_cases(positions, mask)
-    assert len(cases) == 3
-    torch.testing.assert_close(
-        cases.condition, build_cases(positions[[0, 2, 4]], mask[[0, 2, 4]]).condition
-    )
 
 
 @pytest.mark.parametrize(
@@ -300,6 +386,56 @@ def test_too_few_cases_warn_and_flag_the_result_unreliable():
     assert report.weighted.shape == report.to_past.shape == report.from_past.shape == (1,)
 
 
+def counting_fits(monkeypatch) -> list[int]:
+    """Count fit_mdn calls (one per MDN trained) by the number of cases of each."""
+    calls: list[int] = []
+    original = div.fit_mdn
+
+    def counted(cases, config, seed):
+        calls.append(len(cases))
+        return original(cases, config, seed)
+
+    monkeypatch.setattr(div, "fit_mdn", counted)
+    return calls
+
+
+def test_the_estimate_cache_refits_only_when_the_cases_change(monkeypatch):
+    calls = counting_fits(monkeypatch)
+    cache = EstimateCache(seed=3)
+    cases = linear_cases(200, seed=0)
+    first = cache.estimate("a", cases, SMALL)
+    same = DivergenceCases(cases.condition.clone(), cases.future)
+    assert cache.estimate("a", same, SMALL) is first
+    assert calls == [200]
+    changed = DivergenceCases(cases.condition.clone(), cases.future.clone())
+    changed.future[17, 2] += 0.5
+    assert cache.estimate("a", changed, SMALL) is not first
+    assert cache.estimate("a", linear_cases(150, seed=0), SMALL) is not first
+    other_config = DivergenceConfig(**{**SMALL.__dict__, "epochs": 3})
+    cache.estimate("a", linear_cases(150, seed=0), other_config)
+    cache.estimate("b", linear_cases(150, seed=0), other_config)
+    assert calls == [200, 200, 150, 150, 150]
+
+
+def test_a_cached_estimate_is_the_fresh_fit_and_is_used_as_it_is(monkeypatch):
+    cases, past = linear_cases(200, seed=0), linear_cases(200, seed=1, shift=1.0)
+    cached = EstimateCache(seed=3).estimate("past", past, SMALL)
+    busy = EstimateCache(seed=3)
+    busy.estimate("other", cases, SMALL)
+    fresh = busy.estimate("past", past, SMALL)
+    for name, value in cached.model.state_dict().items():
+        assert torch.equal(value, fresh.model.state_dict()[name]), name
+    calls = counting_fits(monkeypatch)
+    report = measure_divergence(cases, [cached], SMALL, seed=4)
+    assert calls == [200]
+    again = measure_divergence(cases, [fresh], SMALL, seed=4)
+    assert report.weighted.tobytes() == again.weighted.tobytes()
+    current = fit_scenario(cases, SMALL, seed=9)
+    del calls[:]
+    both = measure_divergence(current, [cached], SMALL, seed=4)
+    assert calls == [] and both.n_cases == (200, 200)
+
+
 @pytest.mark.parametrize(
     ("field", "value"),
     [
@@ -308,6 +444,9 @@ def test_too_few_cases_warn_and_flag_the_result_unreliable():
         ("weight_current", 1.5),
         ("epochs", 0),
         ("hidden_sizes", (0,)),
+        ("max_cases", 1),
+        ("max_cases", 5999),
+        ("case_chunk", 0),
     ],
 )
 def test_bad_config_raises_naming_the_field(field, value):

@@ -9,7 +9,7 @@ from dgsm import divergence as div
 from dgsm import trainer as trainer_module
 from dgsm.data import Scenes
 from dgsm.memory import DgsmError
-from dgsm.strategies import STRATEGIES, make_strategy
+from dgsm.strategies import STRATEGIES, Strategy, make_strategy
 from dgsm.trainer import ContinualRunner, ScenarioData, TrainConfig, finish_results
 
 
@@ -119,6 +119,56 @@ def test_every_strategy_runs_and_uses_memory_as_documented(tmp_path, name):
         assert used == [0, 20]
     else:
         assert used == [0, 0]
+
+
+def sample_keys(scenes: Scenes) -> list[tuple[float, float]]:
+    """One key per scene: the focal agent's first observed position (unique in these tests)."""
+    return [tuple(row) for row in scenes.obs[:, 0, 0].tolist()]
+
+
+def backward_batches(monkeypatch) -> list[Scenes]:
+    """Spy: every batch a strategy's backward receives, in order."""
+    batches = []
+    original = Strategy.backward
+
+    def spy(self, model, batch, ctx):
+        batches.append(batch)
+        return original(self, model, batch, ctx)
+
+    monkeypatch.setattr(Strategy, "backward", spy)
+    return batches
+
+
+def test_joint_trains_on_the_full_training_sets_of_every_visit_so_far(tmp_path, monkeypatch):
+    again = scenario("a", 5.0, 0.0, 30)
+    scenarios = [*STREAM, again]
+    batches = backward_batches(monkeypatch)
+    metrics = run(tmp_path, "joint", scenarios, epochs=1, memory=12)
+    keys = [key for batch in batches for key in sample_keys(batch)]
+    a, b, a2 = (sample_keys(s.train) for s in scenarios)
+    assert len(a) == len(b) == len(a2) == 40 and len(set(a + b + a2)) == 120
+    assert sorted(keys[:40]) == sorted(a)
+    assert sorted(keys[40:120]) == sorted(a + b)
+    assert sorted(keys[120:]) == sorted(a + b + a2)
+    assert metrics["memory_samples_used"] == [0, 0, 0]
+
+
+def test_dgsm_fits_a_past_scenario_again_only_when_its_kept_cases_change(tmp_path, monkeypatch):
+    fits = []
+    original = div.fit_mdn
+
+    def counted(cases, config, seed):
+        fits.append(len(cases))
+        return original(cases, config, seed)
+
+    monkeypatch.setattr(div, "fit_mdn", counted)
+    scenarios = [*STREAM, scenario("c", 8.0, -1.0, 20)]
+    tiny = {"epochs": 1, "n_mc": 8, "n_components": 2}
+    run(tmp_path / "kept", "dgsm", scenarios, memory=400, divergence=tiny)
+    assert fits == [100, 100, 100, 100]  # b and a; then c and b (a's 100 cases unchanged)
+    del fits[:]
+    run(tmp_path / "cut", "dgsm", scenarios, memory=240, divergence=tiny)
+    assert fits == [100, 100, 80, 80, 80]  # at c every scenario keeps 240 // 3 cases
 
 
 def test_dgsm_allocation_follows_the_measured_divergence(tmp_path, monkeypatch):

@@ -62,7 +62,12 @@ def test_train_writes_metrics_and_report_and_refuses_to_overwrite(tmp_path, caps
     assert metrics["scenarios"] == ["fake:lanes", "fake:weave", "fake:lanes"]
     assert metrics["ade"][0][1] is None and metrics["ade"][2][0] is not None
     assert len(metrics["weighted_ckld"][1]) == 1
-    assert "ADE" in capsys.readouterr().out
+    for key in ("cv_ade", "cv_fde"):
+        assert len(metrics[key]) == 3 and all(v > 0 for v in metrics[key])
+    printed = capsys.readouterr().out
+    header = printed.splitlines()[1].split()
+    assert header[:7] == ["scenario", "ADE", "m", "CV", "ADE", "m", "ADE/CV"]
+    assert f"{metrics['cv_ade'][1]:.3f}" in printed.splitlines()[4]
     report = (out / "report.md").read_text()
     assert "error_matrix.png" in report and (out / "error_matrix.png").exists()
     assert main(["train", "--stream", STREAM, "--strategy", "dgsm", "--out", str(out), *TINY]) == 2

@@ -5,12 +5,18 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+import simloop.loop as loop_module
 from dgsm.online import OnlineLearner
 from scenarios import spec as spec_module
 from simloop import viz
 from simloop.cli import main
+from simloop.errors import SimloopError
+from simloop.loop import LoopConfig
+from tests.scenarios import fake_source
+from tests.simloop.test_report import png_links, section, table_rows
 from tests.simloop.test_viz import chunks_by_entity
 
 RUN_KEYS = {
@@ -24,7 +30,7 @@ RUN_KEYS = {
 }
 FAST = [
     "--seconds-per-scenario",
-    "12",
+    "15",
     "--eval-every",
     "40",
     "--train-every",
@@ -79,7 +85,8 @@ def test_recording_holds_the_entity_contract(tmp_path):
         "world/ground_truth",
     ):
         assert entity in paths
-    assert any(p.startswith("metrics/online_ade/") for p in paths)
+    for group in ("online_ade", "online_cv_ade", "holdout_ade", "holdout_cv_ade"):
+        assert f"metrics/{group}/fake:lanes" in paths
 
 
 def test_same_seed_same_learning(tmp_path):
@@ -89,32 +96,117 @@ def test_same_seed_same_learning(tmp_path):
     assert a["online"] == b["online"] and a["forgetting_curve"] == b["forgetting_curve"]
 
 
-def test_held_out_windows_never_overlap_training_windows(tmp_path, monkeypatch):
-    seen = []
-    original = OnlineLearner.add_window
+def _window_end_frames(windows: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """The source frame of each window's last frame, found from its first agent's position."""
+    last = windows[:, 0, -1].astype(float)
+    near = np.abs(last[:, None, :] - rows[None, :, 1:]).max(axis=2) < 1e-3
+    frames = [np.unique(rows[hit, 0]) for hit in near]
+    assert all(len(f) == 1 for f in frames), "a window position matches no or several frames"
+    return np.array([f[0] for f in frames], dtype=np.int64)
 
-    def record(self, positions, mask, holdout):
-        seen.append((self.train_steps, holdout))
-        return original(self, positions, mask, holdout)
 
-    import simloop.loop as loop_module
+@pytest.mark.parametrize(("seconds", "block"), [(15, 75), (30, 100)])
+def test_training_windows_never_hold_a_held_out_frame(tmp_path, monkeypatch, seconds, block):
+    emitted = []
+    original_next = fake_source._Run.__next__
 
-    ticks = []
-    original_resolve = loop_module.OnlineLoop._resolve
+    def record(self):
+        chunk = original_next(self)
+        emitted.append(np.stack([chunk.frame, chunk.x, chunk.y], axis=1))
+        return chunk
 
-    def resolve(self, name, pending, history, score):
-        before = len(seen)
-        original_resolve(self, name, pending, history, score)
-        ticks.extend([(self.tick, kind) for _, kind in seen[before:]])
+    buffers = {}
+    original_end = OnlineLearner.end_scenario
 
-    monkeypatch.setattr(OnlineLearner, "add_window", record)
-    monkeypatch.setattr(loop_module.OnlineLoop, "_resolve", resolve)
-    assert run(tmp_path / "r", "fake:lanes", "--seconds-per-scenario", "60") == 0
-    held = [(t - 59, t) for t, kind in ticks if kind]
-    train = [(t - 59, t) for t, kind in ticks if not kind]
-    assert held and train
-    for start, end in train:
-        assert all(end < s or start > e for s, e in held)
+    def snapshot(self):
+        if self.current is not None:
+            buffers[self.current] = (
+                self.recent.arrays()[0].copy(),
+                self.holdout[self.current].arrays()[0].copy(),
+            )
+        return original_end(self)
+
+    monkeypatch.setattr(fake_source._Run, "__next__", record)
+    monkeypatch.setattr(OnlineLearner, "end_scenario", snapshot)
+    out = tmp_path / "r"
+    assert run(out, "fake:lanes", "--seconds-per-scenario", str(seconds), "--rerun", "off") == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["segments"][0]["block_ticks"] == block
+    rows = np.concatenate(emitted)
+    training, held = buffers["fake:lanes"]
+    window = LoopConfig().window
+    train_end = _window_end_frames(training, rows)
+    held_end = _window_end_frames(held, rows)
+    assert len(held_end) >= LoopConfig().min_holdout_windows and len(train_end) >= 5
+    # every held-out window lies inside the held-out block, the second one of the scenario
+    assert (held_end - window + 1 >= block).all() and (held_end < 2 * block).all()
+    # no training window touches a frame of the held-out block
+    train_start = train_end - window + 1
+    assert ((train_end < block) | (train_start >= 2 * block)).all()
+    assert metrics["online"]["fake:lanes"]["holdout_windows"] == len(held_end)
+    assert metrics["online"]["fake:lanes"]["windows"] == len(train_end)
+
+
+def _cv_errors(observed: np.ndarray, future: np.ndarray) -> np.ndarray:
+    """Independent constant velocity: per-step distances [..., Tf] of the extrapolated last
+    observed displacement of paths [..., To, 2] from the true future [..., Tf, 2]."""
+    velocity = observed[..., -1, :] - observed[..., -2, :]
+    steps = np.arange(1, future.shape[-2] + 1)[:, None]
+    guess = observed[..., -1, None, :] + steps * velocity[..., None, :]
+    return np.linalg.norm(guess - future, axis=-1)
+
+
+def test_cv_is_scored_on_the_same_agents_and_windows_as_the_model(tmp_path, monkeypatch):
+    made, scored = {}, []
+
+    class RecordingSink(viz.RerunSink):
+        def log_tick(self, tick, sim_time, agents, history=None, predictions=None):
+            if predictions is not None:
+                made[tick] = (predictions.track_ids.copy(), history.copy(), predictions.mean)
+            return super().log_tick(tick, sim_time, agents, history, predictions)
+
+        def log_ground_truth(self, tick_made, sim_time_made, track_ids, paths):
+            scored.append((tick_made, np.asarray(track_ids).copy(), np.asarray(paths).copy()))
+            return super().log_ground_truth(tick_made, sim_time_made, track_ids, paths)
+
+    holdout = {}
+    original_end = OnlineLearner.end_scenario
+
+    def snapshot(self):
+        holdout.update({name: b.arrays() for name, b in self.holdout.items()})
+        return original_end(self)
+
+    monkeypatch.setattr(loop_module, "RerunSink", RecordingSink)
+    monkeypatch.setattr(OnlineLearner, "end_scenario", snapshot)
+    out = tmp_path / "cv"
+    assert run(out, "fake:weave,fake:lanes", "--rerun", "off") == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    for segment in metrics["segments"]:
+        sums = np.zeros(4)
+        agents = 0
+        for tick, ids, future in scored:
+            if not segment["start_tick"] <= tick < segment["end_tick"]:
+                continue
+            all_ids, history, mean = made[tick]
+            rows = [int(np.flatnonzero(all_ids == i)[0]) for i in ids]
+            model = np.linalg.norm(mean[rows] - future, axis=-1)
+            cv = _cv_errors(history[rows], future)
+            sums += [model.mean(1).sum(), model[:, -1].sum(), cv.mean(1).sum(), cv[:, -1].sum()]
+            agents += len(ids)
+        online = metrics["online"][segment["scenario"]]
+        assert agents == online["scored_agents"] > 0
+        expected = dict(zip(("ade", "fde", "cv_ade", "cv_fde"), sums / agents, strict=True))
+        assert {k: online[k] for k in expected} == pytest.approx(expected, abs=2e-4)
+    assert metrics["online"]["fake:weave"]["cv_ade"] > 0.1
+    assert metrics["online"]["fake:lanes"]["cv_ade"] == pytest.approx(0.0, abs=1e-3)
+    last = metrics["forgetting_curve"][-1]
+    assert set(last["cv_ade"]) == set(last["ade"]) == {"fake:weave", "fake:lanes"}
+    for name, (positions, mask) in holdout.items():
+        obs_frames = LoopConfig().obs_frames
+        errors = _cv_errors(positions[:, :, :obs_frames], positions[:, :, obs_frames:])
+        assert last["cv_ade"][name] == pytest.approx(errors.mean(-1)[mask].mean(), abs=2e-4)
+    assert all(set(p["cv_ade"]) == set(p["ade"]) for p in metrics["forgetting_curve"])
+    assert all(p["cv_ade"] >= 0 for p in metrics["online_curve"])
 
 
 def test_a_crashing_simulator_is_restarted_and_counted(tmp_path):
@@ -122,7 +214,7 @@ def test_a_crashing_simulator_is_restarted_and_counted(tmp_path):
     assert run(out, "fake:lanes?fail_after=1") == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["faults"]["simulator_restarts"] >= 1
-    assert metrics["online"]["fake:lanes"]["sim_seconds"] == pytest.approx(12.0)
+    assert metrics["online"]["fake:lanes"]["sim_seconds"] == pytest.approx(15.0)
 
 
 def test_a_failing_sink_warns_once_and_the_run_goes_on(tmp_path, monkeypatch, capsys):
@@ -188,14 +280,14 @@ def test_bad_options_are_one_line_errors(tmp_path, capsys):
     assert "unknown strategy 'gem'" in capsys.readouterr().err
 
 
-def test_stress_compares_strategies_under_perturbations(tmp_path):
+def test_15_s_stress_measures_forgetting_and_bwt_of_every_earlier_scenario(tmp_path):
     out = tmp_path / "stress"
     assert (
         main(
             [
                 "stress",
                 "--stream",
-                "fake:lanes,fake:lanes?speed=25",
+                "fake:lanes,fake:weave",
                 "--perturbations",
                 "abrupt,recurring",
                 "--strategies",
@@ -207,9 +299,55 @@ def test_stress_compares_strategies_under_perturbations(tmp_path):
         )
         == 0
     )
-    figures = json.loads((out / "stress.json").read_text())
-    assert (out / "report.md").exists()
-    text = json.dumps(figures)
-    for name in ("abrupt", "recurring", "vanilla", "gsm"):
-        assert name in text
-    assert (out / "recurring" / "gsm" / "metrics.json").exists()
+    assert FAST[FAST.index("--seconds-per-scenario") + 1] == "15"
+    figures = json.loads((out / "stress.json").read_text())["runs"]
+    assert set(figures) == {"abrupt", "recurring"}
+    earlier = {"abrupt": ["fake:lanes"], "recurring": ["fake:weave"]}
+    for perturbation, by_strategy in figures.items():
+        assert set(by_strategy) == {"vanilla", "gsm"}
+        for strategy, figure in by_strategy.items():
+            assert figure["earlier_scenarios"] == earlier[perturbation]
+            for name in figure["earlier_scenarios"]:
+                assert isinstance(figure["forgetting"][name], float), (perturbation, strategy)
+                assert isinstance(figure["bwt_per_scenario"][name], float)
+            assert isinstance(figure["bwt"], float) and isinstance(figure["mean_forgetting"], float)
+            assert figure["mean_online_cv_ade"] > 0 and figure["mean_final_holdout_cv_ade"] > 0
+            run_metrics = json.loads((out / perturbation / strategy / "metrics.json").read_text())
+            for name in figure["earlier_scenarios"]:
+                measured = [p for p in run_metrics["forgetting_curve"] if name in p["ade"]]
+                assert len(measured) >= 2 and all(name in p["cv_ade"] for p in measured)
+    report = out / "report.md"
+    rows = table_rows(section(report.read_text(), "Figures per perturbation and strategy"))
+    assert len(rows) == 4
+    for row in rows:
+        forgetting, bwt, per_scenario = row[2], row[3], row[8]
+        assert forgetting[0] in "+-" and bwt[0] in "+-", row
+        assert "n/a" not in per_scenario and per_scenario.startswith("fake:")
+    assert {p.name for p in png_links(report)} == {
+        "holdout_ade_1_abrupt.png",
+        "holdout_ade_2_recurring.png",
+        "stress_forgetting.png",
+    }
+    assert all(p.exists() for p in png_links(report))
+
+
+@pytest.mark.parametrize("command", ["run", "stress"])
+def test_a_scenario_too_short_to_hold_out_is_refused_up_front(tmp_path, capsys, command):
+    out = tmp_path / "short"
+    argv = [command, "--stream", "fake:lanes,fake:weave", "--out", str(out)]
+    assert main([*argv, "--seconds-per-scenario", "12.7", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1
+    assert err.startswith(
+        "simloop: error: --seconds-per-scenario 12.7: at least 12.8 s are needed to hold out 5 "
+        "windows of 6.0 s"
+    )
+    assert not out.exists()
+
+
+def test_blocks_scale_with_the_scenario_and_keep_the_default_for_long_ones():
+    cfg = LoopConfig()
+    assert [cfg.block_length(t) for t in (128, 150, 200, 400, 600)] == [64, 75, 100, 100, 100]
+    LoopConfig(seconds_per_scenario=12.8)
+    with pytest.raises(SimloopError, match=r"block_ticks 60: must be at least 64"):
+        LoopConfig(block_ticks=60)

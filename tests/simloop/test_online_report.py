@@ -2,10 +2,13 @@
 
 import json
 
+import numpy as np
 import pytest
 
+from simloop import report as report_module
 from simloop.errors import SimloopError
 from simloop.report import (
+    DEFAULT_STYLE,
     REPORT_FILE,
     online_summary,
     stress_figures,
@@ -30,6 +33,8 @@ ABRUPT_CURVE = (
     {"a": 1.7, "b": 2.2, "c": 3.0},
     {"a": 2.6, "b": 2.0, "c": 2.5},
 )
+CV_HOLDOUT = {"a": 2.2, "b": 2.9, "c": 3.1}
+"""CV's held-out ADE (m) per scenario; evaluation k adds 0.01 * k (its held-out set grew)."""
 
 
 def make_online_metrics(
@@ -66,6 +71,8 @@ def make_online_metrics(
         name: {
             "ade": round(1.1 + 0.31 * k, 4),
             "fde": round(2.7 + 0.53 * k, 4),
+            "cv_ade": round(2.0 + 0.2 * k, 4),
+            "cv_fde": round(5.0 + 0.4 * k, 4),
             "predictions": 500 + 7 * k,
             "scored_agents": 2000 + k,
             "train_steps": 60 + 3 * k,
@@ -81,8 +88,9 @@ def make_online_metrics(
             "sim_time": round(tick * 0.1, 1),
             "current": stream[min(tick // SEGMENT_TICKS, len(stream) - 1)],
             "ade": dict(ade),
+            "cv_ade": {name: round(CV_HOLDOUT[name] + 0.01 * k, 4) for name in ade},
         }
-        for tick, ade in zip(EVAL_TICKS, curve, strict=False)
+        for k, (tick, ade) in enumerate(zip(EVAL_TICKS, curve, strict=False))
     ]
     online_points = (
         [
@@ -91,6 +99,7 @@ def make_online_metrics(
                 "sim_time": round(tick * 0.1, 1),
                 "scenario": stream[tick // SEGMENT_TICKS],
                 "ade": round(1.0 + 0.001 * tick, 4),
+                "cv_ade": round(2.0 + 0.0005 * tick, 4),
             }
             for tick in range(100, len(stream) * SEGMENT_TICKS, 100)
         ]
@@ -128,7 +137,10 @@ def test_stress_figures_forgetting_and_bwt_on_a_hand_checked_stream():
     assert figures["bwt_per_scenario"] == pytest.approx({"a": 1.0, "b": -0.3})
     assert figures["bwt"] == pytest.approx(0.35)
     assert figures["final_holdout_ade"] == pytest.approx({"a": 2.6, "b": 2.0, "c": 2.5})
+    assert figures["final_holdout_cv_ade"] == pytest.approx({"a": 2.25, "b": 2.95, "c": 3.15})
+    assert figures["mean_final_holdout_cv_ade"] == pytest.approx((2.25 + 2.95 + 3.15) / 3)
     assert figures["mean_online_ade"] == pytest.approx((1.1 + 1.41 + 1.72) / 3)
+    assert figures["mean_online_cv_ade"] == pytest.approx((2.0 + 2.2 + 2.4) / 3)
 
 
 def test_recurring_stream_leaves_out_the_scenario_running_at_the_end():
@@ -177,12 +189,18 @@ def test_online_report_writes_plots_and_the_numbers(tmp_path):
     assert summary["gradient projections"] == "41"
     assert summary["mean forgetting (m)"] == "+0.650"
     assert summary["BWT (m, + = error grew)"] == "+0.350"
+    assert summary["mean online CV ADE over scenarios (m)"] == "2.200"
+    assert summary["mean last held-out ADE (m)"] == f"{(2.6 + 2.0 + 2.5) / 3:.3f}"
+    assert summary["mean last held-out CV ADE (m)"] == f"{(2.25 + 2.95 + 3.15) / 3:.3f}"
     scores = table_rows(section(text, "Online error per scenario"))
-    assert [row[:6] for row in scores] == [
+    assert [row[:9] for row in scores] == [
         [
             name,
             f"{s['ade']:.3f}",
+            f"{s['cv_ade']:.3f}",
+            f"{s['ade'] / s['cv_ade']:.2f}x",
             f"{s['fde']:.3f}",
+            f"{s['cv_fde']:.3f}",
             str(s["predictions"]),
             str(s["scored_agents"]),
             str(s["train_steps"]),
@@ -202,9 +220,29 @@ def test_online_report_writes_plots_and_the_numbers(tmp_path):
     )
     assert segments[1][8].startswith("yes") and segments[2][8] == "no"
     holdout = table_rows(section(text, "Held-out ADE at the end of the run"))
-    assert holdout[0] == ["a", "1.400", "1.400", "1.600", "2.600", "+1.200", "+1.000"]
-    assert holdout[1] == ["b", "1.900", "1.900", "2.300", "2.000", "+0.100", "-0.300"]
-    assert holdout[2][0] == "c (current at the end)" and holdout[2][5:] == ["", ""]
+    assert holdout[0] == [
+        "a",
+        "1.400",
+        "1.400",
+        "1.600",
+        "2.600",
+        "2.250",
+        f"{2.6 / 2.25:.2f}x",
+        "+1.200",
+        "+1.000",
+    ]
+    assert holdout[1] == [
+        "b",
+        "1.900",
+        "1.900",
+        "2.300",
+        "2.000",
+        "2.950",
+        f"{2.0 / 2.95:.2f}x",
+        "+0.100",
+        "-0.300",
+    ]
+    assert holdout[2][0] == "c (current at the end)" and holdout[2][7:] == ["", ""]
     assert not [p for p in report.parent.iterdir() if p.name.endswith(".tmp")]
 
 
@@ -228,8 +266,10 @@ def test_online_summary_lists_scores_realtime_factor_faults_and_last_holdout():
     metrics = make_online_metrics()
     lines = online_summary(metrics).splitlines()
     assert lines[0] == "dgsm online: a → b → c"
-    assert lines[3].split() == ["a", "1.100", "2.700", "500", "60", "2.600"]
-    assert lines[5].split() == ["c", "1.720", "3.760", "514", "66", "2.500"]
+    assert lines[1].split()[:5] == ["scenario", "ADE", "m", "CV", "ADE"]
+    a = ["a", "1.100", "2.000", "2.700", "5.000", "500", "60", "2.600", "2.250"]
+    c = ["c", "1.720", "2.400", "3.760", "5.800", "514", "66", "2.500", "3.150"]
+    assert lines[3].split() == a and lines[5].split() == c
     assert "realtime factor 3.22x" in lines[-1]
     assert "2 simulator restarts, 1 sink failures" in lines[-1]
 
@@ -269,11 +309,17 @@ def test_stress_report_compares_strategies_per_perturbation(tmp_path):
         for r in table_rows(section(report.read_text(), "Figures per perturbation and strategy"))
     }
     assert rows[("abrupt", "vanilla")][2:4] == ["+0.650", "+0.350"]
-    assert rows[("abrupt", "vanilla")][6] == "a: +1.200, b: +0.100"
+    assert rows[("abrupt", "vanilla")][4:8] == [
+        f"{(1.1 + 1.41 + 1.72) / 3:.3f}",
+        "2.200",
+        f"{(2.6 + 2.0 + 2.5) / 3:.3f}",
+        f"{(2.25 + 2.95 + 3.15) / 3:.3f}",
+    ]
+    assert rows[("abrupt", "vanilla")][8] == "a: +1.200, b: +0.100"
     assert rows[("abrupt", "dgsm")][2:4] == ["", ""]
     assert rows[("recurring", "vanilla")][2] == f"{2.6 - 1.8:+.3f}"
     assert rows[("recurring", "dgsm")][2] == f"{2.4 - 1.8:+.3f}"
-    assert rows[("recurring", "dgsm")][7:] == ["3.22x", "2", "no"]
+    assert rows[("recurring", "dgsm")][9:] == ["3.22x", "2", "no"]
 
 
 def test_bad_metrics_name_the_run_and_field_and_write_nothing(tmp_path):
@@ -292,3 +338,48 @@ def test_bad_metrics_name_the_run_and_field_and_write_nothing(tmp_path):
     with pytest.raises(SimloopError, match=r"runs\['drift'\] must be a non-empty object"):
         write_stress_report({"drift": {}}, tmp_path / "stress")
     assert not (tmp_path / "online").exists() and not (tmp_path / "stress").exists()
+
+
+def _dashed(ax) -> dict[tuple, list]:
+    """y data of the dashed lines of ``ax`` by colour (the legend's empty proxy left out)."""
+    lines = {}
+    for line in ax.get_lines():
+        if line.get_linestyle() == "--" and len(line.get_ydata()):
+            lines.setdefault(tuple(line.get_color()), []).append(list(line.get_ydata()))
+    return lines
+
+
+def test_plots_draw_cv_dashed_in_each_scenario_colour_with_a_cv_legend_entry():
+    metrics = make_online_metrics()
+    names = ["a", "b", "c"]
+    colour = report_module._scenario_colours(names, DEFAULT_STYLE)
+    ax = report_module._forgetting_curve_figure(metrics, names, DEFAULT_STYLE).axes[0]
+    dashed = _dashed(ax)
+    for name in names:
+        measured = [p["cv_ade"][name] for p in metrics["forgetting_curve"] if name in p["cv_ade"]]
+        assert dashed[tuple(colour[name])] == [pytest.approx(measured)]
+    assert any(t.get_text().startswith("CV") for t in ax.get_legend().get_texts())
+    ax = report_module._online_ade_figure(metrics, names, DEFAULT_STYLE).axes[0]
+    dashed = _dashed(ax)
+    for name in names:
+        points = [p["cv_ade"] for p in metrics["online_curve"] if p["scenario"] == name]
+        assert dashed[tuple(colour[name])] == [pytest.approx(points)]
+    assert any(t.get_text().startswith("CV") for t in ax.get_legend().get_texts())
+    runs = {"vanilla": make_online_metrics(strategy="vanilla"), "dgsm": metrics}
+    ax = report_module._stress_curve_figure("abrupt", runs, DEFAULT_STYLE).axes[0]
+    means = [np.mean(list(p["cv_ade"].values())) for p in metrics["forgetting_curve"]]
+    assert list(_dashed(ax).values()) == [[pytest.approx(means)]]
+    assert any(t.get_text().startswith("CV") for t in ax.get_legend().get_texts())
+
+
+def test_online_metrics_without_cv_are_refused_naming_the_key(tmp_path):
+    for where, entry in (
+        (r"online\['a'\]", lambda m: m["online"]["a"]),
+        (r"forgetting_curve\[0\]", lambda m: m["forgetting_curve"][0]),
+        (r"online_curve\[0\]", lambda m: m["online_curve"][0]),
+    ):
+        broken = make_online_metrics()
+        del entry(broken)["cv_ade"]
+        with pytest.raises(SimloopError, match=where + r" lacks the key 'cv_ade'$"):
+            write_online_report(broken, tmp_path / "online")
+    assert not (tmp_path / "online").exists()

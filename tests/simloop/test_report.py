@@ -10,6 +10,7 @@ from PIL import Image
 
 from simloop.errors import SimloopError
 from simloop.report import (
+    DEFAULT_STYLE,
     REPORT_FILE,
     fit_line,
     format_table,
@@ -137,17 +138,26 @@ def test_run_report_shows_matrices_summary_and_links_to_images(tmp_path):
     for word in ("metres", "seconds", "nats", "positive means the error grew"):
         assert word in text
     summary = table_rows(section(text, "Summary"))[0]
-    assert summary[:5] == [
-        f"{metrics[k]:.3f}" for k in ("avg_ade", "avg_fde", "avg_min_ade", "avg_min_fde")
-    ] + [f"{metrics['bwt']:+.3f}"]
-    assert summary[5:7] == ["17", "1"]
-    assert summary[7] == f"{sum(metrics['train_seconds']):.2f}"
+    cv_ade, cv_fde = (sum(metrics[k]) / 3 for k in ("cv_ade", "cv_fde"))
+    assert summary[:8] == [
+        f"{metrics['avg_ade']:.3f}",
+        f"{cv_ade:.3f}",
+        f"{metrics['avg_ade'] / cv_ade:.2f}x",
+        f"{metrics['avg_fde']:.3f}",
+        f"{cv_fde:.3f}",
+        f"{metrics['avg_min_ade']:.3f}",
+        f"{metrics['avg_min_fde']:.3f}",
+        f"{metrics['bwt']:+.3f}",
+    ]
+    assert summary[8:10] == ["17", "1"]
+    assert summary[10] == f"{sum(metrics['train_seconds']):.2f}"
     for key, title in (("ade", "ADE matrix (m)"), ("fde", "FDE matrix (m)")):
-        rows = table_rows(section(text, title))
+        *rows, cv_row = table_rows(section(text, title))
         for i, row in enumerate(rows):
             expected = [f"{v:.3f}" if v is not None else "" for v in metrics[key][i]]
             assert row[1:] == expected
             assert row[i + 2 :] == [""] * (len(rows) - i - 1)
+        assert cv_row == ["CV (constant velocity)", *(f"{v:.3f}" for v in metrics[f"cv_{key}"])]
     allocation = table_rows(section(text, "Memory allocation"))
     assert allocation[1][1] == f"merge: {metrics['allocation'][1][0]}"
     assert allocation[1][4].startswith("yes") and allocation[2][4] == "no"
@@ -158,6 +168,9 @@ def test_run_report_shows_matrices_summary_and_links_to_images(tmp_path):
     )
     per_scenario = table_rows(section(text, "Per scenario"))
     assert [row[3] for row in per_scenario[:2]] == [f"{f:+.3f}" for f in metrics["forgetting"]]
+    for i, row in enumerate(per_scenario):
+        cv, cv_fde = metrics["cv_ade"][i], metrics["cv_fde"][i]
+        assert row[4:7] == [f"{cv:.3f}", f"{metrics['ade'][2][i] / cv:.2f}x", f"{cv_fde:.3f}"]
 
 
 def test_two_scenario_vanilla_run_has_no_divergence_plot_and_no_dangling_links(tmp_path):
@@ -179,6 +192,9 @@ def test_rewriting_a_report_replaces_it_and_bad_metrics_write_nothing(tmp_path):
     broken = dict(metrics, fde=[[1.0]])
     with pytest.raises(SimloopError, match="'fde' must be a 2 x 2 matrix"):
         write_run_report(broken, tmp_path / "bad")
+    no_cv = dict(metrics, cv_ade=[3.0, None])
+    with pytest.raises(SimloopError, match=r"metrics: cv_ade\[1\] is None, not a number"):
+        write_run_report(no_cv, tmp_path / "bad")
     assert not (tmp_path / "bad").exists()
 
 
@@ -202,15 +218,31 @@ def test_summary_table_lists_final_errors_and_bwt_sign():
     text = summary_table(metrics)
     lines = text.splitlines()
     assert lines[0].startswith("gsm on merge → roundabout → intersection")
+    assert lines[1].split()[:7] == ["scenario", "ADE", "m", "CV", "ADE", "m", "ADE/CV"]
     row = lines[3].split()
     assert row[:2] == ["d1", "merge"]
-    assert row[2:6] == [f"{metrics[k][2][0]:.3f}" for k in ("ade", "fde", "min_ade", "min_fde")]
-    assert row[6] == f"{metrics['forgetting'][0]:+.3f}"
+    ade, cv_ade = metrics["ade"][2][0], metrics["cv_ade"][0]
+    assert row[2:5] == [f"{ade:.3f}", f"{cv_ade:.3f}", f"{ade / cv_ade:.2f}x"]
+    assert row[5:7] == [f"{metrics['fde'][2][0]:.3f}", f"{metrics['cv_fde'][0]:.3f}"]
+    assert row[7:9] == [f"{metrics[k][2][0]:.3f}" for k in ("min_ade", "min_fde")]
+    assert row[9] == f"{metrics['forgetting'][0]:+.3f}"
     average = next(line for line in lines if line.startswith("average")).split()
-    assert average[1:] == [
-        f"{metrics[k]:.3f}" for k in ("avg_ade", "avg_fde", "avg_min_ade", "avg_min_fde")
+    mean_cv = sum(metrics["cv_ade"]) / 3
+    assert average[1:4] == [
+        f"{metrics['avg_ade']:.3f}",
+        f"{mean_cv:.3f}",
+        f"{metrics['avg_ade'] / mean_cv:.2f}x",
+    ]
+    assert average[4:] == [
+        f"{sum(metrics['cv_fde']) / 3:.3f}" if k == "cv" else f"{metrics[k]:.3f}"
+        for k in ("avg_fde", "cv", "avg_min_ade", "avg_min_fde")
     ]
     assert f"BWT {metrics['bwt']:+.3f} m (positive = error grew)" in text
+
+
+def test_model_to_cv_ratio_is_na_where_cv_is_exact():
+    assert DEFAULT_STYLE.versus(2.0, 0.5) == "4.00x"
+    assert DEFAULT_STYLE.versus(2.0, 1e-4) == "n/a" and DEFAULT_STYLE.versus(None, 1.0) == "n/a"
 
 
 def test_format_table_escapes_pipes_and_rejects_ragged_rows():
@@ -261,10 +293,11 @@ def test_forgetting_report_fits_a_line_per_strategy(tmp_path):
     assert fits["vanilla"][1:] == ["3", "+2.0000", "1.000", "+4.0000", "1.000"]
     rows = table_rows(section(text, "Pairs"))
     by_run = {(row[0], row[2]): row for row in rows}
-    assert by_run[("dgsm", "c")][3:8] == ["2.000", "2.000", "5.000", "+3.000", "+150.0"]
+    assert by_run[("dgsm", "c")][3:9] == ["2.000", "2.000", "5.000", "3.000", "+3.000", "+150.0"]
+    assert by_run[("dgsm", "c")][11] == "7.000"
     assert by_run[("vanilla", "d")][3] == "3.000"
     assert by_run[("dgsm", "e")][3] == "9.000 (unreliable)"
-    assert by_run[("vanilla", "c")][10] == "+8.000"
+    assert by_run[("vanilla", "c")][12] == "+8.000"
 
 
 def test_forgetting_report_rejects_a_run_without_a_pair(tmp_path):
@@ -290,7 +323,8 @@ def test_memory_report_tables_each_memory_size(tmp_path):
     rows = table_rows(section(report.read_text(), "a → b → c"))
     assert [row[0] for row in rows] == ["0", "100", "500", "1000"]
     assert [row[2] for row in rows] == [f"{r['avg_ade']:.3f}" for r in runs]
-    assert [row[3] for row in rows] == [f"{r['avg_fde']:.3f}" for r in runs]
+    assert [row[3] for row in rows] == [f"{sum(r['cv_ade']) / 3:.3f}" for r in runs]
+    assert [row[5] for row in rows] == [f"{r['avg_fde']:.3f}" for r in runs]
     with pytest.raises(SimloopError, match=r"runs\[0\] and runs\[1\] are both 100 samples"):
         write_memory_report([runs[1], runs[1]], tmp_path)
 
@@ -309,8 +343,14 @@ def test_compare_report_gives_dgsm_to_gsm_ratios(tmp_path):
     stream = section(text, "a → b → c")
     rows = {row[0]: row for row in table_rows(stream)}
     assert list(rows) == ["vanilla", "joint", "gsm", "dgsm"]
-    assert rows["dgsm"][1:9] == [
-        *(f"{runs[3][k]:.3f}" for k in ("avg_ade", "avg_fde", "avg_min_ade", "avg_min_fde")),
+    cv_ade, cv_fde = (sum(runs[3][k]) / 3 for k in ("cv_ade", "cv_fde"))
+    assert rows["dgsm"][1:12] == [
+        f"{runs[3]['avg_ade']:.3f}",
+        f"{cv_ade:.3f}",
+        f"{runs[3]['avg_ade'] / cv_ade:.2f}x",
+        f"{runs[3]['avg_fde']:.3f}",
+        f"{cv_fde:.3f}",
+        *(f"{runs[3][k]:.3f}" for k in ("avg_min_ade", "avg_min_fde")),
         f"{runs[3]['bwt']:+.3f}",
         "1.00",
         "5250",
