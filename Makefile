@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export SDL_VIDEODRIVER := dummy
 
-.PHONY: demo test bench lint clean
+.PHONY: demo test bench pretrained lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -20,7 +20,10 @@ test: $(STAMP)
 	$(PY) -m pytest tests
 
 bench: $(STAMP)
-	for name in generate train gem divergence loop rerun; do $(PY) -m bench $$name --json; done
+	for name in generate train gem divergence loop rerun accuracy; do $(PY) -m bench $$name --json; done
+
+pretrained: $(STAMP)
+	$(PY) -m simloop.demo
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

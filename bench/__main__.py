@@ -7,6 +7,9 @@ import importlib
 import json
 import os
 import sys
+from collections.abc import Sequence
+
+from simloop.errors import SimloopError
 
 BENCHES = {
     "generate": "bench.generate",
@@ -15,11 +18,17 @@ BENCHES = {
     "divergence": "bench.divergence",
     "loop": "bench.loop",
     "rerun": "bench.rerun_log",
+    "accuracy": "bench.accuracy",
 }
 
 
-def main() -> int:
-    """Run the named benchmark; its module's ``run(args)`` returns a dict of figures."""
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the named benchmark; its module's ``run(args)`` returns a dict of figures.
+
+    A module may also define ``add_arguments(parser)`` (its own options) and
+    ``render(figures)`` (the text printed before the JSON without ``--json``).
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(prog="python -m bench")
     parser.add_argument("name", choices=sorted(BENCHES))
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -27,15 +36,27 @@ def main() -> int:
     parser.add_argument(
         "--soak-seconds", type=float, default=None, help="length of the memory soak (10 min: 600)"
     )
-    args = parser.parse_args()
+    name = next((arg for arg in argv if arg in BENCHES), None)
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    module = None
+    if name is not None:
+        try:
+            module = importlib.import_module(BENCHES[name])
+        except ModuleNotFoundError as exc:
+            print(f"bench {name}: not available ({exc})", file=sys.stderr)
+            return 2
+        if hasattr(module, "add_arguments"):
+            module.add_arguments(parser)
+    args = parser.parse_args(argv)
     try:
-        module = importlib.import_module(BENCHES[args.name])
-    except ModuleNotFoundError as exc:
-        print(f"bench {args.name}: not available ({exc})", file=sys.stderr)
+        figures = module.run(args)
+    except SimloopError as exc:
+        print(f"bench {args.name}: error: {exc}", file=sys.stderr)
         return 2
-    figures = module.run(args)
     if args.json:
+        print(json.dumps(figures, indent=2))
+    elif hasattr(module, "render"):
+        print(module.render(figures))
         print(json.dumps(figures, indent=2))
     else:
         for key, value in figures.items():

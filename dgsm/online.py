@@ -3,8 +3,8 @@ now and then under the strategy's constraints, and consolidates each scenario at
 
 Differences from the offline runner, on purpose:
 - memory is allocated at each scenario's start with the equal-split fallback (the new scenario
-  has no cases yet) and re-allocated from the measured weighted CKLD every
-  ``reallocate_every`` new windows once the scenario holds ``min_cases`` divergence cases;
+  has no cases yet) and re-allocated from the measured weighted CKLD as soon as the scenario
+  holds ``min_cases`` divergence cases, then again every ``reallocate_every`` new windows;
   past scenarios' MDNs are cached and refitted only if they change;
 - the divergence cases come from the traffic (``add_traffic``): every tick, every agent the
   simulation runs whose last window is complete is a case, not only the few the ego perceives
@@ -52,6 +52,10 @@ class OnlineConfig:
     ever become reliable."""
 
     batch_size: int = 32
+    warmup_windows: int = 64
+    """No optimiser step until the current scenario holds this many training windows: a few
+    overlapping first windows are one moment of traffic, and fitting them pulls the model
+    away from what it knows (constant velocity, or its pretrained weights)."""
     recent_windows: int = 6_000
     memory_batch: int = 64
     holdout_windows: int = 300
@@ -62,6 +66,7 @@ class OnlineConfig:
     def __post_init__(self) -> None:
         for name in (
             "batch_size",
+            "warmup_windows",
             "recent_windows",
             "memory_batch",
             "holdout_windows",
@@ -207,6 +212,7 @@ class OnlineLearner:
             derived_seed(cfg.seed, 12),
         )
         self.windows_since_plan = 0
+        self.measured = False
         self.train_steps = 0
         self.skipped_steps = 0
         self.last_loss = float("nan")
@@ -293,6 +299,7 @@ class OnlineLearner:
 
     def _replan(self, measure: bool) -> None:
         """Allocate memory to the past scenarios; measure divergence only when asked."""
+        self.measured = measure
         seen = self.recent.seen
         self.plan = plan_memory(
             self.strategy,
@@ -322,12 +329,13 @@ class OnlineLearner:
         self._reallocate_when_due()
 
     def _reallocate_when_due(self) -> None:
-        """Measure the divergence and re-allocate memory once ``reallocate_every`` training
-        windows have arrived since the last plan and the scenario holds ``min_cases`` cases."""
+        """Measure the divergence and re-allocate memory as soon as the scenario holds
+        ``min_cases`` cases, then again every ``reallocate_every`` training windows."""
+        due = not self.measured or self.windows_since_plan >= self.online.reallocate_every
         if (
             self.strategy.uses_divergence
             and self.plan.past
-            and self.windows_since_plan >= self.online.reallocate_every
+            and due
             and self.traffic.seen >= self.cfg.min_cases
         ):
             self._replan(measure=True)
@@ -336,7 +344,7 @@ class OnlineLearner:
 
     def train_step(self) -> float | None:
         """One optimiser step on a seeded minibatch of recent windows; the loss or None."""
-        if len(self.recent) < 2:
+        if len(self.recent) < max(2, self.online.warmup_windows):
             return None
         positions, mask = self.recent.arrays()
         pick = torch.randint(

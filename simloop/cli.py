@@ -14,10 +14,10 @@ import torch
 
 from dgsm.divergence import DivergenceConfig, DivergenceWarning
 from dgsm.memory import DgsmError
-from dgsm.model import MODEL_VARIANTS
+from dgsm.model import MODEL_VARIANTS, ModelConfig, SocialSTGCNN
 from dgsm.online import ONLINE_TRAINING, OnlineConfig
 from dgsm.strategies import STRATEGIES, make_strategy
-from dgsm.trainer import OPTIMIZERS, TrainConfig
+from dgsm.trainer import OPTIMIZERS, TrainConfig, load_model_weights
 from scenarios.errors import ScenarioError
 from scenarios.samples import SPLITS, SampleSet
 from scenarios.spec import SOURCES, get_source
@@ -30,6 +30,7 @@ from scenarios.stream import (
     stream_samples,
 )
 from scenarios.windows import WindowConfig
+from simloop import demo as demo_spec
 from simloop import report
 from simloop.errors import SimloopError
 from simloop.learn import (
@@ -101,7 +102,14 @@ def _add_data_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
-def _add_model_option(parser: argparse.ArgumentParser, default: str) -> None:
+def _checkpoint(text: str) -> Path | None:
+    """argparse type of ``--init-from``: a path, or ``none`` for a fresh model."""
+    return None if text == "none" else Path(text)
+
+
+def _add_model_option(
+    parser: argparse.ArgumentParser, default: str, init_from: Path | None = None
+) -> None:
     """``--model`` (the base model variant) and ``--init-from`` (its starting weights)."""
     parser.add_argument(
         "--model",
@@ -112,9 +120,11 @@ def _add_model_option(parser: argparse.ArgumentParser, default: str) -> None:
     )
     parser.add_argument(
         "--init-from",
-        type=Path,
+        type=_checkpoint,
+        default=init_from,
         metavar="CHECKPOINT",
-        help="start from the model weights of a `simloop train` or `simloop run` checkpoint.pt",
+        help="start from the model weights of a `simloop train` or `simloop run` checkpoint.pt"
+        + (f" (default {init_from}; none: a fresh model)" if init_from else ""),
     )
 
 
@@ -148,11 +158,6 @@ def _add_train_options(parser: argparse.ArgumentParser, strategy: bool = True) -
     parser.add_argument("--resume", action="store_true", help="continue a killed run in --out")
 
 
-DEMO_STREAM = "highway:merge,sumo:roundabout,highway:intersection,highway:merge"
-DEMO = {"seconds_per_scenario": 40.0, "min_cases": 150, "reallocate_every": 150}
-"""The demo: a short mixed stream; a low min_cases so D-GSM measures divergence within it."""
-
-
 def _add_run_options(parser: argparse.ArgumentParser, default_out: Path | None) -> None:
     """Options of the online loop (``run`` and ``demo``)."""
     demo = default_out is not None
@@ -165,11 +170,11 @@ def _add_run_options(parser: argparse.ArgumentParser, default_out: Path | None) 
     parser.add_argument(
         "--seconds-per-scenario",
         type=float,
-        default=DEMO["seconds_per_scenario"] if demo else 60.0,
+        default=demo_spec.SECONDS_PER_SCENARIO if demo else LoopConfig.seconds_per_scenario,
         help="simulated seconds in each scenario",
     )
     parser.add_argument("--strategy", default="dgsm", help=f"one of {', '.join(STRATEGIES)}")
-    _add_model_option(parser, ONLINE_TRAINING.model)
+    _add_model_option(parser, ONLINE_TRAINING.model, demo_spec.PRETRAINED if demo else None)
     parser.add_argument(
         "--train-every",
         type=_positive_int,
@@ -181,6 +186,13 @@ def _add_run_options(parser: argparse.ArgumentParser, default_out: Path | None) 
         type=_positive_int,
         default=OnlineConfig.batch_size,
         help=f"scenes per step (default {OnlineConfig.batch_size})",
+    )
+    parser.add_argument(
+        "--warmup-windows",
+        type=_positive_int,
+        default=OnlineConfig.warmup_windows,
+        help="training windows a scenario holds before its first optimiser step "
+        f"(default {OnlineConfig.warmup_windows})",
     )
     parser.add_argument(
         "--lr",
@@ -209,13 +221,13 @@ def _add_run_options(parser: argparse.ArgumentParser, default_out: Path | None) 
     parser.add_argument(
         "--min-cases",
         type=int,
-        default=DEMO["min_cases"] if demo else 6_000,
+        default=TrainConfig.min_cases,
         help="cases before the CKLD is trusted (equal memory until then)",
     )
     parser.add_argument(
         "--reallocate-every",
         type=_positive_int,
-        default=DEMO["reallocate_every"] if demo else 500,
+        default=OnlineConfig.reallocate_every,
         help="new windows between divergence re-measurements",
     )
     parser.add_argument(
@@ -555,6 +567,16 @@ def _train_config(
     )
 
 
+def _check_init_from(cfg: TrainConfig, obs_len: int, fut_len: int) -> None:
+    """Refuse a bad ``--init-from`` before anything is written to --out: load its weights into
+    a throwaway model of the run's variant and shapes (the global RNG is left untouched)."""
+    if cfg.init_from is None:
+        return
+    with torch.random.fork_rng(devices=[]):
+        model = SocialSTGCNN(ModelConfig(obs_len=obs_len, pred_len=fut_len, variant=cfg.model))
+    load_model_weights(cfg.init_from, model)
+
+
 def _log(args: argparse.Namespace):
     """A logger printing progress lines on stderr unless --quiet."""
     return (
@@ -588,6 +610,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     """Train one strategy over the stream and write metrics.json and report.md."""
     cfg = _train_config(args, args.strategy)
     _check_out(args)
+    _check_init_from(cfg, args.obs_frames, args.fut_frames)
     scenarios = learner_stream(_stream_parts(args), args.device)
     metrics = train_stream(
         scenarios,
@@ -642,6 +665,7 @@ def cmd_divergence(args: argparse.Namespace) -> int:
 def cmd_experiment(args: argparse.Namespace) -> int:
     """Run one of the paper's experiments on the stream."""
     cfg = _train_config(args, "dgsm")
+    _check_init_from(cfg, args.obs_frames, args.fut_frames)
     scenarios = learner_stream(_stream_parts(args), args.device)
     log = _log(args)
     if args.which == "forgetting":
@@ -668,7 +692,12 @@ def _online_configs(args: argparse.Namespace) -> tuple[LoopConfig, TrainConfig, 
         duration=args.duration,
     )
     train_cfg = _train_config(args, args.strategy, epochs=1)
-    online_cfg = OnlineConfig(batch_size=args.batch_size, reallocate_every=args.reallocate_every)
+    _check_init_from(train_cfg, loop_cfg.obs_frames, loop_cfg.fut_frames)
+    online_cfg = OnlineConfig(
+        batch_size=args.batch_size,
+        warmup_windows=args.warmup_windows,
+        reallocate_every=args.reallocate_every,
+    )
     torch.set_num_threads(args.threads)
     return loop_cfg, train_cfg, online_cfg
 
@@ -747,7 +776,14 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """``simloop demo``: the online loop over the embedded demo stream."""
-    return _online_run(args, DEMO_STREAM)
+    if args.init_from == demo_spec.PRETRAINED and not args.quiet:
+        print(
+            f"starting from {args.init_from}: cv-residual weights pretrained offline on other "
+            f"variants of the demo's scenarios (stream seed {demo_spec.PRETRAIN_SEED}; "
+            f"`make pretrained` rebuilds it); --init-from none starts from constant velocity",
+            file=sys.stderr,
+        )
+    return _online_run(args, demo_spec.STREAM)
 
 
 def _int_list(text: str, option: str) -> list[int]:

@@ -372,6 +372,7 @@ class OnlineLoop:
             "memory": self.learner.memory_per_past(),
             "weighted_ckld": self.learner.weighted_ckld_per_past(),
             "divergence_fallback": self.learner.plan.fallback,
+            "divergence_cases": self.learner.traffic.seen,
         }
         self.result.segments.append(segment)
 

@@ -39,6 +39,8 @@ FAST = [
     "20",
     "--reallocate-every",
     "20",
+    "--warmup-windows",
+    "2",
     "--quiet",
 ]
 
