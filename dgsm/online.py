@@ -19,7 +19,9 @@ Differences from the offline runner, on purpose:
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import os
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -301,17 +303,18 @@ class OnlineLearner:
         """Allocate memory to the past scenarios; measure divergence only when asked."""
         self.measured = measure
         seen = self.recent.seen
-        self.plan = plan_memory(
-            self.strategy,
-            self.repository,
-            self.current or "",
-            self._current_cases() if measure else None,
-            self.cfg,
-            self.div_cfg,
-            derived_seed(self.cfg.seed, 2, self.scenario_index, seen),
-            self.log,
-            self.estimates,
-        )
+        with _all_cpu_threads():
+            self.plan = plan_memory(
+                self.strategy,
+                self.repository,
+                self.current or "",
+                self._current_cases() if measure else None,
+                self.cfg,
+                self.div_cfg,
+                derived_seed(self.cfg.seed, 2, self.scenario_index, seen),
+                self.log,
+                self.estimates,
+            )
         self.memories = [
             _scenes(*_window_arrays(self.repository.memory(r, m)), self.obs_len, self.cfg.device)
             for r, m in zip(self.plan.past, self.plan.allocation, strict=True)
@@ -424,6 +427,18 @@ class OnlineLearner:
             "repository": self.repository.state_dict(),
             "current": self.current,
         }
+
+
+@contextmanager
+def _all_cpu_threads() -> Iterator[None]:
+    """Torch on every core for a while: fitting MDNs blocks the loop, so the simulator that the
+    per-tick work leaves a core to (``--threads``) is idle meanwhile."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(max(previous, os.cpu_count() or 1))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 def _window_arrays(arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:

@@ -178,8 +178,9 @@ def _add_run_options(parser: argparse.ArgumentParser, default_out: Path | None) 
     parser.add_argument(
         "--train-every",
         type=_positive_int,
-        default=LoopConfig.train_every,
-        help=f"ticks per optimiser step (default {LoopConfig.train_every})",
+        default=demo_spec.TRAIN_EVERY if demo else LoopConfig.train_every,
+        help=f"ticks per optimiser step (default {LoopConfig.train_every}, the demo "
+        f"{demo_spec.TRAIN_EVERY})",
     )
     parser.add_argument(
         "--batch-size",
@@ -197,9 +198,10 @@ def _add_run_options(parser: argparse.ArgumentParser, default_out: Path | None) 
     parser.add_argument(
         "--lr",
         type=float,
-        default=ONLINE_TRAINING.learning_rate,
-        help=f"learning rate (default {ONLINE_TRAINING.learning_rate}: online learning has "
-        "hundreds of steps, not the paper's thousands at 0.001)",
+        default=demo_spec.LEARNING_RATE if demo else ONLINE_TRAINING.learning_rate,
+        help=f"learning rate (default {ONLINE_TRAINING.learning_rate}, the demo "
+        f"{demo_spec.LEARNING_RATE}: online learning has hundreds of steps, not the paper's "
+        "thousands)",
     )
     parser.add_argument(
         "--clip-norm",
@@ -237,7 +239,12 @@ def _add_run_options(parser: argparse.ArgumentParser, default_out: Path | None) 
         help="ticks between held-out tests, also at each scenario's end "
         f"(default {LoopConfig.eval_every})",
     )
-    parser.add_argument("--mdn-epochs", type=_positive_int, default=60, help="MDN epochs")
+    parser.add_argument(
+        "--mdn-epochs",
+        type=_positive_int,
+        default=demo_spec.MDN_EPOCHS if demo else DivergenceConfig.epochs,
+        help=f"MDN epochs (default {DivergenceConfig.epochs}, the demo {demo_spec.MDN_EPOCHS})",
+    )
     parser.add_argument("--solver", default="daqp", help="QP solver: daqp or quadprog")
     parser.add_argument("--device", default="cpu", help="torch device: cpu (default) or cuda")
     parser.add_argument(

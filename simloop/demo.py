@@ -2,13 +2,15 @@
 
 The stream mixes both simulators and three kinds of traffic, dense enough that every scenario
 gives the paper's 6,000 divergence cases (one per simulated agent per tick) within its 50 s,
-so D-GSM allocates memory from a reliable weighted CKLD in every segment from the third on.
+so D-GSM allocates memory from a reliable weighted CKLD from the third segment on (with one
+past scenario the allocation is all of M_cl whatever the divergence).
 
 The model starts from ``PRETRAINED``: cv-residual weights trained offline (``simloop train``,
 Joint) on other variants of the same three scenarios (stream seed ``PRETRAIN_SEED``, not the
-demo's), so the online run shows a predictor ahead of constant velocity from its first tick
-and what continual learning then does to it. ``python -m simloop.demo`` (``make pretrained``)
-rebuilds the file from ``PRETRAIN_ARGS``; the same command gives the same weights.
+demo's: other drivers and demand on the same maps), so the online run shows a predictor ahead
+of constant velocity from its first tick and what continual learning then does to it.
+``python -m simloop.demo`` (``make pretrained``) rebuilds the file from ``PRETRAIN_ARGS``; the
+same command gives the same weights.
 """
 
 from __future__ import annotations
@@ -23,10 +25,22 @@ import torch
 from scenarios.cache import write_atomic
 
 STREAM = (
-    "highway:merge?vehicles_count=20,sumo:roundabout?flow=900,"
-    "sumo:intersection?flow=900,highway:merge?vehicles_count=20"
+    "highway:merge?vehicles_count=20&lanes_count=2,"
+    "sumo:roundabout?flow=900&radius=25&arms=4&ring_lanes=1,"
+    "sumo:intersection?flow=900&control=priority&lanes=1"
 )
+"""Dense traffic on fixed maps: a seed varies only the drivers and the demand, so the weights
+pretrained on other seeds (``PRETRAIN_SEED``) know the roads; across map variants (another
+roundabout radius or arm count) they did not beat constant velocity."""
 SECONDS_PER_SCENARIO = 50.0
+LEARNING_RATE = 1e-4
+"""Fine-tuning a pretrained model: at the online default (1e-3) the first scenario's few
+hundred steps pulled the merge's held-out ADE from CV level to 1.5x CV."""
+TRAIN_EVERY = 4
+"""Ticks per optimiser step: half the online default, whose constrained steps on 16-agent
+scenes would take half of the demo's time on two cores."""
+MDN_EPOCHS = 30
+"""Half the default 60: the demo's four MDN fits of 10,000 cases each are most of its time."""
 PRETRAINED = Path(__file__).parent / "assets" / "demo-pretrained.pt"
 PRETRAIN_SEED = 1000
 PRETRAIN_ARGS = [

@@ -110,12 +110,18 @@ class VizConfig:
     """save: write the chunk manifest at close (random access for readers)."""
     metric_groups: tuple[str, ...] = (
         "online_ade",
+        "holdout_ade",
         "loss",
         "memory",
         "weighted_ckld",
         "projections",
     )
     """One time-series view per group, ``metrics/<group>``, in the default blueprint."""
+    baselines: tuple[tuple[str, str], ...] = (
+        ("online_ade", "online_cv_ade"),
+        ("holdout_ade", "holdout_cv_ade"),
+    )
+    """(group, baseline group): the baseline's series (constant velocity) share the view."""
     style: VizStyle = field(default_factory=VizStyle)
 
     def __post_init__(self) -> None:
@@ -217,8 +223,15 @@ def has_display(environ: Mapping[str, str] | None = None) -> bool:
 
 def default_blueprint(config: VizConfig) -> rrb.Blueprint:
     """The default layout: the 2-D map of ``world`` beside a column of ``metrics`` time series."""
+    baselines = dict(config.baselines)
     series = [
-        rrb.TimeSeriesView(origin=f"metrics/{group}", name=group) for group in config.metric_groups
+        rrb.TimeSeriesView(
+            origin="metrics",
+            contents=[f"metrics/{group}/**"]
+            + ([f"metrics/{baselines[group]}/**"] if group in baselines else []),
+            name=f"{group} (and CV)" if group in baselines else group,
+        )
+        for group in config.metric_groups
     ]
     return rrb.Blueprint(
         rrb.Horizontal(

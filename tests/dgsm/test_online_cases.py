@@ -28,7 +28,15 @@ def learner(strategy: str, online: dict, **train) -> OnlineLearner:
     return OnlineLearner(
         TrainConfig(**(options | train)),
         OnlineConfig(
-            **({"reallocate_every": 5, "holdout_windows": 4, "recent_windows": 100} | online)
+            **(
+                {
+                    "reallocate_every": 5,
+                    "holdout_windows": 4,
+                    "recent_windows": 100,
+                    "warmup_windows": 2,
+                }
+                | online
+            )
         ),
     )
 
