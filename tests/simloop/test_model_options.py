@@ -11,24 +11,9 @@ from dgsm.online import OnlineLearner
 from dgsm.trainer import ContinualRunner
 from scenarios import spec as spec_module
 from simloop.cli import main
+from tests.simloop.test_loop import FAST
 
-FAST_RUN = [
-    "--seconds-per-scenario",
-    "15",
-    "--eval-every",
-    "40",
-    "--train-every",
-    "4",
-    "--min-cases",
-    "20",
-    "--reallocate-every",
-    "20",
-    "--warmup-windows",
-    "2",
-    "--rerun",
-    "off",
-    "--quiet",
-]
+FAST_RUN = [*FAST, "--rerun", "off"]
 NO_STEPS = ["--train-every", "100000"]
 """Later --train-every wins: the learner takes no optimiser step in a 15 s scenario."""
 TINY_TRAIN = [
