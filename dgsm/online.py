@@ -151,12 +151,13 @@ class _CaseReservoir:
 
     def add(self, cases: div.DivergenceCases) -> None:
         """Offer every case; each of the ``seen`` so far stays with the same probability."""
-        capacity = len(self.condition)
-        for condition, future in zip(cases.condition.numpy(), cases.future.numpy(), strict=True):
-            slot = self.seen if self.seen < capacity else int(self.rng.integers(self.seen + 1))
-            self.seen += 1
-            if slot < capacity:
-                self.condition[slot], self.future[slot] = condition, future
+        capacity, n = len(self.condition), len(cases)
+        index = self.seen + np.arange(n)
+        slot = np.where(index < capacity, index, self.rng.integers(0, index + 1))
+        keep = slot < capacity  # assigned in order: a later case in one slot replaces an earlier
+        self.condition[slot[keep]] = cases.condition.numpy()[keep]
+        self.future[slot[keep]] = cases.future.numpy()[keep]
+        self.seen += n
 
     def cases(self) -> div.DivergenceCases:
         """The kept cases."""

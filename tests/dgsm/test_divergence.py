@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-from dgsm import divergence as div
 from dgsm.divergence import (
     DivergenceCases,
     DivergenceConfig,
@@ -386,21 +385,8 @@ def test_too_few_cases_warn_and_flag_the_result_unreliable():
     assert report.weighted.shape == report.to_past.shape == report.from_past.shape == (1,)
 
 
-def counting_fits(monkeypatch) -> list[int]:
-    """Count fit_mdn calls (one per MDN trained) by the number of cases of each."""
-    calls: list[int] = []
-    original = div.fit_mdn
-
-    def counted(cases, config, seed):
-        calls.append(len(cases))
-        return original(cases, config, seed)
-
-    monkeypatch.setattr(div, "fit_mdn", counted)
-    return calls
-
-
-def test_the_estimate_cache_refits_only_when_the_cases_change(monkeypatch):
-    calls = counting_fits(monkeypatch)
+def test_the_estimate_cache_refits_only_when_the_cases_change(fit_counts):
+    calls = fit_counts
     cache = EstimateCache(seed=3)
     cases = linear_cases(200, seed=0)
     first = cache.estimate("a", cases, SMALL)
@@ -417,7 +403,7 @@ def test_the_estimate_cache_refits_only_when_the_cases_change(monkeypatch):
     assert calls == [200, 200, 150, 150, 150]
 
 
-def test_a_cached_estimate_is_the_fresh_fit_and_is_used_as_it_is(monkeypatch):
+def test_a_cached_estimate_is_the_fresh_fit_and_is_used_as_it_is(fit_counts):
     cases, past = linear_cases(200, seed=0), linear_cases(200, seed=1, shift=1.0)
     cached = EstimateCache(seed=3).estimate("past", past, SMALL)
     busy = EstimateCache(seed=3)
@@ -425,7 +411,8 @@ def test_a_cached_estimate_is_the_fresh_fit_and_is_used_as_it_is(monkeypatch):
     fresh = busy.estimate("past", past, SMALL)
     for name, value in cached.model.state_dict().items():
         assert torch.equal(value, fresh.model.state_dict()[name]), name
-    calls = counting_fits(monkeypatch)
+    calls = fit_counts
+    del calls[:]  # count from here: the three fits above are the set-up
     report = measure_divergence(cases, [cached], SMALL, seed=4)
     assert calls == [200]
     again = measure_divergence(cases, [fresh], SMALL, seed=4)

@@ -11,14 +11,6 @@ from dgsm.model import ModelConfig, SocialSTGCNN, model_inputs, scene_nll
 CV_RESIDUAL = ModelConfig(variant="cv-residual")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 def _scenes(agent_counts: list[int], width: int, seed: int = 0, speed=(-1.5, 1.5)) -> Scenes:
     """Scenes of vehicles on noisy straight paths near the origin, agents padded to ``width``."""
     rng = np.random.default_rng(seed)

@@ -4,8 +4,7 @@ import numpy as np
 import pytest
 
 from dgsm import divergence as div
-from dgsm.online import OnlineConfig, OnlineLearner
-from dgsm.strategies import Strategy
+from dgsm.online import OnlineConfig, OnlineLearner, _CaseReservoir
 from dgsm.trainer import TrainConfig
 
 TINY_MDN = {"epochs": 1, "n_mc": 8, "n_components": 2, "hidden_sizes": (8,)}
@@ -69,21 +68,8 @@ def test_reallocation_waits_for_min_cases_counted_per_agent(monkeypatch):
     assert model.plan.weighted_ckld == [1.0] and not model.plan.fallback
 
 
-def counting_fits(monkeypatch) -> list[int]:
-    """Count fit_mdn calls by the number of cases of each."""
-    calls: list[int] = []
-    original = div.fit_mdn
-
-    def counted(cases, config, seed):
-        calls.append(len(cases))
-        return original(cases, config, seed)
-
-    monkeypatch.setattr(div, "fit_mdn", counted)
-    return calls
-
-
-def test_a_re_measurement_refits_only_the_current_scenario_and_changed_past_ones(monkeypatch):
-    fits = counting_fits(monkeypatch)
+def test_a_re_measurement_refits_only_the_current_scenario_and_changed_past_ones(fit_counts):
+    fits = fit_counts
     model = learner("dgsm", {})
     for visit, name in enumerate("abab"):
         model.begin_scenario(name)
@@ -109,26 +95,13 @@ def joint_learner(recent_windows: int) -> OnlineLearner:
     )
 
 
-def step_batches(monkeypatch) -> list:
-    """Spy: every batch a strategy's backward receives."""
-    batches = []
-    original = Strategy.backward
-
-    def spy(self, model, batch, ctx):
-        batches.append(batch)
-        return original(self, model, batch, ctx)
-
-    monkeypatch.setattr(Strategy, "backward", spy)
-    return batches
-
-
 def keys(scenes) -> set[tuple[float, float]]:
     """The focal agent's first observed position of each scene (unique per window here)."""
     return {tuple(row) for row in scenes.obs[:, 0, 0].tolist()}
 
 
-def test_online_joint_trains_on_every_past_scenarios_full_training_windows(monkeypatch):
-    batches = step_batches(monkeypatch)
+def test_online_joint_trains_on_every_past_scenarios_full_training_windows(backward_batches):
+    batches = backward_batches
     model = joint_learner(recent_windows=100)
     a_windows = scene_windows(50, 2, 1000.0, seed=0)
     model.begin_scenario("a")
@@ -144,9 +117,9 @@ def test_online_joint_trains_on_every_past_scenarios_full_training_windows(monke
 
 
 def test_online_joint_keeps_every_visit_of_a_recurring_scenario_within_recent_windows(
-    monkeypatch,
+    backward_batches,
 ):
-    batches = step_batches(monkeypatch)
+    batches = backward_batches
     model = joint_learner(recent_windows=60)
     a_visits = [scene_windows(50, 2, 1000.0, seed=seed) for seed in (0, 1, 2)]
     for visit, windows in enumerate(a_visits):
@@ -164,8 +137,8 @@ def test_online_joint_keeps_every_visit_of_a_recurring_scenario_within_recent_wi
 
 
 @pytest.mark.parametrize("strategy", ["vanilla", "gsm"])
-def test_other_strategies_train_on_no_past_training_windows(monkeypatch, strategy):
-    batches = step_batches(monkeypatch)
+def test_other_strategies_train_on_no_past_training_windows(strategy, backward_batches):
+    batches = backward_batches
     model = learner(strategy, {"batch_size": 4}, min_cases=10_000)
     model.begin_scenario("a")
     feed(model, scene_windows(10, 2, 1000.0, seed=0))
@@ -174,3 +147,19 @@ def test_other_strategies_train_on_no_past_training_windows(monkeypatch, strateg
     assert model.train_step() is not None
     assert len(batches[-1]) == 4 and (batches[-1].obs[:, 0, 0, 0] < 0).all()
     assert model.past_training == {}  # no copy of past windows beyond the repository
+
+
+def test_the_traffic_reservoir_keeps_a_seeded_uniform_sample_of_every_case_offered():
+    def kept(seed: int) -> np.ndarray:
+        reservoir = _CaseReservoir(200, 3, 2, seed)
+        for tick in range(100):
+            cases = np.full((20, 3), tick, dtype=np.float32)
+            reservoir.add(div.DivergenceCases(cases, np.zeros((20, 2), np.float32)))
+        assert reservoir.seen == 2000
+        return reservoir.cases().condition[:, 0].numpy()
+
+    ticks = kept(seed=0)
+    assert len(ticks) == 200 and np.array_equal(ticks, kept(seed=0))
+    assert not np.array_equal(ticks, kept(seed=1))
+    early, late = (ticks < 50).sum(), (ticks >= 50).sum()
+    assert 70 <= early <= 130 and 70 <= late <= 130  # uniform: about 100 each, not the first 200

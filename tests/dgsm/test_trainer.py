@@ -9,7 +9,7 @@ from dgsm import divergence as div
 from dgsm import trainer as trainer_module
 from dgsm.data import Scenes
 from dgsm.memory import DgsmError
-from dgsm.strategies import STRATEGIES, Strategy, make_strategy
+from dgsm.strategies import STRATEGIES, make_strategy
 from dgsm.trainer import ContinualRunner, ScenarioData, TrainConfig, finish_results
 
 
@@ -126,23 +126,10 @@ def sample_keys(scenes: Scenes) -> list[tuple[float, float]]:
     return [tuple(row) for row in scenes.obs[:, 0, 0].tolist()]
 
 
-def backward_batches(monkeypatch) -> list[Scenes]:
-    """Spy: every batch a strategy's backward receives, in order."""
-    batches = []
-    original = Strategy.backward
-
-    def spy(self, model, batch, ctx):
-        batches.append(batch)
-        return original(self, model, batch, ctx)
-
-    monkeypatch.setattr(Strategy, "backward", spy)
-    return batches
-
-
-def test_joint_trains_on_the_full_training_sets_of_every_visit_so_far(tmp_path, monkeypatch):
+def test_joint_trains_on_the_full_training_sets_of_every_visit_so_far(tmp_path, backward_batches):
     again = scenario("a", 5.0, 0.0, 30)
     scenarios = [*STREAM, again]
-    batches = backward_batches(monkeypatch)
+    batches = backward_batches
     metrics = run(tmp_path, "joint", scenarios, epochs=1, memory=12)
     keys = [key for batch in batches for key in sample_keys(batch)]
     a, b, a2 = (sample_keys(s.train) for s in scenarios)
