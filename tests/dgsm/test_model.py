@@ -319,20 +319,28 @@ def test_predict_mean_path_samples_and_seeds():
     assert not prediction.samples[:, 0, 2].any()
 
 
-def test_samples_follow_the_predicted_gaussian():
-    scenes = _scenes([1], width=1)
-    prediction = SocialSTGCNN(seed=2).predict(scenes, k=20000, seed=0)
-    first_steps = prediction.samples[:, 0, 0, 0] - scenes.obs[0, 0, -1]
-    sx, sy = prediction.sigma[0, 0, 0]
-    rho = prediction.rho[0, 0, 0]
-    torch.testing.assert_close(
-        first_steps.mean(dim=0), prediction.mu[0, 0, 0], atol=4 * float(max(sx, sy)) / 141, rtol=0
-    )
-    covariance = torch.cov(first_steps.T)
+def assert_samples_follow_the_reported_gaussian(prediction, scenes: Scenes, step: int) -> None:
+    """Samples of agent 0's position ``step`` steps ahead have the reported mean and the
+    covariance of the reported marginal sigma and rho (scene 0, tolerance for 20,000 draws)."""
+    offsets = prediction.samples[:, 0, 0, step] - scenes.obs[0, 0, -1]
+    sx, sy = prediction.sigma[0, 0, step]
+    rho = prediction.rho[0, 0, step]
+    mean = prediction.mean[0, 0, step] - scenes.obs[0, 0, -1]
+    atol = 4 * float(max(sx, sy)) / 141
+    torch.testing.assert_close(offsets.mean(dim=0), mean, atol=atol, rtol=0)
+    covariance = torch.cov(offsets.T)
     expected = torch.stack(
         [torch.stack([sx * sx, rho * sx * sy]), torch.stack([rho * sx * sy, sy * sy])]
     )
     torch.testing.assert_close(covariance, expected, rtol=0.05, atol=0.05 * float(sx * sy))
+
+
+@pytest.mark.parametrize("step", [0, 20])
+def test_samples_follow_the_predicted_gaussian(step):
+    """Step 0 is one step's Gaussian; later steps sum independent steps (the reference)."""
+    scenes = _scenes([1], width=1)
+    prediction = SocialSTGCNN(seed=2).predict(scenes, k=20000, seed=0)
+    assert_samples_follow_the_reported_gaussian(prediction, scenes, step)
 
 
 @pytest.mark.parametrize("field", ["n_txpcnn", "kernel_size", "learning_rate"])

@@ -7,6 +7,7 @@ import torch
 from dgsm.data import Scenes
 from dgsm.metrics import constant_velocity
 from dgsm.model import ModelConfig, SocialSTGCNN, model_inputs, scene_nll
+from tests.dgsm.test_model import assert_samples_follow_the_reported_gaussian
 
 CV_RESIDUAL = ModelConfig(variant="cv-residual")
 
@@ -97,22 +98,13 @@ def test_mean_and_spread_come_from_separate_output_layers():
     assert not torch.allclose(moved.mean, after.mean)
 
 
-def test_samples_follow_the_world_axis_gaussian_it_reports():
+@pytest.mark.parametrize("step", [0, 20])
+def test_samples_follow_the_world_axis_gaussian_it_reports(step):
     scenes = _scenes([1], width=1, seed=6, speed=(1.0, 2.0))
     model = _randomised(SocialSTGCNN(CV_RESIDUAL, seed=2), seed=3)
     prediction = model.predict(scenes, k=20000, seed=0)
-    first_steps = prediction.samples[:, 0, 0, 0] - scenes.obs[0, 0, -1]
-    sx, sy = prediction.sigma[0, 0, 0]
-    rho = prediction.rho[0, 0, 0]
-    assert abs(float(rho)) > 0.05
-    torch.testing.assert_close(
-        first_steps.mean(dim=0), prediction.mu[0, 0, 0], atol=4 * float(max(sx, sy)) / 141, rtol=0
-    )
-    covariance = torch.cov(first_steps.T)
-    expected = torch.stack(
-        [torch.stack([sx * sx, rho * sx * sy]), torch.stack([rho * sx * sy, sy * sy])]
-    )
-    torch.testing.assert_close(covariance, expected, rtol=0.05, atol=0.05 * float(sx * sy))
+    assert abs(float(prediction.rho[0, 0, step])) > 0.05
+    assert_samples_follow_the_reported_gaussian(prediction, scenes, step)
 
 
 def test_loss_is_the_nll_of_each_world_axis_position_plus_its_distance():
