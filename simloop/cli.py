@@ -200,8 +200,8 @@ def _add_run_options(parser: argparse.ArgumentParser, default_out: Path | None) 
         type=float,
         default=demo_spec.LEARNING_RATE if demo else ONLINE_TRAINING.learning_rate,
         help=f"learning rate (default {ONLINE_TRAINING.learning_rate}, the demo "
-        f"{demo_spec.LEARNING_RATE}: online learning has hundreds of steps, not the paper's "
-        "thousands)",
+        f"{demo_spec.LEARNING_RATE} with {demo_spec.OPTIMIZER}: online learning has hundreds "
+        "of steps, not the paper's thousands)",
     )
     parser.add_argument(
         "--clip-norm",
@@ -212,14 +212,19 @@ def _add_run_options(parser: argparse.ArgumentParser, default_out: Path | None) 
     parser.add_argument(
         "--optimizer",
         choices=sorted(OPTIMIZERS),
-        default=ONLINE_TRAINING.optimizer,
-        help=f"sgd or adam (default {ONLINE_TRAINING.optimizer})",
+        default=demo_spec.OPTIMIZER if demo else ONLINE_TRAINING.optimizer,
+        help=f"sgd or adam (default {ONLINE_TRAINING.optimizer}, the demo {demo_spec.OPTIMIZER})",
     )
     parser.add_argument(
         "--perception-radius", type=float, default=50.0, help="metres around the ego"
     )
     parser.add_argument("--memory", type=_positive_int, default=30_000, help="repository M")
-    parser.add_argument("--memory-cl", type=_positive_int, default=3_500, help="memory M_cl")
+    parser.add_argument(
+        "--memory-cl",
+        type=_positive_int,
+        default=demo_spec.MEMORY_CL if demo else TrainConfig.memory_cl,
+        help=f"memory M_cl (default {TrainConfig.memory_cl}, the demo {demo_spec.MEMORY_CL})",
+    )
     parser.add_argument(
         "--min-cases",
         type=int,

@@ -33,12 +33,22 @@ STREAM = (
 pretrained on other seeds (``PRETRAIN_SEED``) know the roads; across map variants (another
 roundabout radius or arm count) they did not beat constant velocity."""
 SECONDS_PER_SCENARIO = 50.0
-LEARNING_RATE = 1e-4
-"""Fine-tuning a pretrained model: at the online default (1e-3) the first scenario's few
-hundred steps pulled the merge's held-out ADE from CV level to 1.5x CV."""
+OPTIMIZER = "sgd"
+LEARNING_RATE = 0.01
+"""Fine-tuning a pretrained model with SGD, not the online default (Adam at 1e-3): Adam moves
+every weight by about its learning rate per step whatever the gradient's size, and its few
+hundred steps per scenario pulled the pretrained model off what it knew. Measured on this
+stream (seed 0; online ADE / CV merge, roundabout, intersection): no training 0.81 / 0.94 /
+0.97, Adam 1e-4 0.73 / 0.96 / 1.06, Adam 2e-5 0.76 / 0.94 / 1.02, SGD 0.01 0.78 / 0.94 / 0.96,
+which also gives the lowest held-out ADE at the end on the intersection (0.68 x CV)."""
 TRAIN_EVERY = 4
 """Ticks per optimiser step: half the online default, whose constrained steps on 16-agent
 scenes would take half of the demo's time on two cores."""
+MEMORY_CL = 300
+"""M_cl for the demo's 50 s scenarios, which keep about 200 training windows each: at the
+default 3,500 every past scenario's allocation exceeds what it holds, so D-GSM would keep all
+of each and allocate nothing; 300 gives the most divergent past scenario 150 windows and the
+others their share by weighted CKLD."""
 MDN_EPOCHS = 30
 """Half the default 60: the demo's four MDN fits of 10,000 cases each are most of its time."""
 PRETRAINED = Path(__file__).parent / "assets" / "demo-pretrained.pt"

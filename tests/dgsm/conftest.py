@@ -32,3 +32,17 @@ def backward_batches(monkeypatch) -> list:
 
     monkeypatch.setattr(Strategy, "backward", spy)
     return batches
+
+
+@pytest.fixture
+def backward_memories(monkeypatch) -> list:
+    """The memories (``ctx.memories``) of every step a strategy's backward takes, in order."""
+    memories = []
+    original = Strategy.backward
+
+    def spy(self, model, batch, ctx):
+        memories.append(list(ctx.memories))
+        return original(self, model, batch, ctx)
+
+    monkeypatch.setattr(Strategy, "backward", spy)
+    return memories

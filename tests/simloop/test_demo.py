@@ -31,10 +31,12 @@ def test_demo_defaults_come_from_the_demo_spec():
     args = build_parser().parse_args(["demo"])
     assert args.init_from == demo.PRETRAINED
     assert args.seconds_per_scenario == demo.SECONDS_PER_SCENARIO
-    assert (args.lr, args.train_every, args.mdn_epochs) == (
+    assert (args.optimizer, args.lr, args.train_every, args.mdn_epochs, args.memory_cl) == (
+        demo.OPTIMIZER,
         demo.LEARNING_RATE,
         demo.TRAIN_EVERY,
         demo.MDN_EPOCHS,
+        demo.MEMORY_CL,
     )
     assert args.min_cases == 6000
     run = build_parser().parse_args(["run", "--stream", "x:y", "--out", "o"])

@@ -98,6 +98,41 @@ def test_same_seed_same_learning(tmp_path):
     assert a["online"] == b["online"] and a["forgetting_curve"] == b["forgetting_curve"]
 
 
+@pytest.mark.parametrize("strategy", ["gsm", "dgsm"])
+def test_the_second_scenario_trains_under_memory_of_the_first(tmp_path, monkeypatch, strategy):
+    projections_at_start = []
+    original_begin = OnlineLearner.begin_scenario
+
+    def count_projections(self, name):
+        projections_at_start.append((name, self.counters.projections))
+        return original_begin(self, name)
+
+    monkeypatch.setattr(OnlineLearner, "begin_scenario", count_projections)
+    out = tmp_path / strategy
+    argv = ["--strategy", strategy, "--mdn-epochs", "2", "--rerun", "off"]
+    assert run(out, "fake:lanes,fake:weave", *argv) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    first, second = metrics["segments"]
+    assert (first["scenario"], second["scenario"]) == ("fake:lanes", "fake:weave")
+    assert first["memory"] == {}
+    # M_cl (3,500) is far above what segment 1 stored, so its memory is every training window
+    lanes_windows = metrics["online"]["fake:lanes"]["windows"]
+    assert lanes_windows > 0 and second["memory"] == {"fake:lanes": lanes_windows}
+    if strategy == "dgsm":
+        assert second["weighted_ckld"]["fake:lanes"] > 0 and not second["divergence_fallback"]
+    else:
+        assert second["weighted_ckld"] == {}
+    # nothing was projected before segment 2 began; the run's projections are all segment 2's
+    assert projections_at_start == [("fake:lanes", 0), ("fake:weave", 0)]
+    assert metrics["projections"] > 0
+    # held out at every 40th tick and each segment's last (149, 299); a scenario's held-out
+    # block is its ticks 75-149, whose first window (60 ticks) ends 134 ticks in: lanes is
+    # measured from 149 on, weave (ticks 150-299) only at 299 (150 + 134 = 284 > 280)
+    curve = metrics["forgetting_curve"]
+    assert [p["tick"] for p in curve if "fake:lanes" in p["ade"]] == [149, 160, 200, 240, 280, 299]
+    assert [p["tick"] for p in curve if "fake:weave" in p["ade"]] == [299]
+
+
 def _window_end_frames(windows: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """The source frame of each window's last frame, found from its first agent's position."""
     last = windows[:, 0, -1].astype(float)
@@ -305,6 +340,8 @@ def test_15_s_stress_measures_forgetting_and_bwt_of_every_earlier_scenario(tmp_p
     figures = json.loads((out / "stress.json").read_text())["runs"]
     assert set(figures) == {"abrupt", "recurring"}
     earlier = {"abrupt": ["fake:lanes"], "recurring": ["fake:weave"]}
+    lanes, weave = "fake:lanes", "fake:weave"
+    segments = {"abrupt": [lanes, weave], "recurring": [lanes, weave, lanes]}
     for perturbation, by_strategy in figures.items():
         assert set(by_strategy) == {"vanilla", "gsm"}
         for strategy, figure in by_strategy.items():
@@ -315,6 +352,10 @@ def test_15_s_stress_measures_forgetting_and_bwt_of_every_earlier_scenario(tmp_p
             assert isinstance(figure["bwt"], float) and isinstance(figure["mean_forgetting"], float)
             assert figure["mean_online_cv_ade"] > 0 and figure["mean_final_holdout_cv_ade"] > 0
             run_metrics = json.loads((out / perturbation / strategy / "metrics.json").read_text())
+            ran = run_metrics["segments"]
+            assert [s["scenario"] for s in ran] == segments[perturbation]
+            if perturbation == "recurring":  # d1 again, in the same variant
+                assert ran[2]["seed"] == ran[0]["seed"]
             for name in figure["earlier_scenarios"]:
                 measured = [p for p in run_metrics["forgetting_curve"] if name in p["ade"]]
                 assert len(measured) >= 2 and all(name in p["cv_ade"] for p in measured)

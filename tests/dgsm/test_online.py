@@ -1,0 +1,323 @@
+"""The online learner's divergence cases, MDN cache and Joint training, driven window by window."""
+
+import numpy as np
+import pytest
+
+from dgsm import divergence as div
+from dgsm.online import OnlineConfig, OnlineLearner, _CaseReservoir
+from dgsm.trainer import TrainConfig
+
+TINY_MDN = {"epochs": 1, "n_mc": 8, "n_components": 2, "hidden_sizes": (8,)}
+
+
+def scene_windows(n: int, agents: int, x: float, seed: int) -> list[np.ndarray]:
+    """``n`` windows [agents, 60, 2] of straight driving near (x, 0) m, random starts."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(60) * 0.1
+    out = []
+    for _ in range(n):
+        start = rng.uniform(-20, 20, (agents, 1, 2)) + np.array([x, 0.0])
+        velocity = rng.uniform(3, 8, (agents, 1, 2))
+        out.append((start + velocity * t[:, None]).astype(np.float32))
+    return out
+
+
+def learner(strategy: str, online: dict, **train) -> OnlineLearner:
+    options = dict(strategy=strategy, memory=1000, min_cases=30, divergence=TINY_MDN)
+    return OnlineLearner(
+        TrainConfig(**(options | train)),
+        OnlineConfig(
+            **(
+                {
+                    "reallocate_every": 5,
+                    "holdout_windows": 4,
+                    "recent_windows": 100,
+                    "warmup_windows": 2,
+                }
+                | online
+            )
+        ),
+    )
+
+
+def feed(model: OnlineLearner, windows: list[np.ndarray]) -> None:
+    """Each window is the tick's traffic and then, as in the loop, a training window."""
+    for window in windows:
+        model.add_traffic(window)
+        model.add_window(window, np.ones(len(window), dtype=bool), holdout=False)
+
+
+def test_reallocation_waits_for_min_cases_counted_per_agent(monkeypatch):
+    measured = []
+
+    def fake_measure(current, past, config, seed):
+        measured.append(len(current))
+        weighted = np.ones(len(past))
+        return div.DivergenceReport(weighted, weighted, weighted, (len(current), 1), True)
+
+    monkeypatch.setattr(div, "measure_divergence", fake_measure)
+    model = learner("dgsm", {})
+    model.begin_scenario("a")
+    feed(model, scene_windows(12, 3, 0.0, seed=0))
+    model.begin_scenario("b")
+    windows = scene_windows(12, 3, 0.0, seed=1)
+    feed(model, windows[:9])
+    assert measured == []  # 9 windows of 3 agents: 27 cases < min_cases = 30
+    feed(model, windows[9:10])
+    assert measured == [30]
+    assert model.plan.weighted_ckld == [1.0] and not model.plan.fallback
+
+
+def test_a_re_measurement_refits_only_the_current_scenario_and_changed_past_ones(fit_counts):
+    fits = fit_counts
+    model = learner("dgsm", {})
+    for visit, name in enumerate("abab"):
+        model.begin_scenario(name)
+        start = len(fits)
+        feed(model, scene_windows(20, 3, 0.0, seed=visit))
+        if visit == 0:
+            assert fits == []
+        elif visit < 3:
+            # first at 10 windows' traffic (30 cases), then every 5 training windows (after
+            # 14 and 19 windows' traffic): the past scenario's 60 cases only at the first
+            # re-measurement, then only the current scenario's
+            assert fits[start:] == [60, 30, 42, 57]
+        else:
+            # a came back at visit 2: its 120 kept cases differ, so b's first re-measurement
+            # fits a again, and only the current scenario after that
+            assert fits[start:] == [120, 30, 42, 57]
+    assert model.repository.kept("a", "cases") == 120
+
+
+def joint_learner(recent_windows: int) -> OnlineLearner:
+    return learner(
+        "joint", {"recent_windows": recent_windows, "batch_size": 4, "memory_batch": 64}, memory=20
+    )
+
+
+def keys(scenes) -> set[tuple[float, float]]:
+    """The focal agent's first observed position of each scene (unique per window here)."""
+    return {tuple(row) for row in scenes.obs[:, 0, 0].tolist()}
+
+
+def test_online_joint_trains_on_every_past_scenarios_full_training_windows(backward_batches):
+    batches = backward_batches
+    model = joint_learner(recent_windows=100)
+    a_windows = scene_windows(50, 2, 1000.0, seed=0)
+    model.begin_scenario("a")
+    feed(model, a_windows)
+    model.begin_scenario("b")
+    feed(model, scene_windows(10, 3, -1000.0, seed=1))
+    assert model.repository.kept("a") == 20  # of a's 50 windows the repository keeps M = 20
+    assert model.train_step() is not None
+    batch = batches[-1]
+    from_a = batch[batch.obs[:, 0, 0, 0] > 500]
+    assert len(batch) == 4 + 50
+    assert keys(from_a) == {tuple(w[0, 0].tolist()) for w in a_windows}
+
+
+def test_online_joint_keeps_every_visit_of_a_recurring_scenario_within_recent_windows(
+    backward_batches,
+):
+    batches = backward_batches
+    model = joint_learner(recent_windows=60)
+    a_visits = [scene_windows(50, 2, 1000.0, seed=seed) for seed in (0, 1, 2)]
+    for visit, windows in enumerate(a_visits):
+        model.begin_scenario("a")
+        feed(model, windows)
+        model.begin_scenario("b")
+        feed(model, scene_windows(10, 3, -1000.0, seed=10 + visit))
+    assert model.train_step() is not None
+    batch = batches[-1]
+    from_a = keys(batch[batch.obs[:, 0, 0, 0] > 500])
+    assert len(from_a) == 60
+    visits = [{tuple(w[0, 0].tolist()) for w in windows} for windows in a_visits]
+    assert from_a <= set.union(*visits)
+    assert all(from_a & visit for visit in visits)
+
+
+@pytest.mark.parametrize("strategy", ["vanilla", "gsm"])
+def test_other_strategies_train_on_no_past_training_windows(strategy, backward_batches):
+    batches = backward_batches
+    model = learner(strategy, {"batch_size": 4}, min_cases=10_000)
+    model.begin_scenario("a")
+    feed(model, scene_windows(10, 2, 1000.0, seed=0))
+    model.begin_scenario("b")
+    feed(model, scene_windows(10, 3, -1000.0, seed=1))
+    assert model.train_step() is not None
+    assert len(batches[-1]) == 4 and (batches[-1].obs[:, 0, 0, 0] < 0).all()
+    assert model.past_training == {}  # no copy of past windows beyond the repository
+
+
+def test_the_traffic_reservoir_keeps_a_seeded_uniform_sample_of_every_case_offered():
+    def kept(seed: int) -> np.ndarray:
+        reservoir = _CaseReservoir(200, 3, 2, seed)
+        for tick in range(100):
+            cases = np.full((20, 3), tick, dtype=np.float32)
+            reservoir.add(div.DivergenceCases(cases, np.zeros((20, 2), np.float32)))
+        assert reservoir.seen == 2000
+        return reservoir.cases().condition[:, 0].numpy()
+
+    ticks = kept(seed=0)
+    assert len(ticks) == 200 and np.array_equal(ticks, kept(seed=0))
+    assert not np.array_equal(ticks, kept(seed=1))
+    early, late = (ticks < 50).sum(), (ticks >= 50).sum()
+    assert 70 <= early <= 130 and 70 <= late <= 130  # uniform: about 100 each, not the first 200
+
+
+def stub_divergence(monkeypatch, weighted: list[float]) -> list[int]:
+    """Every weighted-CKLD measurement returns ``weighted`` (one per past scenario, in
+    repository order), reliable; the list returned records each call's current case count."""
+    calls = []
+
+    def fake_measure(current, past, config, seed):
+        calls.append(len(current))
+        w = np.array(weighted[: len(past)])
+        return div.DivergenceReport(w, w, w, (len(current), *[len(current)] * len(past)), True)
+
+    monkeypatch.setattr(div, "measure_divergence", fake_measure)
+    return calls
+
+
+@pytest.mark.parametrize(
+    ("strategy", "measured_allocation", "measured_at"),
+    [
+        # M_cl = 18, c = 3: m_max = 18 // 2 = 9; wCKLD [3, 1] -> a: 9 * 3/3 = 9,
+        # b: floor(9 * 1/3 + 0.5) = floor(3.5) = 3. Measured in b at 10 windows (30 cases),
+        # then every reallocate_every = 5 training windows (14, 19 windows: 42, 57 cases);
+        # in c at its 10th window (30 cases)
+        ("dgsm", {"a": 9, "b": 3}, [30, 42, 57, 30]),
+        ("gsm", {"a": 9, "b": 9}, []),  # GSM measures nothing: 18 // 2 each
+    ],
+)
+def test_memory_starts_equally_split_and_dgsm_re_allocates_once_min_cases_arrive(
+    strategy, measured_allocation, measured_at, monkeypatch
+):
+    calls = stub_divergence(monkeypatch, [3.0, 1.0])
+    model = learner(strategy, {}, memory_cl=18)  # min_cases = 30, repository M = 1000
+    model.begin_scenario("a")
+    feed(model, scene_windows(20, 3, 0.0, seed=0))
+    model.begin_scenario("b")
+    assert model.memory_per_past() == {"a": 18}  # c = 2: M_cl // 1 = 18 (a keeps 20 >= 18)
+    feed(model, scene_windows(20, 3, 0.0, seed=1))
+    assert model.memory_per_past() == {"a": 18}  # one past scenario: m_max = 18 = its share
+    model.begin_scenario("c")
+    assert model.memory_per_past() == {"a": 9, "b": 9}  # c = 3, no case yet: 18 // 2 each
+    windows = scene_windows(12, 3, 0.0, seed=2)
+    feed(model, windows[:9])
+    assert model.memory_per_past() == {"a": 9, "b": 9}  # 9 windows x 3 agents = 27 < 30 cases
+    feed(model, windows[9:])
+    assert model.memory_per_past() == measured_allocation
+    assert calls == measured_at
+
+
+def test_each_memory_minibatch_holds_only_its_past_scenarios_allocated_samples(
+    monkeypatch, backward_memories
+):
+    stub_divergence(monkeypatch, [3.0, 1.0])
+    model = learner("dgsm", {"batch_size": 4, "memory_batch": 5}, memory_cl=18)
+    fed = {}
+    for name, x, seed in (("a", 1000.0, 0), ("b", -1000.0, 1), ("c", 0.0, 2)):
+        # each scenario drives near its own x (a: +1000 m, b: -1000 m, c: 0 m) and the focal
+        # agent's first position (random start) names both the scenario and the window
+        model.begin_scenario(name)
+        windows = scene_windows(20, 3, x, seed=seed)
+        fed[name] = {tuple(w[0, 0].tolist()) for w in windows}
+        feed(model, windows)
+    # c's 60 cases are measured: m_max = 18 // 2 = 9, b gets floor(9 * 1/3 + 0.5) = 3
+    allocation = {"a": 9, "b": 3}
+    assert model.memory_per_past() == allocation
+    assert model.train_step() is not None
+    memories = backward_memories[-1]
+    assert len(memories) == 2  # one per past scenario, a then b
+    # min(allocated, memory_batch): a min(9, 5) = 5 samples, b min(3, 5) = 3
+    assert [len(m) for m in memories] == [5, 3]
+    for name, memory in zip("ab", memories, strict=True):
+        rows = model.repository.memory(name, allocation[name])["obs"][:, 0, 0].tolist()
+        allocated = {tuple(row) for row in rows}
+        assert keys(memory) <= allocated <= fed[name]  # its own allocated training windows
+        assert not keys(memory) & fed["c"]
+    b_rows = model.repository.memory("b", 3)["obs"][:, 0, 0].tolist()
+    assert keys(memories[1]) == {tuple(row) for row in b_rows}  # all 3: 3 < memory_batch
+
+
+HELD_OUT_Y = 500.0
+"""Held-out windows drive at y >= 480 m; training ones (``scene_windows``) stay below 70 m."""
+
+
+def held_out_windows(n: int, seed: int, accel: float = 0.0) -> list[np.ndarray]:
+    """``n`` windows [2, 60, 2] near (0, HELD_OUT_Y) m: integer starts, 0.5 m per frame along x
+    (exact in float32, so constant velocity predicts them exactly), plus ``accel`` * k**2 m at
+    frame k."""
+    rng = np.random.default_rng(seed)
+    k = np.arange(60, dtype=np.float64)
+    path = np.stack([0.5 * k + accel * k**2, np.zeros(60)], axis=-1)
+    starts = rng.integers(-20, 20, (n, 2, 1, 2)) + np.array([0.0, HELD_OUT_Y])
+    return list((starts + path).astype(np.float32))
+
+
+def highest_y(positions) -> float:
+    return float(np.asarray(positions)[..., 1].max())
+
+
+def test_held_out_windows_never_reach_training_and_are_all_the_holdout_scores(
+    backward_batches, backward_memories
+):
+    model = learner("gsm", {"batch_size": 8, "memory_batch": 8})
+    two_agents = np.ones(2, dtype=bool)
+    for name, seed in (("a", 0), ("b", 1)):
+        model.begin_scenario(name)
+        training = scene_windows(10, 3, 0.0, seed=seed)
+        held_out = held_out_windows(3, seed=seed)
+        for i, window in enumerate(training):
+            model.add_traffic(window)
+            model.add_window(window, np.ones(3, dtype=bool), holdout=False)
+            if i < len(held_out):
+                model.add_window(held_out[i], two_agents, holdout=True)
+        assert len(model.recent) == 10 and highest_y(model.recent.arrays()[0]) < 100
+        assert model.train_step() is not None
+    assert model.repository.kept("a") == 10  # a's 10 training windows, none of its held-out
+    assert highest_y(model.repository.samples("a")["obs"]) < 100
+    assert highest_y(model.repository.samples("a")["fut"]) < 100
+    assert len(backward_batches) == 2 and len(backward_memories[-1]) == 1  # a's memory in b
+    for batch in backward_batches:
+        assert highest_y(batch.obs) < 100 and highest_y(batch.fut) < 100
+    assert highest_y(backward_memories[-1][0].obs) < 100
+    assert highest_y(backward_memories[-1][0].fut) < 100
+
+    # the held-out windows move at constant velocity: CV's error on them is exactly 0
+    scores = model.evaluate_holdout(seed=0)
+    assert scores["cv_ade"] == {"a": 0.0, "b": 0.0}
+    accelerating = held_out_windows(1, seed=2, accel=0.01)[0]  # CV misses it (below)
+    model.add_window(accelerating, two_agents, holdout=False)
+    assert model.evaluate_holdout(seed=0) == scores  # a training window is not scored
+    model.add_window(accelerating, two_agents, holdout=True)
+    # x_k = x0 + 0.5 k + 0.01 k^2: CV from frame 19 with velocity x19 - x18 = 0.5 + 0.01 * 37
+    # misses future step j by 0.01 ((19 + j)^2 - 19^2 - 37 j) = 0.01 (j^2 + j); over j = 1..40,
+    # mean(j^2 + j) = (22140 + 820) / 40 = 574, so 5.74 m for each of its 2 agents; b's held-out
+    # buffer now holds 3 * 2 exact agents + 2 of these: (0 * 6 + 5.74 * 2) / 8 = 1.435 m
+    after = model.evaluate_holdout(seed=0)
+    assert after["cv_ade"]["a"] == 0.0
+    assert after["cv_ade"]["b"] == pytest.approx(1.435, abs=1e-3)
+    assert after["ade"]["a"] == scores["ade"]["a"] and after["ade"]["b"] != scores["ade"]["b"]
+
+
+def test_the_held_out_buffer_keeps_a_seeded_uniform_sample_of_holdout_windows():
+    def kept(seed: int) -> np.ndarray:
+        model = learner("vanilla", {"holdout_windows": 40}, seed=seed)
+        model.begin_scenario("a")
+        for i in range(400):  # window i is all i: its id
+            model.add_window(np.full((2, 60, 2), i, np.float32), np.ones(2, bool), holdout=True)
+        positions, mask = model.holdout["a"].arrays()
+        ids = positions[:, 0, 0, 0]
+        # whole windows: both agents of window i, nothing else (the buffer is 16 agents wide)
+        assert mask[:, :2].all() and not mask[:, 2:].any()
+        assert (positions[:, :2] == ids[:, None, None, None]).all()
+        return np.sort(ids)
+
+    ids = kept(seed=0)
+    assert len(ids) == 40 and len(set(ids.tolist())) == 40  # exactly holdout_windows, distinct
+    assert np.array_equal(ids, kept(seed=0))
+    assert not np.array_equal(ids, kept(seed=1))
+    early, late = (ids < 200).sum(), (ids >= 200).sum()
+    assert 10 <= early <= 30 and 10 <= late <= 30  # uniform: about 20 each, not the first 40
