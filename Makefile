@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export SDL_VIDEODRIVER := dummy
 
-.PHONY: demo test bench pretrained lint clean
+.PHONY: demo test bench mutants pretrained lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -22,6 +22,9 @@ test: $(STAMP)
 bench: $(STAMP)
 	for name in generate train gem divergence loop rerun accuracy; do $(PY) -m bench $$name --json; done
 
+mutants: $(STAMP)
+	$(PY) -m bench mutants
+
 pretrained: $(STAMP)
 	$(PY) -m simloop.demo
 
@@ -29,4 +32,4 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
 clean:
-	rm -rf $(VENV) runs
+	rm -rf $(VENV) runs mutants

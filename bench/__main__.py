@@ -19,6 +19,7 @@ BENCHES = {
     "loop": "bench.loop",
     "rerun": "bench.rerun_log",
     "accuracy": "bench.accuracy",
+    "mutants": "bench.mutants",
 }
 
 

@@ -231,7 +231,9 @@ def load_model_weights(path: str | Path, model: SocialSTGCNN) -> None:
     if not isinstance(raw, dict) or not isinstance(raw.get("model"), dict):
         raise DgsmError(f"{where}: holds no model weights")
     results = raw.get("results")
-    config = results.get("config", {}) if isinstance(results, dict) else {}
+    config = results.get("config") if isinstance(results, dict) else None
+    if not isinstance(config, dict):
+        config = {}
     variant = raw.get("variant", config.get("model", "paper"))
     if variant != model.config.variant:
         raise DgsmError(

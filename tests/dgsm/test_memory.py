@@ -1,18 +1,14 @@
 """Dynamic memory allocation: m_max to the most divergent past scenario, the rest in proportion."""
 
-import math
-
 import pytest
 
 from dgsm.memory import DgsmError, allocate_memory, equal_memory
 
 
 def test_most_divergent_scenario_gets_m_max_and_others_in_proportion():
-    allocation = allocate_memory([2.0, 8.0, 4.0], m_cl=3500)
-    m_max = 3500 // 3
-    assert allocation[1] == m_max
-    assert allocation[0] == math.floor(m_max * 2.0 / 8.0 + 0.5)
-    assert allocation[2] == math.floor(m_max * 4.0 / 8.0 + 0.5)
+    # m_max = 3500 // 3 = 1166 to the most divergent (8.0); 1166 * 2/8 = 291.5 rounds half up
+    # to 292; 1166 * 4/8 = 583 exactly.
+    assert allocate_memory([2.0, 8.0, 4.0], m_cl=3500) == [292, 1166, 583]
 
 
 def test_allocation_never_exceeds_the_budget_and_gives_each_at_least_one():

@@ -307,13 +307,23 @@ def test_model_seed_gives_identical_weights_and_another_differs():
 def test_predict_mean_path_samples_and_seeds():
     scenes = _scenes([2, 3], width=3)
     model = SocialSTGCNN(seed=0)
+    # An output layer giving 0.25 for every raw parameter of every agent and step: each step's
+    # displacement has mean (0.25, 0.25) m, sigma exp(0.25) = 1.2840254 m, rho tanh(0.25) =
+    # 0.2449187, so t steps ahead the mean is 0.25 * t m along both axes from the last position.
+    with torch.no_grad():
+        model.txp_output.weight.zero_()
+        model.txp_output.bias.fill_(0.25)
     model.train()
     prediction = model.predict(scenes, k=4, seed=11)
     assert model.training
     assert prediction.samples.shape == (4, 2, 3, 40, 2)
-    last = scenes.obs[:, :, -1:]
-    expected_mean = (last + prediction.mu.cumsum(dim=2)) * scenes.mask[:, :, None, None]
-    torch.testing.assert_close(prediction.mean, expected_mean)
+    present = scenes.mask[:, :, None, None]  # scene 0 has two agents, scene 1 three
+    ahead = 0.25 * torch.arange(1, 41, dtype=torch.float32)[:, None]  # 0.25, 0.5, ..., 10 m
+    torch.testing.assert_close(prediction.mean, (scenes.obs[:, :, -1:] + ahead) * present)
+    torch.testing.assert_close(prediction.mean[1, 2, 39] - scenes.obs[1, 2, -1], torch.ones(2) * 10)
+    torch.testing.assert_close(prediction.mu, torch.full((2, 3, 40, 2), 0.25) * present)
+    torch.testing.assert_close(prediction.sigma[0, 1, 0], torch.full((2,), 1.2840254))
+    torch.testing.assert_close(prediction.rho[0, 1, 0], torch.tensor(0.2449187))
     assert torch.equal(prediction.samples, model.predict(scenes, k=4, seed=11).samples)
     assert not torch.equal(prediction.samples, model.predict(scenes, k=4, seed=12).samples)
     assert not prediction.samples[:, 0, 2].any()

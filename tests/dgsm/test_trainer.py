@@ -4,11 +4,13 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from dgsm import divergence as div
 from dgsm import trainer as trainer_module
 from dgsm.data import Scenes
 from dgsm.memory import DgsmError
+from dgsm.model import ModelConfig, SocialSTGCNN
 from dgsm.strategies import STRATEGIES, make_strategy
 from dgsm.trainer import ContinualRunner, ScenarioData, TrainConfig, finish_results
 
@@ -217,3 +219,13 @@ def test_forgetting_and_bwt_follow_their_definitions():
     assert final["forgetting"] == [pytest.approx(0.2), pytest.approx(0.5)]
     assert final["bwt"] == pytest.approx(((1.2 - 1.0) + (2.5 - 2.0)) / 2)
     assert final["avg_ade"] == pytest.approx((1.2 + 2.5 + 3.0) / 3, abs=1e-5)
+
+
+def test_weights_without_a_readable_variant_count_as_paper_and_are_refused_by_name(tmp_path):
+    """A hand-made file whose results.config is not a mapping: the paper variant is assumed,
+    so loading it into a cv-residual model is a DgsmError naming the file, not a crash."""
+    model = SocialSTGCNN(ModelConfig(obs_len=20, pred_len=40, variant="cv-residual"))
+    path = tmp_path / "hand-made.pt"
+    torch.save({"model": model.state_dict(), "results": {"config": "cv-residual"}}, path)
+    with pytest.raises(DgsmError, match=f"--init-from {path}: weights of the paper model"):
+        trainer_module.load_model_weights(path, model)

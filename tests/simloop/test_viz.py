@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 import textwrap
+import uuid
 from collections import Counter
 from pathlib import Path
 
@@ -16,6 +17,7 @@ from bench.rerun_log import FrameShape, synthetic_tick
 from simloop.errors import SimloopError
 from simloop.viz import (
     AgentsFrame,
+    PredictionsFrame,
     RerunSink,
     VizConfig,
     footprint_outlines,
@@ -256,3 +258,259 @@ def test_bad_input_raises_simloop_error_and_leaves_the_sink_on(tmp_path):
         sink.log_scalars(0, 0.0, {"online_ade//merge": 1.0})
     assert sink.enabled and sink.failures == 0
     sink.close()
+
+
+# --- Recording content: a hand-made two-tick run, saved and read back from the .rrd ----------
+
+NAN = np.nan
+# VizStyle's documented colours as rerun's packed RGBA (0xRRGGBBAA, alpha 255):
+# agent_color (69, 123, 157) = 0x45 0x7B 0x9D; ego_color (230, 57, 70) = 0xE6 0x39 0x46.
+AGENT_RGBA = 0x457B9DFF
+EGO_RGBA = 0xE63946FF
+
+# Tick 0: three agents, the ego (42) in the middle; 7 and 42 are predicted, 105 is not.
+TICK0_AGENTS = AgentsFrame(
+    track_ids=[7, 42, 105],
+    positions=[[0.0, 0.0], [10.0, 0.0], [20.0, 5.0]],
+    headings=[0.0, 0.0, np.pi / 2],
+    lengths=[4.0, 4.5, 4.0],
+    widths=[2.0, 1.8, 2.0],
+    is_ego=[False, True, False],
+)
+# Observed frames (NaN: not observed yet): 7 all four, 42 the last three, 105 the last two.
+TICK0_HISTORY = np.array(
+    [
+        [[-3.0, 0.0], [-2.0, 0.0], [-1.0, 0.0], [0.0, 0.0]],
+        [[NAN, NAN], [7.0, 0.0], [8.5, 0.0], [10.0, 0.0]],
+        [[NAN, NAN], [NAN, NAN], [20.0, 4.0], [20.0, 5.0]],
+    ]
+)
+# 40 predicted frames (4 s at the default 10 Hz); frame k (1..40) lies k * 0.1 s ahead.
+# Track 7's mean at frame k is (k, 0) m, track 42's (10, -k / 2) m; sigma is (k / 10, k / 20) m,
+# rho 0 (axis-aligned ellipses).
+FRAME_K = np.arange(1.0, 41.0)
+TICK0_PREDICTIONS = PredictionsFrame(
+    track_ids=[7, 42],
+    mean=np.stack(
+        [
+            np.stack([FRAME_K, np.zeros(40)], axis=-1),
+            np.stack([np.full(40, 10.0), -FRAME_K / 2], axis=-1),
+        ]
+    ),
+    sigma=np.broadcast_to(np.stack([FRAME_K / 10, FRAME_K / 20], axis=-1), (2, 40, 2)),
+)
+# The actual futures of tick 0's predictions, learnt later; 42's third frame is not known.
+TICK0_GROUND_TRUTH = np.array(
+    [
+        [[1.0, 0.5], [2.0, 1.0], [3.0, 1.5]],
+        [[10.0, -0.5], [10.0, -1.0], [NAN, NAN]],
+    ]
+)
+# Tick 1: 7 has left, 300 and 8 appeared; the ego (42) is third; no predictions this tick.
+TICK1_AGENTS = AgentsFrame(
+    track_ids=[105, 300, 42, 8],
+    positions=[[20.0, 6.0], [30.0, -2.0], [11.0, 0.0], [-5.0, 3.5]],
+    headings=[0.0, 0.0, 0.0, 0.0],
+    lengths=[4.0, 4.0, 4.5, 4.0],
+    widths=[2.0, 2.0, 1.8, 2.0],
+    is_ego=[False, False, True, False],
+)
+# Observed frames: 105 three, 300 one (it just appeared), 42 four, 8 two.
+TICK1_HISTORY = np.array(
+    [
+        [[NAN, NAN], [20.0, 4.0], [20.0, 5.0], [20.0, 6.0]],
+        [[NAN, NAN], [NAN, NAN], [NAN, NAN], [30.0, -2.0]],
+        [[7.0, 0.0], [8.5, 0.0], [10.0, 0.0], [11.0, 0.0]],
+        [[NAN, NAN], [NAN, NAN], [-5.0, 3.0], [-5.0, 3.5]],
+    ]
+)
+
+
+def rows_by_entity(path, blueprint=False):
+    """Every row of the file's recording (or blueprint) as {entity: [{column: value}]}."""
+    reader = RrdReader(path)
+    store = reader.blueprints()[0] if blueprint else None
+    rows = {}
+    for chunk in reader.stream(store=store):
+        name = chunk.entity_path.lstrip("/").replace("\\", "")
+        columns = chunk.to_record_batch().to_pydict()
+        rows.setdefault(name, []).extend(
+            {column: values[i] for column, values in columns.items()} for i in range(chunk.num_rows)
+        )
+    return rows
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """The recording and blueprint rows of the hand-made run, saved once for the module."""
+    sink = RerunSink(VizConfig(mode="save", out_dir=tmp_path_factory.mktemp("content")))
+    sink.log_tick(0, 0.0, TICK0_AGENTS, TICK0_HISTORY, TICK0_PREDICTIONS)
+    sink.log_scalars(0, 0.0, {"online_ade/merge": 1.25, "online_cv_ade/merge": 2.0})
+    sink.log_tick(1, 0.1, TICK1_AGENTS, TICK1_HISTORY)
+    sink.log_scalars(1, 0.1, {"online_ade/merge": 1.75, "online_cv_ade/merge": 2.5})
+    sink.log_ground_truth(0, 0.0, np.array([7, 42]), TICK0_GROUND_TRUTH)
+    sink.close()
+    assert sink.failures == 0
+    return rows_by_entity(sink.path), rows_by_entity(sink.path, blueprint=True)
+
+
+@pytest.fixture
+def recording(recorded):
+    """The recording's rows, {entity: [{column: value}]}."""
+    return recorded[0]
+
+
+def at_tick(recording, entity, tick):
+    """The one row of ``entity`` logged at ``tick``."""
+    (row,) = [row for row in recording[entity] if row.get("tick") == tick]
+    return row
+
+
+def strips_at(recording, entity, tick):
+    """The line strips of ``entity`` at ``tick`` as float arrays [k, 2]."""
+    strips = at_tick(recording, entity, tick)["LineStrips2D:strips"]
+    return [np.array(strip, dtype=np.float64).reshape(-1, 2) for strip in strips]
+
+
+def test_each_agent_point_is_labelled_with_its_track_id(recording):
+    for tick, ids, positions in (
+        (0, ["7", "42", "105"], [[0.0, 0.0], [10.0, 0.0], [20.0, 5.0]]),
+        (1, ["105", "300", "42", "8"], [[20.0, 6.0], [30.0, -2.0], [11.0, 0.0], [-5.0, 3.5]]),
+    ):
+        row = at_tick(recording, "world/agents", tick)
+        assert row["Points2D:labels"] == ids
+        assert row["Points2D:positions"] == positions
+
+
+def test_the_ego_has_its_own_colour_and_the_other_agents_share_the_agent_colour(recording):
+    for tick, ego_index, n in ((0, 1, 3), (1, 2, 4)):
+        row = at_tick(recording, "world/agents", tick)
+        for column in ("Points2D:colors", "LineStrips2D:colors"):  # centres and footprints
+            colors = row[column]
+            assert len(colors) == n, column
+            others = colors[:ego_index] + colors[ego_index + 1 :]
+            assert colors[ego_index] == EGO_RGBA and colors[ego_index] not in others, column
+            assert others == [AGENT_RGBA] * (n - 1), column
+
+
+def test_agent_footprints_are_length_by_width_boxes_turned_by_the_heading(recording):
+    outlines = strips_at(recording, "world/agents", 0)
+    # 7: 4 x 2 m, heading 0, at (0, 0); 42: 4.5 x 1.8 m, heading 0, at (10, 0);
+    # 105: 4 x 2 m turned a quarter turn at (20, 5), so 2 m wide in x and 4 m long in y.
+    boxes = [([-2.0, -1.0], [2.0, 1.0]), ([7.75, -0.9], [12.25, 0.9]), ([19.0, 3.0], [21.0, 7.0])]
+    assert len(outlines) == 3
+    for outline, (low, high) in zip(outlines, boxes, strict=True):
+        assert len(outline) == 5  # a closed rectangle
+        np.testing.assert_allclose(outline[0], outline[-1])
+        np.testing.assert_allclose(outline.min(axis=0), low, atol=1e-5)
+        np.testing.assert_allclose(outline.max(axis=0), high, atol=1e-5)
+
+
+def test_each_history_strip_holds_every_observed_frame_of_its_agent(recording):
+    # Observed (finite) frames per agent, from TICK0_HISTORY and TICK1_HISTORY.
+    assert [len(s) for s in strips_at(recording, "world/history", 0)] == [4, 3, 2]
+    assert [len(s) for s in strips_at(recording, "world/history", 1)] == [3, 1, 4, 2]
+    assert [s.tolist() for s in strips_at(recording, "world/history", 0)] == [
+        [[-3.0, 0.0], [-2.0, 0.0], [-1.0, 0.0], [0.0, 0.0]],
+        [[7.0, 0.0], [8.5, 0.0], [10.0, 0.0]],
+        [[20.0, 4.0], [20.0, 5.0]],
+    ]
+
+
+def test_one_mean_path_per_predicted_agent_with_the_predicted_points(recording):
+    strips = strips_at(recording, "world/predictions", 0)
+    assert len(strips) == 2  # 7 and 42 are predicted; 105, also on the tick, is not
+    # Frame k of 1..40: track 7 at (k, 0), track 42 at (10, -k / 2).
+    assert strips[0].tolist() == [[float(k), 0.0] for k in range(1, 41)]
+    assert strips[1].tolist() == [[10.0, -k / 2] for k in range(1, 41)]
+
+
+def test_ground_truth_strips_are_the_known_actual_futures(recording):
+    strips = strips_at(recording, "world/ground_truth", 0)
+    assert [s.tolist() for s in strips] == [
+        [[1.0, 0.5], [2.0, 1.0], [3.0, 1.5]],
+        [[10.0, -0.5], [10.0, -1.0]],  # the unknown (NaN) third frame is left out
+    ]
+
+
+def test_uncertainty_ellipses_at_1_2_3_and_4_s_centred_on_the_mean_path(recording):
+    ellipses = strips_at(recording, "world/predictions/uncertainty", 0)
+    assert len(ellipses) == 4 * 2  # four horizons x two predicted agents
+    # 1, 2, 3, 4 s are frames 10, 20, 30, 40: centres (10, 0) .. (40, 0) for track 7 and
+    # (10, -5) .. (10, -20) for track 42; 1-sigma half axes (k / 10, k / 20) = (1, 0.5) .. (4, 2).
+    expected = sorted(
+        [((10.0 * h, 0.0), (1.0 * h, 0.5 * h)) for h in (1, 2, 3, 4)]
+        + [((10.0, -5.0 * h), (1.0 * h, 0.5 * h)) for h in (1, 2, 3, 4)]
+    )
+    found = sorted(
+        (
+            tuple(np.round((e.min(axis=0) + e.max(axis=0)) / 2, 4).tolist()),
+            tuple(np.round((e.max(axis=0) - e.min(axis=0)) / 2, 4).tolist()),
+        )
+        for e in ellipses
+    )
+    assert found == expected
+    for ellipse in ellipses:
+        np.testing.assert_allclose(ellipse[0], ellipse[-1], atol=1e-5)  # closed
+
+
+def test_a_tick_without_predictions_clears_the_previous_ones(recording):
+    assert strips_at(recording, "world/predictions", 1) == []
+    assert strips_at(recording, "world/predictions/uncertainty", 1) == []
+
+
+def test_metric_series_hold_the_logged_values_per_tick(recording):
+    for entity, values in (
+        ("metrics/online_ade/merge", [1.25, 1.75]),
+        ("metrics/online_cv_ade/merge", [2.0, 2.5]),
+    ):
+        assert [at_tick(recording, entity, t)["Scalars:scalars"] for t in (0, 1)] == [
+            [v] for v in values
+        ]
+
+
+def test_the_saved_blueprint_puts_the_world_map_beside_the_metric_series_with_cv_baselines(
+    recorded,
+):
+    _, blueprint = recorded
+
+    def one(entity, column):
+        (row,) = blueprint[entity]
+        return row[column]
+
+    views = {
+        entity: (
+            one(entity, "ViewBlueprint:display_name")[0],
+            one(entity, "ViewBlueprint:class_identifier")[0],
+            one(entity, "ViewBlueprint:space_origin")[0],
+            one(f"{entity}/ViewContents", "ViewContents:query"),
+        )
+        for entity in blueprint
+        if entity.startswith("view/") and not entity.endswith("/ViewContents")
+    }
+    (root_id,) = one("viewport", "ViewportBlueprint:root_container")
+    root = f"container/{uuid.UUID(bytes=bytes(root_id))}"
+    assert one(root, "ContainerBlueprint:container_kind") == [2]  # ContainerKind.Horizontal
+    map_view, column = one(root, "ContainerBlueprint:contents")
+    assert views[map_view] == ("map", "2D", "world", ["$origin/**"])
+    assert one(column, "ContainerBlueprint:container_kind") == [3]  # ContainerKind.Vertical
+    assert [views[v] for v in one(column, "ContainerBlueprint:contents")] == [
+        (
+            "online_ade (and CV)",
+            "TimeSeries",
+            "metrics",
+            ["metrics/online_ade/**", "metrics/online_cv_ade/**"],
+        ),
+        (
+            "holdout_ade (and CV)",
+            "TimeSeries",
+            "metrics",
+            ["metrics/holdout_ade/**", "metrics/holdout_cv_ade/**"],
+        ),
+        ("loss", "TimeSeries", "metrics", ["metrics/loss/**"]),
+        ("memory", "TimeSeries", "metrics", ["metrics/memory/**"]),
+        ("weighted_ckld", "TimeSeries", "metrics", ["metrics/weighted_ckld/**"]),
+        ("projections", "TimeSeries", "metrics", ["metrics/projections/**"]),
+        ("events", "TextLog", "events", ["$origin/**"]),
+    ]
+    assert one("time_panel", "TimePanelBlueprint:timeline") == ["tick"]
