@@ -51,6 +51,13 @@ class CliError(Exception):
     """A bad command line: the message is one line naming the option."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose usage errors are one line on stderr, exit status 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def _positive_int(text: str) -> int:
     """argparse type: an integer >= 1."""
     try:
@@ -274,7 +281,7 @@ def _add_run_options(parser: argparse.ArgumentParser, default_out: Path | None) 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``simloop``."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="simloop",
         description="Simulation-in-the-loop testbed for continual trajectory prediction.",
     )

@@ -2,9 +2,11 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from scenarios import spec as spec_module
+from scenarios.samples import SampleSet
 from simloop.cli import main
 
 KEYS = {
@@ -55,9 +57,12 @@ def test_generate_writes_a_file_and_prints_json(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["samples"] == 300
 
 
-def test_same_seed_same_bytes_other_seed_differs(tmp_path):
+@pytest.mark.parametrize("cache", [["--no-cache"], []], ids=["no-cache", "cache"])
+def test_same_seed_same_bytes_other_seed_differs(tmp_path, cache):
+    """--seed 0 twice gives one file byte for byte, --seed 1 another; through the cache too,
+    where the second seed-0 run reads the first's cached set and seed 1 must not."""
     paths = [tmp_path / f"{name}.npz" for name in ("a", "b", "c")]
-    for path, seed in zip(paths, (1, 1, 2), strict=True):
+    for path, seed in zip(paths, (0, 0, 1), strict=True):
         assert (
             main(
                 [
@@ -69,7 +74,7 @@ def test_same_seed_same_bytes_other_seed_differs(tmp_path):
                     str(seed),
                     "--out",
                     str(path),
-                    "--no-cache",
+                    *cache,
                     "--quiet",
                 ]
             )
@@ -77,6 +82,11 @@ def test_same_seed_same_bytes_other_seed_differs(tmp_path):
         )
     assert paths[0].read_bytes() == paths[1].read_bytes()
     assert paths[0].read_bytes() != paths[2].read_bytes()
+    seed0, seed1 = SampleSet.load(paths[0]), SampleSet.load(paths[2])
+    assert seed0.config["seed"] == 0 and seed1.config["seed"] == 1
+    # the traffic itself differs, not only the seed the file records in its metadata
+    assert not np.array_equal(seed0.row_xy, seed1.row_xy)
+    assert bool(cache) != any((tmp_path / "cache").rglob("*.npz"))
 
 
 def test_bad_spec_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys):

@@ -2,8 +2,11 @@
 
 import json
 
+import numpy as np
 import pytest
+import torch
 
+from dgsm.trainer import ContinualRunner
 from scenarios import spec as spec_module
 from simloop.cli import main
 
@@ -89,6 +92,81 @@ def test_train_writes_metrics_and_report_and_refuses_to_overwrite(tmp_path, caps
         == 0
     )
     assert json.loads((out / "metrics.json").read_text())["ade"] == metrics["ade"]
+
+
+TIMINGS = ("train_seconds", "seconds_per_epoch")
+"""Wall-clock keys of the metrics, the only ones two runs of one command may differ in."""
+
+
+def _without_timings(results: dict) -> dict:
+    return {key: value for key, value in results.items() if key not in TIMINGS}
+
+
+def _assert_same(a, b, where: str = "checkpoint") -> None:
+    """Fail unless two checkpoint structures (dicts, lists, tensors, arrays) are equal."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and a.keys() == b.keys(), where
+        for key in a:
+            _assert_same(a[key], b[key], f"{where}/{key}")
+    elif isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor) and torch.equal(a, b), where
+    elif isinstance(a, np.ndarray):
+        np.testing.assert_array_equal(a, b, err_msg=where, strict=True)
+    else:
+        assert a == b, where
+
+
+def test_train_killed_in_scenario_2_resumes_to_the_uninterrupted_result(
+    tmp_path, monkeypatch, capsys
+):
+    """Ctrl-C at the start of scenario 2, then --resume, ends where one unbroken run ends.
+
+    Why this bites: a resume that retrained scenario 1 with other randomness (or from a model
+    not restored from the checkpoint) changes every ADE of both rows; one that skipped
+    scenario 2 leaves its row null; both break the metrics and the checkpoint's equality with
+    the unbroken run. A resume that ignored the checkpoint and started over with the same
+    seed would match them, so the trained scenarios are counted too (only scenario 2 on
+    resume), and scenario 1's timing must be the killed run's, read back from its checkpoint.
+    """
+    stream = "fake:lanes,fake:weave"
+    tiny = ["--strategy", "dgsm", *TINY, "--epochs", "1", "--samples", "40"]
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    assert main(["train", "--stream", stream, "--out", str(whole), *tiny]) == 0
+
+    trained: list[int] = []
+    kill_at = [1]
+    scenario = ContinualRunner._scenario
+
+    def counted(self, c, *args):
+        if c in kill_at:
+            raise KeyboardInterrupt
+        trained.append(c)
+        return scenario(self, c, *args)
+
+    monkeypatch.setattr(ContinualRunner, "_scenario", counted)
+    assert main(["train", "--stream", stream, "--out", str(killed), *tiny]) == 130
+    assert "simloop: interrupted" in capsys.readouterr().err
+    assert trained == [0]
+    assert not (killed / "metrics.json").exists()
+    after_kill = torch.load(killed / "checkpoint.pt", weights_only=False)
+    assert after_kill["done"] == 1 and after_kill["results"]["ade"][1] == [None, None]
+
+    kill_at.clear()
+    trained.clear()
+    assert main(["train", "--stream", stream, "--out", str(killed), "--resume", *tiny]) == 0
+    assert trained == [1]
+    resumed = json.loads((killed / "metrics.json").read_text())
+    unbroken = json.loads((whole / "metrics.json").read_text())
+    assert _without_timings(resumed) == _without_timings(unbroken)
+    assert all(None not in row for row in resumed["ade"][1:])
+    assert resumed["train_seconds"][0] == after_kill["results"]["train_seconds"][0]
+    final = torch.load(killed / "checkpoint.pt", weights_only=False)
+    reference = torch.load(whole / "checkpoint.pt", weights_only=False)
+    final["results"], reference["results"] = (
+        _without_timings(final["results"]),
+        _without_timings(reference["results"]),
+    )
+    _assert_same(final, reference)
 
 
 def test_train_errors_before_any_training(tmp_path, capsys):
