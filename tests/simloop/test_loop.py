@@ -246,6 +246,39 @@ def test_cv_is_scored_on_the_same_agents_and_windows_as_the_model(tmp_path, monk
     assert all(p["cv_ade"] >= 0 for p in metrics["online_curve"])
 
 
+def test_every_logged_agent_and_prediction_carries_its_own_track_id(tmp_path, monkeypatch):
+    """The fake lanes put track k on y = 3.5 (k mod 3) and flag the oldest live track as the
+    ego, so a label, history or prediction handed to the sink under another agent's id shows
+    up as a point off its lane."""
+    ticks = []
+
+    class RecordingSink(viz.RerunSink):
+        def log_tick(self, tick, sim_time, agents, history=None, predictions=None):
+            ticks.append((agents, None if history is None else history.copy(), predictions))
+            return super().log_tick(tick, sim_time, agents, history, predictions)
+
+    monkeypatch.setattr(loop_module, "RerunSink", RecordingSink)
+    assert run(tmp_path / "r", "fake:lanes", "--rerun", "off") == 0
+    predicted = 0
+    for agents, history, predictions in ticks:
+        lane = 3.5 * (agents.track_ids % 3)
+        np.testing.assert_allclose(agents.positions[:, 1], lane, atol=1e-6)
+        assert agents.is_ego.sum() == 1
+        assert agents.track_ids[agents.is_ego][0] == agents.track_ids.min()
+        if predictions is None:
+            continue
+        predicted += len(predictions.track_ids)
+        assert set(predictions.track_ids) <= set(agents.track_ids)
+        where = {int(t): i for i, t in enumerate(agents.track_ids)}
+        rows = [where[int(t)] for t in predictions.track_ids]
+        np.testing.assert_allclose(history[:, -1], agents.positions[rows], atol=1e-4)
+        lanes = 3.5 * (predictions.track_ids % 3)
+        expected = np.broadcast_to(lanes[:, None], history.shape[:2])
+        np.testing.assert_allclose(history[:, :, 1], expected)
+        np.testing.assert_allclose(predictions.mean[:, 0, 1], lanes, atol=0.5)
+    assert predicted > 100
+
+
 def test_a_crashing_simulator_is_restarted_and_counted(tmp_path):
     out = tmp_path / "crash"
     assert run(out, "fake:lanes?fail_after=1") == 0
