@@ -199,3 +199,108 @@ def test_past_gradients_leave_batchnorm_stats_and_grads_untouched():
         reference(memory).square().mean().backward()
         torch.testing.assert_close(row, flat_gradient(trainable_parameters(reference)))
     assert net.norm.num_batches_tracked.item() == buffers_before["norm.num_batches_tracked"].item()
+
+
+def test_counters_add_up_over_calls_and_failures(monkeypatch):
+    g, G = conflicting_gradients("random", seed=4)
+    counters = ProjectionCounters()
+    for _ in range(2):
+        project_gradient(g, G, counters=counters)
+    project_gradient(G[0], G[:1], counters=counters)  # agrees with its only constraint
+    assert counters == ProjectionCounters(calls=3, projections=2, qp_failures=0)
+    monkeypatch.setattr(gem.qpsolvers, "solve_qp", lambda P, q, lb, solver: None)
+    for _ in range(2):
+        project_gradient(g, G, counters=counters)
+    assert counters == ProjectionCounters(calls=5, projections=4, qp_failures=2)
+
+
+def test_one_past_gradient_is_projected_onto_its_half_space():
+    # g = (1, -1), g_1 = (0, 1): <g, g_1> = -1 < 0. The dual weight is at least the margin 0.5
+    # and the unregularised optimum -<g, g_1> / |g_1|^2 = 1, so v ~ 1 and g~ ~ g + v g_1 = (1, 0)
+    # (eps 1e-3 on the unit Gram matrix 1 pulls v to 1 / 1.001).
+    g = torch.tensor([1.0, -1.0], dtype=torch.float64)
+    G = torch.tensor([[0.0, 1.0]], dtype=torch.float64)
+    out = project_gradient(g, G)
+    np.testing.assert_allclose(out.numpy(), [1.0, -1.0 + 1 / 1.001], atol=1e-9)
+
+
+def test_a_gradient_orthogonal_to_every_past_one_is_returned_as_it_is():
+    g = torch.tensor([1.0, 0.0, 0.0])
+    G = torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, 2.0]])
+    counters = ProjectionCounters()
+    assert project_gradient(g, G, counters=counters) is g
+    assert agem_project(g, G) is g
+    assert counters.projections == 0
+
+
+def test_without_past_gradients_nothing_is_projected():
+    g = torch.tensor([1.0, -2.0])
+    counters = ProjectionCounters()
+    assert project_gradient(g, torch.zeros(0, 2), counters=counters) is g
+    assert counters == ProjectionCounters(calls=1, projections=0, qp_failures=0)
+    assert agem_project(g, torch.zeros(1, 2)) is g  # a zero reference gradient constrains nothing
+
+
+def test_messages_name_the_problem():
+    with pytest.raises(DgsmError, match=r"^GemConfig.solver='osqp' not one of daqp, quadprog$"):
+        GemConfig(solver="osqp")
+    with pytest.raises(DgsmError, match=r"^project_gradient: g or G holds non-finite values$"):
+        project_gradient(torch.tensor([1.0, float("nan")]), torch.ones(1, 2))
+    with pytest.raises(DgsmError, match=r"^project_gradient: g or G holds non-finite values$"):
+        project_gradient(torch.ones(2), torch.tensor([[1.0, float("inf")]]))
+    with pytest.raises(DgsmError, match="want g"):
+        project_gradient(torch.zeros(2, 2), torch.zeros(1, 2))
+
+
+@pytest.mark.parametrize(
+    ("answer", "message"),
+    [
+        ("raise", "daqp: forced"),
+        ("none", "daqp returned no finite solution"),
+        ("below margin", "violates the constraints"),
+        ("breaks a constraint", "violates the constraints"),
+    ],
+)
+def test_an_unusable_dual_solution_is_a_qp_failure_naming_the_solver(monkeypatch, answer, message):
+    # Unit Gram matrix, <g_r, g> = (-1, 1): the projected dot products are (-1 + v_1, 1 + v_2),
+    # so v = (1, 0.5) keeps both constraints at the margin 0.5 (the honest answer), v = (0.5,
+    # 0.5) leaves -0.5 < 0 and v = (1, 0.4) keeps them but with v_2 below the margin.
+    def solver(P, q, lb, solver):
+        if answer == "raise":
+            raise ValueError("forced")
+        return {
+            "none": None,
+            "below margin": np.array([1.0, 0.4]),
+            "breaks a constraint": np.array([0.5, 0.5]),
+        }[answer]
+
+    monkeypatch.setattr(gem.qpsolvers, "solve_qp", solver)
+    with pytest.raises(gem.QPFailure, match=message):
+        gem.solve_gem_dual(np.eye(2), np.array([-1.0, 1.0]), GemConfig())
+    monkeypatch.setattr(gem.qpsolvers, "solve_qp", lambda P, q, lb, solver: np.array([1.0, 0.5]))
+    np.testing.assert_allclose(
+        gem.solve_gem_dual(np.eye(2), np.array([-1.0, 1.0]), GemConfig()), [1.0, 0.5]
+    )
+
+
+def test_a_flat_gradient_is_written_in_each_parameters_dtype_even_without_a_grad():
+    net = nn.Linear(2, 1)
+    params = trainable_parameters(net)
+    assert all(p.grad is None for p in params)
+    write_flat_gradient(params, torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64))
+    assert net.weight.grad.dtype == torch.float32
+    np.testing.assert_allclose(net.weight.grad.numpy(), [[1.0, 2.0]])
+    np.testing.assert_allclose(net.bias.grad.numpy(), [3.0])
+
+
+def test_past_gradients_of_no_closure_and_of_unused_parameters_are_zero():
+    net = SmallNet()
+    params = trainable_parameters(net)
+    total = sum(p.numel() for p in params)
+    assert past_gradients(net, [], params).shape == (0, total)
+    assert past_gradients(net, []).shape == (0, total)
+    x = torch.randn(4, 3, 5)
+    rows = past_gradients(net, [lambda: net.conv(x).sum()])
+    out_size = net.out.weight.numel() + net.out.bias.numel()
+    assert rows.shape == (1, total) and rows[0, -out_size:].abs().max() == 0
+    assert rows[0, :-out_size].abs().max() > 0
