@@ -36,6 +36,12 @@ def test_all_equal_or_all_zero_divergence_gives_equal_allocation():
 def test_equal_memory_is_gsm_allocation():
     assert equal_memory(4, 3500) == [875, 875, 875, 875]
     assert equal_memory(3, 100) == [33, 33, 33]
+    assert equal_memory(3, 3) == [1, 1, 1]  # the smallest budget: one sample each
+
+
+def test_a_column_of_divergences_counts_as_one_per_past_scenario():
+    # [[2], [1]] is two past scenarios: m_max = 10 // 2 = 5, then 5 and 5 * 1 / 2 + 0.5 -> 3.
+    assert allocate_memory([[2.0], [1.0]], 10) == [5, 3]
 
 
 @pytest.mark.parametrize(

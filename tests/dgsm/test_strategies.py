@@ -12,6 +12,7 @@ from dgsm.gem import (
     flat_gradient,
     trainable_parameters,
 )
+from dgsm.memory import DgsmError
 from dgsm.model import ModelConfig, SocialSTGCNN
 from dgsm.strategies import StepContext, concat_scenes, make_strategy
 from dgsm.trainer import TrainConfig, make_optimizer, optimizer_step
@@ -145,7 +146,7 @@ def test_agem_gradient_opposes_not_the_mean_gradient_of_the_memory_batch_it_drew
     model.zero_grad(set_to_none=True)
     make_strategy("agem").backward(model, BATCH, ctx)
     projected = flat_gradient(params).clone()
-    assert ctx.counters.projections == 1
+    assert ctx.counters == ProjectionCounters(calls=1, projections=1)
     assert float(_cosines(reference, projected)) >= -1e-5
     assert float(_cosines(reference, projected - g)) > 0.999  # the change is along the reference
 
@@ -233,3 +234,32 @@ def test_gsm_replay_and_agem_allocate_equal_memory_whatever_the_divergence(name)
     assert strategy.allocate(3, 300, [2.0, 1.0, 0.5]) == [100, 100, 100]
     assert strategy.allocate(3, 301, None) == [100, 100, 100]  # 301 // 3
     assert strategy.allocate(0, 300, None) == []
+
+
+def test_a_second_agem_step_adds_to_the_counters(model):
+    ctx = _context(MEMORIES, seed=3)
+    agem = make_strategy("agem")
+    for _ in range(2):
+        model.zero_grad(set_to_none=True)
+        agem.backward(model, BATCH, ctx)
+    assert ctx.counters == ProjectionCounters(calls=2, projections=2)
+
+
+def test_concatenated_scenes_are_padded_to_the_widest_with_masked_zero_agents():
+    wide, narrow = MEMORIES[0][:1], MEMORIES[2][:2]  # 3 agents, then 2 agents
+    joined = concat_scenes([narrow, wide])
+    assert joined.obs.shape == (3, 3, 8, 2) and joined.fut.shape == (3, 3, 12, 2)
+    assert joined.mask.tolist() == [[True, True, False], [True, True, False], [True, True, True]]
+    assert joined.obs[:2, 2].abs().max() == 0 and joined.fut[:2, 2].abs().max() == 0
+    torch.testing.assert_close(joined.obs[:2, :2], narrow.obs)
+    torch.testing.assert_close(joined.fut[2], wide.fut[0])
+    same = concat_scenes([wide, wide])
+    assert same.obs.shape == (2, 3, 8, 2)
+
+
+def test_an_unknown_strategy_name_lists_the_valid_ones():
+    with pytest.raises(DgsmError) as error:
+        make_strategy("ewc")
+    assert str(error.value) == (
+        "unknown strategy 'ewc'; valid strategies: vanilla, joint, replay, agem, gsm, dgsm"
+    )
