@@ -1,9 +1,13 @@
 """The online learner's divergence cases, MDN cache and Joint training, driven window by window."""
 
+import math
+
 import numpy as np
 import pytest
+import torch
 
 from dgsm import divergence as div
+from dgsm.memory import DgsmError
 from dgsm.online import OnlineConfig, OnlineLearner, _CaseReservoir
 from dgsm.trainer import TrainConfig
 
@@ -321,3 +325,125 @@ def test_the_held_out_buffer_keeps_a_seeded_uniform_sample_of_holdout_windows():
     assert not np.array_equal(ids, kept(seed=1))
     early, late = (ids < 200).sum(), (ids >= 200).sum()
     assert 10 <= early <= 30 and 10 <= late <= 30  # uniform: about 20 each, not the first 40
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        "batch_size",
+        "warmup_windows",
+        "recent_windows",
+        "memory_batch",
+        "holdout_windows",
+        "reallocate_every",
+        "max_agents",
+        "eval_samples",
+    ],
+)
+def test_every_online_count_must_be_at_least_one(name):
+    with pytest.raises(DgsmError) as error:
+        OnlineConfig(**{name: 0})
+    assert str(error.value) == f"online option {name.replace('_', '-')} must be at least 1"
+    OnlineConfig(**{name: 1})  # 1 is allowed
+
+
+def test_steps_start_at_the_warmup_count_and_are_counted_one_by_one():
+    model = learner("vanilla", {"warmup_windows": 3, "batch_size": 2})
+    model.begin_scenario("a")
+    windows = scene_windows(5, 2, 0.0, 0)
+    feed(model, windows[:2])
+    assert model.train_step() is None and model.train_steps == 0  # 2 < 3 windows
+    feed(model, windows[2:3])
+    before = [p.detach().clone() for p in model.model.parameters()]
+    loss = model.train_step()
+    assert loss is not None and np.isfinite(loss) and model.last_loss == loss
+    assert any(
+        (p - b).abs().max() > 0 for p, b in zip(model.model.parameters(), before, strict=True)
+    )
+    model.train_step()
+    assert (model.train_steps, model.skipped_steps) == (2, 0)
+
+
+def test_the_warmup_is_at_least_two_windows():
+    model = learner("vanilla", {"warmup_windows": 1})
+    model.begin_scenario("a")
+    feed(model, scene_windows(1, 2, 0.0, 0))
+    assert model.train_step() is None
+    feed(model, scene_windows(1, 2, 0.0, 1))
+    assert model.train_step() is not None
+
+
+def test_a_non_finite_step_is_skipped_counted_and_leaves_the_weights(monkeypatch):
+    model = learner("vanilla", {"warmup_windows": 2})
+    model.begin_scenario("a")
+    feed(model, scene_windows(4, 2, 0.0, 0))
+    before = [p.detach().clone() for p in model.model.parameters()]
+    original = type(model.model).loss
+    monkeypatch.setattr(type(model.model), "loss", lambda self, s: original(self, s) * math.nan)
+    assert model.train_step() is None and model.train_step() is None
+    assert (model.train_steps, model.skipped_steps) == (0, 2)
+    for p, b in zip(model.model.parameters(), before, strict=True):
+        torch.testing.assert_close(p.detach(), b)
+
+
+def test_a_nan_gradient_with_a_finite_loss_is_skipped_too(monkeypatch):
+    model = learner("vanilla", {"warmup_windows": 2})
+    model.begin_scenario("a")
+    feed(model, scene_windows(4, 2, 0.0, 0))
+    original = type(model.model).loss
+
+    def poisoned(self, scenes):
+        loss = original(self, scenes)
+        p = next(self.parameters())
+        return loss + torch.sqrt((p - p.detach()).abs().sum())  # adds 0, its gradient is NaN
+
+    monkeypatch.setattr(type(model.model), "loss", poisoned)
+    assert model.train_step() is None
+    assert (model.train_steps, model.skipped_steps) == (0, 1)
+
+
+def test_strategies_without_divergence_keep_no_traffic_cases():
+    for strategy, kept in (("gsm", 0), ("dgsm", 2)):
+        model = learner(strategy, {})
+        model.begin_scenario("a")
+        model.add_traffic(scene_windows(1, 2, 0.0, 0)[0])
+        model.add_traffic(np.zeros((0, 60, 2), dtype=np.float32))
+        assert model.traffic.seen == kept
+
+
+def test_an_empty_held_out_buffer_is_not_scored_and_the_others_still_are():
+    model = learner("vanilla", {})
+    model.begin_scenario("a")
+    model.begin_scenario("b")
+    model.add_window(scene_windows(1, 2, 0.0, 0)[0], np.ones(2, bool), holdout=True)
+    model.begin_scenario("c")
+    scores = model.evaluate_holdout(seed=0)
+    assert set(scores["ade"]) == {"b"} and set(scores["cv_ade"]) == {"b"}
+
+
+def test_measured_divergence_and_memory_are_reported_per_past_scenario_by_name(monkeypatch):
+    stub_divergence(monkeypatch, [3.0, 1.0])
+    model = learner("dgsm", {}, memory_cl=18)
+    for name in ("a", "b", "c"):
+        model.begin_scenario(name)
+        feed(model, scene_windows(12, 3, 0.0, ord(name)))
+    assert model.weighted_ckld_per_past() == {"a": 3.0, "b": 1.0}
+    assert model.memory_per_past() == {"a": 9, "b": 3}
+    state = model.state_dict()
+    assert set(state) == {"model", "variant", "repository", "current"}
+    assert state["current"] == "c" and state["variant"] == model.model.config.variant
+
+
+def test_joint_keeps_a_seeded_subset_when_a_scenarios_visits_exceed_recent_windows():
+    kept = []
+    for seed in (0, 0, 1):
+        model = learner("joint", {"recent_windows": 5}, seed=seed)
+        for visit, name in enumerate(("a", "b", "a", "b")):
+            model.begin_scenario(name)
+            feed(model, scene_windows(5, 2, 0.0, visit))
+        model.end_scenario()
+        a = model.past_training["a"]
+        assert len(a) == 5  # 10 windows over two visits, bound 5
+        kept.append(a.obs[:, 0, 0].numpy().copy())
+    np.testing.assert_array_equal(kept[0], kept[1])
+    assert not np.array_equal(kept[0], kept[2])
