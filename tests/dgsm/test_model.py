@@ -393,3 +393,24 @@ def test_predictions_depend_on_running_statistics_only_when_asked(scene_stats):
             model.loss(shifted)
     after = model.predict(scenes, k=0).mean
     assert torch.equal(before, after) is scene_stats
+
+
+def test_scene_norm_running_statistics_advance_as_scenes_one_by_one():
+    # One channel, 2 steps, 2 agent slots, 2 scenes. Scene 0: both agents present, values
+    # 1, 3 (step 0) and 5, 7 (step 1): mean 4, biased var (9 + 1 + 1 + 9) / 4 = 5, unbiased
+    # 5 * 4 / 3 = 20 / 3. Scene 1: agent 1 absent, values 2 and 4: mean 3, unbiased var 2.
+    # Momentum 0.5 from (0, 1): after scene 0 mean 0.5 * 0 + 0.5 * 4 = 2, var 0.5 + 10 / 3;
+    # after scene 1 mean 0.5 * 2 + 0.5 * 3 = 2.5, var 0.5 * (0.5 + 10 / 3) + 0.5 * 2.
+    norm = SceneNorm(1, momentum=0.5, eps=1e-5).train()
+    x = torch.tensor([[[[1.0, 2.0], [3.0, 99.0]], [[5.0, 4.0], [7.0, 99.0]]]])  # [C, T, A, S]
+    mask = torch.tensor([[1.0, 1.0], [1.0, 0.0]])[None, None]
+    out = norm(x, mask)
+    torch.testing.assert_close(norm.running_mean, torch.tensor([2.5]))
+    torch.testing.assert_close(norm.running_var, torch.tensor([0.5 * (0.5 + 10 / 3) + 1.0]))
+    # each scene normalised by its own statistics: scene 0's 1 -> (1 - 4) / sqrt(5)
+    torch.testing.assert_close(out[0, 0, 0, 0], torch.tensor(-3 / math.sqrt(5 + 1e-5)))
+    norm.eval()
+    frozen = norm(x, mask)  # eval mode, no scene statistics: the running ones
+    expected = (x - 2.5) / math.sqrt(0.5 * (0.5 + 10 / 3) + 1.0 + 1e-5)
+    torch.testing.assert_close(frozen, expected)
+    torch.testing.assert_close(norm.running_mean, torch.tensor([2.5]))  # eval leaves them
