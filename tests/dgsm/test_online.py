@@ -8,7 +8,7 @@ import torch
 
 from dgsm import divergence as div
 from dgsm.memory import DgsmError
-from dgsm.online import OnlineConfig, OnlineLearner, _CaseReservoir
+from dgsm.online import OnlineConfig, OnlineLearner, _CaseReservoir, _scenes
 from dgsm.trainer import TrainConfig
 
 TINY_MDN = {"epochs": 1, "n_mc": 8, "n_components": 2, "hidden_sizes": (8,)}
@@ -447,3 +447,57 @@ def test_joint_keeps_a_seeded_subset_when_a_scenarios_visits_exceed_recent_windo
         kept.append(a.obs[:, 0, 0].numpy().copy())
     np.testing.assert_array_equal(kept[0], kept[1])
     assert not np.array_equal(kept[0], kept[2])
+
+
+def test_the_learner_starts_from_init_from_weights(tmp_path):
+    source = learner("vanilla", {})
+    with torch.no_grad():
+        for p in source.model.parameters():
+            p.add_(0.5)  # weights no fresh learner starts from
+    path = tmp_path / "weights.pt"
+    torch.save({"model": source.model.state_dict(), "variant": "paper"}, path)
+    fresh = learner("vanilla", {})
+    started = learner("vanilla", {}, init_from=str(path))
+    state, loaded = source.model.state_dict(), started.model.state_dict()
+    assert all(torch.equal(state[k], loaded[k]) for k in state)
+    assert not all(torch.equal(state[k], v) for k, v in fresh.model.state_dict().items())
+
+
+def test_divergence_and_projection_settings_follow_the_learners_config():
+    model = OnlineLearner(
+        TrainConfig(strategy="dgsm", min_cases=77, solver="quadprog", divergence=TINY_MDN),
+        OnlineConfig(),
+        obs_len=10,
+        fut_len=30,
+    )
+    cfg = model.div_cfg
+    assert (cfg.obs_len, cfg.fut_len, cfg.min_cases, cfg.epochs) == (10, 30, 77, 1)
+    assert model.gem.solver == "quadprog"
+
+
+def test_the_training_buffer_keeps_the_latest_windows_once_full():
+    model = learner("vanilla", {"recent_windows": 3})
+    model.begin_scenario("a")
+    windows = scene_windows(5, 2, 0.0, 0)
+    feed(model, windows)
+    kept = {float(w[0, 0, 0]) for w in model.recent.arrays()[0]}
+    assert kept == {float(w[0, 0, 0]) for w in windows[2:]}
+
+
+def test_present_agents_are_moved_first_in_their_order():
+    positions = np.stack([np.full((60, 2), float(k), dtype=np.float32) for k in range(4)])[None]
+    mask = np.array([[False, True, False, True]])
+    scenes = _scenes(positions, mask, 20, "cpu")
+    assert scenes.mask.tolist() == [[True, True]]
+    assert scenes.obs[0, :, 0, 0].tolist() == [1.0, 3.0]
+
+
+def test_a_constrained_online_step_is_counted(monkeypatch):
+    model = learner("gsm", {"warmup_windows": 2}, memory_cl=8)
+    model.begin_scenario("a")
+    feed(model, scene_windows(6, 2, 0.0, 0))
+    model.begin_scenario("b")
+    feed(model, scene_windows(6, 2, 50.0, 1))
+    assert len(model.memories) == 1
+    assert model.train_step() is not None
+    assert model.counters.calls == 1
