@@ -514,3 +514,22 @@ def test_the_saved_blueprint_puts_the_world_map_beside_the_metric_series_with_cv
         ("events", "TextLog", "events", ["$origin/**"]),
     ]
     assert one("time_panel", "TimePanelBlueprint:timeline") == ["tick"]
+
+
+@pytest.mark.parametrize(
+    "lines",
+    [
+        [np.array([[0.0, 0.0], [100.0, 0.0]]), np.array([[0.0, 3.5], [50.0, 3.5], [100.0, 4.0]])],
+        [],
+    ],
+)
+def test_the_map_holds_each_road_line_as_one_strip(tmp_path, lines):
+    sink = RerunSink(VizConfig(mode="save", out_dir=tmp_path))
+    sink.log_map("sumo:merge", lines)
+    sink.close()
+    assert sink.failures == 0
+    (row,) = rows_by_entity(sink.path)["world/map"]
+    strips = [np.array(s, dtype=np.float64).reshape(-1, 2) for s in row["LineStrips2D:strips"]]
+    assert len(strips) == len(lines)
+    for strip, line in zip(strips, lines, strict=True):
+        np.testing.assert_array_equal(strip, line)
