@@ -295,7 +295,7 @@ def test_an_unknown_model_is_a_usage_error_naming_the_choices(tmp_path, capsys, 
         main([command, *which, *stream, "--out", str(out), "--model", "stgcnn"])
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
-    assert err.startswith("usage: simloop ")
+    assert err.count("\n") == 1 and err.startswith(f"simloop {command}: error: ")
     assert "argument --model: invalid choice: 'stgcnn'" in err
     assert "'paper'" in err and "'cv-residual'" in err
     assert not out.exists()
