@@ -1,5 +1,6 @@
 """The online learner's divergence cases, MDN cache and Joint training, driven window by window."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -327,19 +328,7 @@ def test_the_held_out_buffer_keeps_a_seeded_uniform_sample_of_holdout_windows():
     assert 10 <= early <= 30 and 10 <= late <= 30  # uniform: about 20 each, not the first 40
 
 
-@pytest.mark.parametrize(
-    "name",
-    [
-        "batch_size",
-        "warmup_windows",
-        "recent_windows",
-        "memory_batch",
-        "holdout_windows",
-        "reallocate_every",
-        "max_agents",
-        "eval_samples",
-    ],
-)
+@pytest.mark.parametrize("name", [f.name for f in dataclasses.fields(OnlineConfig)])
 def test_every_online_count_must_be_at_least_one(name):
     with pytest.raises(DgsmError) as error:
         OnlineConfig(**{name: 0})
