@@ -207,7 +207,7 @@ def offline_figures(metrics: Mapping) -> dict:
         }
     rows = []
     for c, name in enumerate(names):
-        past = report._past_names(names, c)
+        past = report.past_names(names, c)
         weighted, allocation = metrics["weighted_ckld"][c], metrics["allocation"][c]
         ranked = len(past) >= 2 and len(weighted) == len(allocation) == len(past)
         rows.append(
@@ -306,7 +306,7 @@ def run_online(args: argparse.Namespace, out: Path) -> dict:
     argv = [*DEMO_COMMAND, "--out", str(folder), "--rerun", "off", "--quiet", *_seed_args(args)]
     _progress(args, f"simloop {' '.join(argv)}")
     simloop(argv, args.quiet)
-    return online_figures(read_online_metrics(folder / "metrics.json"))
+    return online_figures(read_online_metrics(folder / report.METRICS_FILE))
 
 
 def read_online_metrics(path: Path) -> dict:
@@ -315,7 +315,7 @@ def read_online_metrics(path: Path) -> dict:
         metrics = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError) as exc:
         raise SimloopError(f"{path}: cannot read online metrics ({exc})") from None
-    return report._check_online_metrics(metrics, str(path))
+    return report.check_online_metrics(metrics, str(path))
 
 
 def run_offline(args: argparse.Namespace, out: Path, variant: str) -> dict:
@@ -334,7 +334,7 @@ def run_offline(args: argparse.Namespace, out: Path, variant: str) -> dict:
     argv = ["train", "--stream", STREAM, "--strategy", "dgsm", *options, "--out", str(folder)]
     _progress(args, f"simloop {' '.join(argv)}")
     seconds = simloop([*argv, *(["--quiet"] if args.quiet else [])], args.quiet)
-    figures = offline_figures(report.load_metrics(folder / "metrics.json"))
+    figures = offline_figures(report.load_metrics(folder / report.METRICS_FILE))
     return {"options": " ".join(options), "seconds": seconds} | figures
 
 

@@ -14,6 +14,7 @@ import torch
 
 from dgsm import gem, strategies
 from dgsm.data import Scenes
+from dgsm.divergence import DivergenceConfig
 from dgsm.trainer import ContinualRunner, ScenarioData, TrainConfig
 
 SAMPLES = 5_000
@@ -70,9 +71,8 @@ def run_strategy(name: str, data: list[ScenarioData], out: Path) -> tuple[dict, 
             epochs=1,
             memory=3 * SAMPLES,
             memory_cl=3_500,
-            min_cases=1_000,
             k_samples=2,
-            divergence={"epochs": 20},
+            divergence=DivergenceConfig(min_cases=1_000, epochs=20),
         )
         metrics = ContinualRunner(data, cfg).run(out)
     finally:

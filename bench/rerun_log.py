@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 
+from scenarios.tracks import FRAME_SECONDS
 from simloop.viz import (
     AgentsFrame,
     PredictionsFrame,
@@ -80,7 +81,7 @@ def _log_per_agent(
 ) -> None:
     """The naive baseline: the same entities and scalars, one log call per agent and entity."""
     agents, history, predictions, futures = frame
-    steps = np.rint(np.asarray(config.horizons_s) / config.frame_dt).astype(int)
+    steps = np.rint(np.asarray(config.horizons_s) / FRAME_SECONDS).astype(int)
     horizon_index = steps[steps <= shape.fut_frames] - 1
     stream.set_time("tick", sequence=tick)
     stream.set_time("sim_time", duration=tick * shape.dt)
@@ -125,7 +126,7 @@ def measure(seconds: float = 3.0, shape: FrameShape | None = None, seed: int = 0
     config = VizConfig(mode="save", seed=seed)
     with tempfile.TemporaryDirectory() as folder:
         sink = RerunSink(replace(config, out_dir=Path(folder)))
-        sink.log_map("bench:rerun", [np.array([[-100.0, 0.0], [100.0, 0.0]])])
+        sink.log_map(0, 0.0, "bench:rerun", [np.array([[-100.0, 0.0], [100.0, 0.0]])])
         started = time.perf_counter()
         n_ticks = 0
         while time.perf_counter() - started < seconds:

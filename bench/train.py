@@ -1,6 +1,6 @@
 """Training throughput: batched Social-STGCNN vs the reference's one-scene-per-forward loop.
 
-Run: ``.venv/bin/python bench/train.py [--seconds 20] [--out result.json]``; prints JSON.
+Run: ``python -m bench train [--seconds 20] [--json]``.
 Both trainers start from the same weights and see the same sequence of batches of the same
 synthetic scenes; their steps are interleaved (each gets about half the wall time), so load
 from other processes hits both alike. The per-scene loop gets its inputs (graph kernels)

@@ -41,14 +41,16 @@ import hashlib
 import math
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-from dgsm.memory import DgsmError
+from dgsm import seeds
+from dgsm.errors import DgsmError
+from dgsm.seeds import derived_seed
 
 
 class DivergenceWarning(UserWarning):
@@ -156,6 +158,11 @@ class DivergenceConfig:
                 f"min cases {self.min_cases} exceeds DivergenceConfig.max_cases="
                 f"{self.max_cases}, the most cases a scenario's MDN uses: no CKLD could be reliable"
             )
+
+    def for_windows(self, obs_len: int, fut_len: int) -> DivergenceConfig:
+        """This config for windows of ``obs_len`` observed and ``fut_len`` future frames: the
+        one way a learner's divergence config meets its data."""
+        return replace(self, obs_len=obs_len, fut_len=fut_len)
 
     @property
     def weight_past(self) -> float:
@@ -424,23 +431,18 @@ class MixtureDensityNetwork(nn.Module):
         )
 
 
-def _derived_seed(*parts: int) -> int:
-    """A 63-bit seed derived from ``parts`` (independent streams for each use)."""
-    return int(np.random.SeedSequence(list(parts)).generate_state(2, np.uint64)[0] >> np.uint64(1))
-
-
 def fit_mdn(cases: DivergenceCases, config: DivergenceConfig, seed: int) -> MixtureDensityNetwork:
     """An MDN trained (Adam, seeded init and shuffling) on ``cases``; in eval mode, no grads."""
     if len(cases) < 2:
         raise DgsmError(f"fit_mdn: need at least 2 cases, got {len(cases)}")
     condition, future = cases.condition, cases.future
     with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(_derived_seed(seed, 0))
+        torch.manual_seed(derived_seed(seed, seeds.MDN_INIT, bits=63))
         model = MixtureDensityNetwork(condition.shape[1], future.shape[1], config)
     model.set_normalisation(cases)
     target = (future - model.y_mean) / model.y_std
     optimiser = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
-    shuffle = torch.Generator().manual_seed(_derived_seed(seed, 1))
+    shuffle = torch.Generator().manual_seed(derived_seed(seed, seeds.MDN_SHUFFLE, bits=63))
     model.train()
     for _ in range(config.epochs):
         order = torch.randperm(len(cases), generator=shuffle)
@@ -514,14 +516,14 @@ class EstimateCache:
         if cached is not None and cached[0] == key and cached[1] == config:
             return cached[2]
         words = np.frombuffer(key, dtype=np.uint32).tolist()
-        estimate = fit_scenario(cases, config, _derived_seed(self.seed, *words), name)
+        estimate = fit_scenario(cases, config, derived_seed(self.seed, *words, bits=63), name)
         self._fits[name] = (key, config, estimate)
         return estimate
 
 
 def ckld(p: ScenarioEstimate, q: ScenarioEstimate, config: DivergenceConfig, seed: int) -> float:
     """CKLD(p || q) in nats: Monte-Carlo KL averaged over the conditions of ``p``."""
-    generator = torch.Generator().manual_seed(_derived_seed(seed, 2))
+    generator = torch.Generator().manual_seed(derived_seed(seed, seeds.MONTE_CARLO, bits=63))
     total = torch.zeros((), dtype=torch.float64)
     with torch.no_grad():
         for chunk in p.condition.split(config.mc_chunk):
@@ -539,7 +541,9 @@ def ckld_matrix(
     for i in range(n):
         for j in range(n):
             if i != j:
-                matrix[i, j] = ckld(estimates[i], estimates[j], config, _derived_seed(seed, i, j))
+                matrix[i, j] = ckld(
+                    estimates[i], estimates[j], config, derived_seed(seed, i, j, bits=63)
+                )
     return matrix
 
 
@@ -548,8 +552,8 @@ def _both_directions(
 ) -> tuple[float, float]:
     """(CKLD(p_c || p_r), CKLD(p_r || p_c)) in nats, each with its own derived seed."""
     return (
-        ckld(current, past, config, _derived_seed(seed, 0, 1)),
-        ckld(past, current, config, _derived_seed(seed, 1, 0)),
+        ckld(current, past, config, derived_seed(seed, 0, 1, bits=63)),
+        ckld(past, current, config, derived_seed(seed, 1, 0, bits=63)),
     )
 
 
@@ -593,12 +597,16 @@ def measure_divergence(
     estimates = [
         given
         if isinstance(given, ScenarioEstimate)
-        else fit_scenario(given, config, _derived_seed(seed, 0, index), name)
+        else fit_scenario(
+            given, config, derived_seed(seed, seeds.MEASURE_FIT, index, bits=63), name
+        )
         for index, (given, name) in enumerate(zip([current, *past], names, strict=True))
     ]
     directions = np.array(
         [
-            _both_directions(estimates[0], estimate, config, _derived_seed(seed, 1, r))
+            _both_directions(
+                estimates[0], estimate, config, derived_seed(seed, seeds.MEASURE_PAIR, r, bits=63)
+            )
             for r, estimate in enumerate(estimates[1:])
         ]
     ).reshape(-1, 2)

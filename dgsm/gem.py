@@ -33,7 +33,7 @@ import qpsolvers
 import torch
 from torch import nn
 
-from dgsm.memory import DgsmError
+from dgsm.errors import DgsmError
 
 QP_SOLVERS = ("daqp", "quadprog")
 """Solvers that solve the small dense GEM dual exactly. OSQP is left out on purpose: at its

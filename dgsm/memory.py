@@ -8,18 +8,30 @@ Rounding: ``m_max`` is floored, so the allocations never sum to more than ``M_cl
 ``m_r`` is rounded half up (``floor(x + 0.5)``), so the most divergent scenario gets exactly
 ``m_max``; every past scenario gets at least one sample. A weighted CKLD below zero (Monte
 Carlo noise around identical scenarios) counts as zero divergence.
+
+``plan_memory`` is where a learner (offline ``ContinualRunner``, online ``OnlineLearner``)
+measures the divergence and turns it into a ``MemoryPlan``.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from dgsm import divergence as div
+from dgsm import seeds
+from dgsm.errors import DgsmError
+from dgsm.repository import ScenarioRepository
+from dgsm.seeds import derived_seed
 
-class DgsmError(ValueError):
-    """Bad input to the learner; the message is one line naming the parameter and the problem."""
+if TYPE_CHECKING:
+    from dgsm.strategies import Strategy
+    from dgsm.trainer import TrainConfig
 
 
 def _check_budget(n_past: int, m_cl: int) -> int:
@@ -50,3 +62,75 @@ def allocate_memory(weighted_ckld: Sequence[float] | np.ndarray, m_cl: int) -> l
     if largest == 0.0:
         return equal_memory(len(divergence), m_cl)
     return [max(1, math.floor(m_max * float(d) / largest + 0.5)) for d in divergence]
+
+
+@dataclass
+class MemoryPlan:
+    """Memory for the past scenarios (repository slots ``past``) and the divergence behind it.
+
+    ``to_past[r]`` = CKLD(p_c || p_r), ``from_past[r]`` = CKLD(p_r || p_c) and
+    ``weighted_ckld[r]`` in nats, empty when the strategy measures no divergence; ``fallback``
+    is True when the divergence was unreliable and memory was split equally instead.
+    """
+
+    past: list[int]
+    allocation: list[int]
+    weighted_ckld: list[float] = field(default_factory=list)
+    to_past: list[float] = field(default_factory=list)
+    from_past: list[float] = field(default_factory=list)
+    fallback: bool = False
+
+
+def plan_memory(
+    strategy: Strategy,
+    repository: ScenarioRepository,
+    current: str,
+    current_cases: div.DivergenceCases | None,
+    cfg: TrainConfig,
+    div_cfg: div.DivergenceConfig,
+    seed: int,
+    log: Callable[[str], None] | None = None,
+    estimates: div.EstimateCache | None = None,
+) -> MemoryPlan:
+    """Measure divergence (D-GSM) and allocate memory to every stored scenario but ``current``.
+
+    Without ``current_cases`` nothing is measured and D-GSM takes its equal-split fallback.
+    Past scenarios' MDNs come from ``estimates`` (a fresh cache when None: the same result,
+    since an estimate's seed derives from its cases), so only changed cases are refitted.
+    """
+    if estimates is None:
+        estimates = div.EstimateCache(derived_seed(cfg.seed, seeds.ESTIMATES))
+    log = log or (lambda message: None)
+    past = [r for r, name in enumerate(repository.names) if name != current]
+    plan = MemoryPlan(past, [], fallback=bool(past) and strategy.uses_divergence)
+    measured = None
+    if past and strategy.uses_divergence and current_cases is not None:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", div.DivergenceWarning)
+            report = div.measure_divergence(
+                current_cases,
+                [
+                    estimates.estimate(
+                        repository.names[r], div.DivergenceCases(**repository.cases(r)), div_cfg
+                    )
+                    for r in past
+                ],
+                div_cfg,
+                seed,
+            )
+        for warning in caught:
+            log(f"    warning: {warning.message}")
+        plan.weighted_ckld = [round(float(v), 5) for v in report.weighted]
+        plan.to_past = [round(float(v), 5) for v in report.to_past]
+        plan.from_past = [round(float(v), 5) for v in report.from_past]
+        plan.fallback = not report.reliable
+        if plan.fallback:
+            minimum = cfg.divergence.min_cases
+            log(f"    fewer than {minimum} divergence cases: equal memory allocation")
+        else:
+            measured = plan.weighted_ckld
+    allocation = strategy.allocate(len(past), cfg.memory_cl, measured)
+    if cfg.memory_per_task is not None and strategy.uses_memory:
+        allocation = [cfg.memory_per_task] * len(past)
+    plan.allocation = [min(m, repository.kept(r)) for m, r in zip(allocation, past, strict=True)]
+    return plan

@@ -6,12 +6,34 @@ All errors are Euclidean distances in metres, averaged over valid agents pooled 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 
 from dgsm.data import Scenes
 from dgsm.model import SocialSTGCNN
+
+
+def forgetting(errors: Sequence[float]) -> float | None:
+    """Forgetting of one scenario (m), from its test or held-out errors in time order: the last
+    error minus the lowest before it; positive means it was forgotten. None before a second
+    measurement. Offline and online runs report this one definition."""
+    if len(errors) < 2:
+        return None
+    return float(errors[-1]) - float(min(errors[:-1]))
+
+
+def backward_transfer(after_learning: float | None, last: float | None) -> float | None:
+    """Backward transfer of one scenario (m): its error right after it was learned minus its
+    last error, ``after_learning - last``. This is Lopez-Paz and Ranzato's BWT (Gradient
+    Episodic Memory, NeurIPS 2017: R_T,i - R_i,i on accuracy) taken on negative error, so the
+    sign is theirs: negative means the error grew (forgetting), positive means later learning
+    helped. Runs report its mean over earlier scenarios as ``bwt``. None when either is
+    missing."""
+    if after_learning is None or last is None:
+        return None
+    return float(after_learning) - float(last)
 
 
 @dataclass(frozen=True)

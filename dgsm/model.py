@@ -45,7 +45,8 @@ MODEL_VARIANTS = ("paper", "cv-residual")
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Every tunable of the base model and its optimiser; defaults are the paper's (Table 3)."""
+    """Every tunable of the base model; defaults are the paper's (Table 3). The optimiser's
+    settings live in ``dgsm.trainer.TrainConfig``."""
 
     obs_len: int = OBS_LEN
     pred_len: int = FUT_LEN
@@ -62,9 +63,6 @@ class ModelConfig:
     continual stream the running statistics follow the latest scenario and would skew
     predictions on earlier ones; False gives classic eval-mode BatchNorm."""
     probability_floor: float = 1e-20
-    learning_rate: float = 0.001
-    batch_size: int = 128
-    epochs: int = 250
     variant: str = "paper"
     """One of MODEL_VARIANTS; the fields below apply to ``cv-residual`` only."""
     motion_scale: float = 1.0

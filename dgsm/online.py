@@ -29,22 +29,17 @@ import numpy as np
 import torch
 
 from dgsm import divergence as div
+from dgsm import seeds
 from dgsm.data import Scenes
+from dgsm.errors import DgsmError
 from dgsm.gem import GemConfig, ProjectionCounters
-from dgsm.memory import DgsmError
+from dgsm.memory import MemoryPlan, plan_memory
 from dgsm.metrics import EvalConfig, evaluate
 from dgsm.model import ModelConfig, Prediction, SocialSTGCNN
 from dgsm.repository import ScenarioRepository
+from dgsm.seeds import derived_seed
 from dgsm.strategies import StepContext, concat_scenes, make_strategy
-from dgsm.trainer import (
-    MemoryPlan,
-    TrainConfig,
-    derived_seed,
-    load_model_weights,
-    make_optimizer,
-    optimizer_step,
-    plan_memory,
-)
+from dgsm.trainer import TrainConfig, guarded_step, load_model_weights, make_optimizer
 
 
 @dataclass(frozen=True)
@@ -63,6 +58,7 @@ class OnlineConfig:
     holdout_windows: int = 300
     reallocate_every: int = 500
     max_agents: int = 16
+    """Agents per window at most: the online loop predicts the ego's nearest this many."""
     eval_samples: int = 5
 
     def __post_init__(self) -> None:
@@ -180,26 +176,23 @@ class OnlineLearner:
         self.obs_len, self.fut_len = obs_len, fut_len
         self.log = log or (lambda message: None)
         self.strategy = make_strategy(cfg.strategy)
-        torch.manual_seed(derived_seed(cfg.seed, 0))
         self.model = SocialSTGCNN(
             ModelConfig(
                 obs_len=obs_len,
                 pred_len=fut_len,
-                learning_rate=cfg.learning_rate,
                 variant=cfg.model,
             ),
+            seed=derived_seed(cfg.seed, seeds.MODEL_INIT),
             device=cfg.device,
         )
         if cfg.init_from:
             load_model_weights(cfg.init_from, self.model)
         self.optimizer = make_optimizer(cfg, self.model)
-        self.repository = ScenarioRepository(cfg.memory, derived_seed(cfg.seed, 1))
-        self.div_cfg = div.DivergenceConfig(
-            obs_len=obs_len, fut_len=fut_len, min_cases=cfg.min_cases, **cfg.divergence
-        )
+        self.repository = ScenarioRepository(cfg.memory, derived_seed(cfg.seed, seeds.REPOSITORY))
+        self.div_cfg = cfg.divergence.for_windows(obs_len, fut_len)
         self.gem = GemConfig(cfg.margin, cfg.eps, cfg.solver)
         self.counters = ProjectionCounters()
-        self.generator = torch.Generator().manual_seed(derived_seed(cfg.seed, 4))
+        self.generator = torch.Generator().manual_seed(derived_seed(cfg.seed, seeds.TRAIN_DRAWS))
         self.current: str | None = None
         self.scenario_index = -1
         self.plan = MemoryPlan([], [])
@@ -212,7 +205,7 @@ class OnlineLearner:
             self.div_cfg.max_cases,
             self.div_cfg.condition_size,
             self.div_cfg.future_size,
-            derived_seed(cfg.seed, 12),
+            derived_seed(cfg.seed, seeds.TRAFFIC_RESERVOIR),
         )
         self.windows_since_plan = 0
         self.measured = False
@@ -237,7 +230,7 @@ class OnlineLearner:
                 self.online.holdout_windows,
                 self.online.max_agents,
                 self.frames,
-                derived_seed(self.cfg.seed, 9, len(self.holdout)),
+                derived_seed(self.cfg.seed, seeds.HOLDOUT_BUFFER, len(self.holdout)),
                 reservoir=True,
             )
         self._replan(measure=False)
@@ -261,7 +254,7 @@ class OnlineLearner:
     @cached_property
     def estimates(self) -> div.EstimateCache:
         """Fitted MDNs of the past scenarios: a re-measurement refits only changed cases."""
-        return div.EstimateCache(derived_seed(self.cfg.seed, 8))
+        return div.EstimateCache(derived_seed(self.cfg.seed, seeds.ESTIMATES))
 
     @cached_property
     def past_training(self) -> dict[str, Scenes]:
@@ -276,7 +269,9 @@ class OnlineLearner:
             scenes = concat_scenes([earlier, scenes])
         bound = self.online.recent_windows
         if len(scenes) > bound:
-            rng = np.random.default_rng(derived_seed(self.cfg.seed, 11, self.scenario_index))
+            rng = np.random.default_rng(
+                derived_seed(self.cfg.seed, seeds.RECENT_WINDOWS, self.scenario_index)
+            )
             pick = torch.from_numpy(np.sort(rng.choice(len(scenes), bound, replace=False)))
             scenes = scenes[pick].trimmed()
         self.past_training[self.current] = scenes
@@ -312,7 +307,7 @@ class OnlineLearner:
                 self._current_cases() if measure else None,
                 self.cfg,
                 self.div_cfg,
-                derived_seed(self.cfg.seed, 2, self.scenario_index, seen),
+                derived_seed(self.cfg.seed, seeds.MEMORY_PLAN, self.scenario_index, seen),
                 self.log,
                 self.estimates,
             )
@@ -324,7 +319,13 @@ class OnlineLearner:
         self.windows_since_plan = 0
 
     def add_window(self, positions: np.ndarray, mask: np.ndarray, holdout: bool) -> None:
-        """One finished window [A, T, 2] (focal first) of the current scenario."""
+        """One finished window [A, T, 2] (focal first) of the current scenario, at most
+        ``OnlineConfig.max_agents`` agents (DgsmError otherwise: none is dropped unseen)."""
+        if len(positions) > self.online.max_agents:
+            raise DgsmError(
+                f"online window of {len(positions)} agents: more than OnlineConfig.max_agents="
+                f"{self.online.max_agents}"
+            )
         if holdout:
             self.holdout[self.current].add(positions, mask)
             return
@@ -340,7 +341,7 @@ class OnlineLearner:
             self.strategy.uses_divergence
             and self.plan.past
             and due
-            and self.traffic.seen >= self.cfg.min_cases
+            and self.traffic.seen >= self.div_cfg.min_cases
         ):
             self._replan(measure=True)
             if not self.plan.fallback:
@@ -362,13 +363,9 @@ class OnlineLearner:
         self.model.train()
         self.optimizer.zero_grad(set_to_none=True)
         loss = self.strategy.backward(self.model, batch, ctx)
-        grads_ok = all(
-            p.grad is None or torch.isfinite(p.grad).all() for p in self.model.parameters()
-        )
-        if not torch.isfinite(loss) or not grads_ok:
+        if not guarded_step(self.cfg, self.model, self.optimizer, loss, ctx):
             self.skipped_steps += 1
             return None
-        optimizer_step(self.cfg, self.model, self.optimizer, ctx)
         self.train_steps += 1
         self.last_loss = float(loss.detach())
         return self.last_loss

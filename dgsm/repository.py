@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dgsm.memory import DgsmError
+from dgsm.errors import DgsmError
 
 ArrayTree = Mapping[str, np.ndarray]
 KINDS = ("samples", "cases")

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import torch
 
 from dgsm.data import Scenes
+from dgsm.errors import DgsmError
 from dgsm.gem import (
     Constrain,
     GemConfig,
@@ -24,7 +25,7 @@ from dgsm.gem import (
     trainable_parameters,
     write_flat_gradient,
 )
-from dgsm.memory import DgsmError, allocate_memory, equal_memory
+from dgsm.memory import allocate_memory, equal_memory
 from dgsm.model import SocialSTGCNN
 
 

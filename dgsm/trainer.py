@@ -16,21 +16,24 @@ import io
 import math
 import os
 import time
-import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Annotated, Any, TypedDict, TypeVar
 
 import numpy as np
 import torch
 
 from dgsm import divergence as div
+from dgsm import seeds
 from dgsm.data import Scenes
+from dgsm.errors import DgsmError
 from dgsm.gem import GemConfig, ProjectedAdam, ProjectionCounters
-from dgsm.memory import DgsmError
-from dgsm.metrics import EvalConfig, evaluate
+from dgsm.memory import plan_memory
+from dgsm.metrics import EvalConfig, backward_transfer, evaluate, forgetting
 from dgsm.model import MODEL_VARIANTS, ModelConfig, SocialSTGCNN
 from dgsm.repository import ScenarioRepository
+from dgsm.seeds import derived_seed
 from dgsm.strategies import StepContext, Strategy, make_strategy
 
 CHECKPOINT = "checkpoint.pt"
@@ -52,7 +55,6 @@ class TrainConfig:
     memory: int = 30_000
     memory_cl: int = 3_500
     memory_per_task: int | None = None
-    min_cases: int = div.DivergenceConfig.min_cases
     k_samples: int = 20
     seed: int = 0
     device: str = "cpu"
@@ -62,13 +64,18 @@ class TrainConfig:
     solver: str = GemConfig.solver
     margin: float = GemConfig.margin
     eps: float = GemConfig.eps
-    divergence: dict = field(default_factory=dict)
+    divergence: div.DivergenceConfig = field(default_factory=div.DivergenceConfig)
+    """The divergence measure (D-GSM); its window lengths are set from the data
+    (``DivergenceConfig.for_windows``)."""
     init_from: str | None = None
     """A checkpoint.pt of ``simloop train`` or ``simloop run`` whose model weights the run
     starts from (None: a fresh seeded model)."""
 
     def __post_init__(self) -> None:
         make_strategy(self.strategy)
+        if not isinstance(self.divergence, div.DivergenceConfig):
+            given = type(self.divergence).__name__
+            raise DgsmError(f"TrainConfig.divergence: want a DivergenceConfig, got {given}")
         if self.model not in MODEL_VARIANTS:
             raise DgsmError(f"option model {self.model!r} not one of {', '.join(MODEL_VARIANTS)}")
         for name in ("epochs", "batch_size", "memory", "memory_cl", "k_samples", "eval_batch"):
@@ -109,6 +116,20 @@ def optimizer_step(
         optimizer.step()
 
 
+def guarded_step(
+    cfg: TrainConfig, model: torch.nn.Module, optimizer, loss: torch.Tensor, ctx: StepContext
+) -> bool:
+    """``optimizer_step`` after ``strategy.backward`` gave ``loss``, unless the loss or a
+    gradient is not finite: then nothing moves, the step's constraints are dropped and the
+    result is False (the caller counts skipped steps)."""
+    grads_ok = all(p.grad is None or torch.isfinite(p.grad).all() for p in model.parameters())
+    if not torch.isfinite(loss) or not grads_ok:
+        ctx.constrain = None
+        return False
+    optimizer_step(cfg, model, optimizer, ctx)
+    return True
+
+
 def make_optimizer(cfg: TrainConfig, model: torch.nn.Module) -> torch.optim.Optimizer:
     """The optimiser the config names, over all of the model's parameters."""
     return OPTIMIZERS[cfg.optimizer](model.parameters(), lr=cfg.learning_rate)
@@ -132,18 +153,99 @@ class RunState:
     model: dict | None = None
     repository: dict | None = None
     results: dict = field(default_factory=dict)
+    """The ``RunResults`` so far (an empty dict before the run begins)."""
 
 
 Log = Callable[[str], None]
 EpochProgress = Callable[[int, int, float], None]
 
+Matrix = list[list[float | None]]
+"""A c x c matrix over the stream: row i after training on scenario i, column j tested on
+scenario j; null above the diagonal and where not measured."""
 
-def derived_seed(seed: int, *path: int) -> int:
-    """A seed for one part of the run (scenario, sampler...) derived from the run's seed."""
-    return int(np.random.SeedSequence([seed, *path]).generate_state(1)[0])
+PER_SCENARIO = "one entry per scenario of the stream"
+"""The ``Annotated`` mark of a results list with one entry per scenario, in stream order."""
+
+_Entry = TypeVar("_Entry")
+PerScenario = Annotated[list[_Entry], PER_SCENARIO]
 
 
-def _empty_results(names: Sequence[str], cfg: TrainConfig) -> dict:
+class RunResults(TypedDict):
+    """A run's results while it trains, as its checkpoint holds them: ``_empty_results`` lays
+    them out, each scenario fills its row and entries. Errors in metres (m), CKLD in nats,
+    times in seconds (s), memory in samples; c = number of scenarios in the stream."""
+
+    strategy: str
+    """The strategy's name (``dgsm.strategies``)."""
+    scenarios: list[str]
+    """The stream in training order (a recurring scenario repeats)."""
+    ade: Matrix
+    """Test ADE of the mean prediction, m."""
+    fde: Matrix
+    """Test FDE of the mean prediction, m."""
+    min_ade: Matrix
+    """Test minADE over K samples, m."""
+    min_fde: Matrix
+    """Test minFDE over K samples, m."""
+    cv_ade: PerScenario[float | None]
+    """Constant velocity's test ADE on each scenario, m (null until it is learned)."""
+    cv_fde: PerScenario[float | None]
+    """Constant velocity's test FDE on each scenario, m."""
+    ckld: Matrix
+    """CKLD(p_i || p_j) measured when scenario i arrived, nats (D-GSM; null elsewhere)."""
+    weighted_ckld: PerScenario[list[float]]
+    """Weighted CKLD to each past scenario, nats; empty where not measured."""
+    allocation: PerScenario[list[int]]
+    """Memory samples given to each past scenario (in ``past_names`` order)."""
+    divergence_fallback: PerScenario[bool]
+    """True where the CKLD was unreliable and memory was split equally."""
+    memory_samples_used: PerScenario[int]
+    """Memory samples trained on beside the scenario's own, samples."""
+    train_seconds: PerScenario[float]
+    """Wall-clock training time, s."""
+    seconds_per_epoch: PerScenario[float]
+    """Wall-clock training time per epoch, s."""
+    epochs_run: PerScenario[int]
+    """Epochs trained."""
+    best_epoch: PerScenario[int]
+    """Epoch (from 1) of the best validation checkpoint kept; 0 if none was better."""
+    projections: int
+    """Gradient projections over the run (GEM-style strategies), count."""
+    qp_failures: int
+    """Projections whose quadratic programme failed, count."""
+    skipped_steps: int
+    """Training steps skipped for a non-finite loss or gradient, count."""
+    config: dict[str, Any]
+    """``asdict(TrainConfig)``, plus what an experiment adds (``simloop.learn``)."""
+
+
+class _ExperimentKeys(TypedDict, total=False):
+    memory_per_task: int
+    """Experiment II only (``simloop.learn.experiment_memory``, not in ``metrics.json``):
+    memory samples per past scenario, 0 for vanilla."""
+
+
+class OfflineMetrics(RunResults, _ExperimentKeys):
+    """An offline run's metrics (``metrics.json`` of ``simloop train``): its ``RunResults``
+    and the figures ``finish_results`` adds, over the last finished scenario. Metres (m)."""
+
+    avg_ade: float
+    """Mean ADE over the scenarios seen, tested after the last one, m."""
+    avg_fde: float
+    """Mean FDE, likewise, m."""
+    avg_min_ade: float
+    """Mean minADE, likewise, m."""
+    avg_min_fde: float
+    """Mean minFDE, likewise, m."""
+    forgetting: list[float]
+    """Per earlier scenario: ``dgsm.metrics.forgetting`` of its ADE column, m (+ = forgotten)."""
+    bwt: float
+    """Mean over earlier scenarios of ``dgsm.metrics.backward_transfer`` (ADE right after
+    learning it - ADE after the last scenario), m: negative means the error grew; 0.0 for a
+    single scenario."""
+
+
+def _empty_results(names: Sequence[str], cfg: TrainConfig) -> RunResults:
     n = len(names)
     square = [[None] * n for _ in range(n)]
     return {
@@ -279,27 +381,19 @@ class ContinualRunner:
             variant=cfg.model,
             obs_len=first.obs_len,
             pred_len=first.fut_len,
-            learning_rate=cfg.learning_rate,
-            batch_size=cfg.batch_size,
-            epochs=cfg.epochs,
         )
         self.strategy: Strategy = make_strategy(cfg.strategy)
-        self.div_cfg = div.DivergenceConfig(
-            obs_len=first.obs_len,
-            fut_len=first.fut_len,
-            min_cases=cfg.min_cases,
-            **cfg.divergence,
-        )
+        self.div_cfg = cfg.divergence.for_windows(first.obs_len, first.fut_len)
         self.log = log or (lambda message: None)
         self.epoch_progress = epoch_progress
         self.names = list(dict.fromkeys(s.name for s in scenarios))
-        self.estimates = div.EstimateCache(derived_seed(cfg.seed, 8))
+        self.estimates = div.EstimateCache(derived_seed(cfg.seed, seeds.ESTIMATES))
         self.width = max(
             max(getattr(s, split).obs.shape[1] for split in ("train", "val", "test"))
             for s in scenarios
         )
 
-    def run(self, out: Path, resume: bool = False) -> dict:
+    def run(self, out: Path, resume: bool = False) -> OfflineMetrics:
         """Train over the whole stream, checkpointing after every scenario; returns the metrics."""
         out.mkdir(parents=True, exist_ok=True)
         order = [s.name for s in self.scenarios]
@@ -308,9 +402,14 @@ class ContinualRunner:
             if resume
             else RunState(results=_empty_results(order, self.cfg))
         )
-        torch.manual_seed(derived_seed(self.cfg.seed, 0))
-        model = SocialSTGCNN(self.model_config, device=self.cfg.device)
-        repository = ScenarioRepository(self.cfg.memory, derived_seed(self.cfg.seed, 1))
+        model = SocialSTGCNN(
+            self.model_config,
+            seed=derived_seed(self.cfg.seed, seeds.MODEL_INIT),
+            device=self.cfg.device,
+        )
+        repository = ScenarioRepository(
+            self.cfg.memory, derived_seed(self.cfg.seed, seeds.REPOSITORY)
+        )
         if self.cfg.init_from and not state.done:
             load_model_weights(self.cfg.init_from, model)
         if state.done:
@@ -334,7 +433,7 @@ class ContinualRunner:
         arrays = _scene_arrays(data.train, self.width)
         positions = np.concatenate([arrays["obs"], arrays["fut"]], axis=2)
         cases = div.build_cases(
-            positions, arrays["mask"], self.div_cfg, derived_seed(cfg.seed, 10, c)
+            positions, arrays["mask"], self.div_cfg, derived_seed(cfg.seed, seeds.CASES, c)
         ).as_arrays()
         repository.add(data.name, arrays, cases)
         slot = repository.index(data.name)
@@ -345,7 +444,7 @@ class ContinualRunner:
             div.DivergenceCases(**repository.cases(slot)),
             cfg,
             self.div_cfg,
-            derived_seed(cfg.seed, 2, c),
+            derived_seed(cfg.seed, seeds.MEMORY_PLAN, c),
             self.log,
             self.estimates,
         )
@@ -386,7 +485,7 @@ class ContinualRunner:
                 self.scenarios[j].test,
                 EvalConfig(
                     n_samples=cfg.k_samples,
-                    seed=derived_seed(cfg.seed, 3, j),
+                    seed=derived_seed(cfg.seed, seeds.EVALUATION, j),
                     batch_size=cfg.eval_batch,
                 ),
             )
@@ -412,12 +511,12 @@ class ContinualRunner:
         train_set: Scenes,
         val: Scenes,
         memories: list[Scenes],
-        results: dict,
+        results: RunResults,
     ) -> tuple[int, int]:
         """E epochs of SGD under the strategy; the best validation state is kept."""
         cfg = self.cfg
         optimizer = make_optimizer(cfg, model)
-        generator = torch.Generator().manual_seed(derived_seed(cfg.seed, 4, c))
+        generator = torch.Generator().manual_seed(derived_seed(cfg.seed, seeds.TRAIN_DRAWS, c))
         counters = ProjectionCounters()
         ctx = StepContext(
             memories,
@@ -432,15 +531,13 @@ class ContinualRunner:
         bar = self.epoch_progress(self.scenarios[c].name) if self.epoch_progress else None
         for epoch in range(cfg.epochs):
             model.train()
-            batches = train_set.minibatches(cfg.batch_size, derived_seed(cfg.seed, 5, c, epoch))
+            batches = train_set.minibatches(
+                cfg.batch_size, derived_seed(cfg.seed, seeds.MINIBATCHES, c, epoch)
+            )
             for batch in batches:
                 optimizer.zero_grad(set_to_none=True)
                 loss = self.strategy.backward(model, batch, ctx)
-                grads_ok = all(
-                    p.grad is None or torch.isfinite(p.grad).all() for p in model.parameters()
-                )
-                if not torch.isfinite(loss) or not grads_ok:
-                    ctx.constrain = None
+                if not guarded_step(cfg, model, optimizer, loss, ctx):
                     results["skipped_steps"] += 1
                     bad_run += 1
                     if bad_run >= cfg.max_bad_steps:
@@ -450,7 +547,6 @@ class ContinualRunner:
                         )
                     continue
                 bad_run = 0
-                optimizer_step(cfg, model, optimizer, ctx)
             val_loss = _mean_loss(model, val, cfg.eval_batch)
             if val_loss < best_loss:
                 best_loss, best_epoch = val_loss, epoch + 1
@@ -462,77 +558,6 @@ class ContinualRunner:
         results["projections"] += counters.projections
         results["qp_failures"] += counters.qp_failures
         return cfg.epochs, best_epoch
-
-
-@dataclass
-class MemoryPlan:
-    """Memory for the past scenarios (repository slots ``past``) and the divergence behind it.
-
-    ``to_past[r]`` = CKLD(p_c || p_r), ``from_past[r]`` = CKLD(p_r || p_c) and
-    ``weighted_ckld[r]`` in nats, empty when the strategy measures no divergence; ``fallback``
-    is True when the divergence was unreliable and memory was split equally instead.
-    """
-
-    past: list[int]
-    allocation: list[int]
-    weighted_ckld: list[float] = field(default_factory=list)
-    to_past: list[float] = field(default_factory=list)
-    from_past: list[float] = field(default_factory=list)
-    fallback: bool = False
-
-
-def plan_memory(
-    strategy: Strategy,
-    repository: ScenarioRepository,
-    current: str,
-    current_cases: div.DivergenceCases | None,
-    cfg: TrainConfig,
-    div_cfg: div.DivergenceConfig,
-    seed: int,
-    log: Log | None = None,
-    estimates: div.EstimateCache | None = None,
-) -> MemoryPlan:
-    """Measure divergence (D-GSM) and allocate memory to every stored scenario but ``current``.
-
-    Without ``current_cases`` nothing is measured and D-GSM takes its equal-split fallback.
-    Past scenarios' MDNs come from ``estimates`` (a fresh cache when None: the same result,
-    since an estimate's seed derives from its cases), so only changed cases are refitted.
-    """
-    if estimates is None:
-        estimates = div.EstimateCache(derived_seed(cfg.seed, 8))
-    log = log or (lambda message: None)
-    past = [r for r, name in enumerate(repository.names) if name != current]
-    plan = MemoryPlan(past, [], fallback=bool(past) and strategy.uses_divergence)
-    measured = None
-    if past and strategy.uses_divergence and current_cases is not None:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", div.DivergenceWarning)
-            report = div.measure_divergence(
-                current_cases,
-                [
-                    estimates.estimate(
-                        repository.names[r], div.DivergenceCases(**repository.cases(r)), div_cfg
-                    )
-                    for r in past
-                ],
-                div_cfg,
-                seed,
-            )
-        for warning in caught:
-            log(f"    warning: {warning.message}")
-        plan.weighted_ckld = [round(float(v), 5) for v in report.weighted]
-        plan.to_past = [round(float(v), 5) for v in report.to_past]
-        plan.from_past = [round(float(v), 5) for v in report.from_past]
-        plan.fallback = not report.reliable
-        if plan.fallback:
-            log(f"    fewer than {cfg.min_cases} divergence cases: equal memory allocation")
-        else:
-            measured = plan.weighted_ckld
-    allocation = strategy.allocate(len(past), cfg.memory_cl, measured)
-    if cfg.memory_per_task is not None and strategy.uses_memory:
-        allocation = [cfg.memory_per_task] * len(past)
-    plan.allocation = [min(m, repository.kept(r)) for m, r in zip(allocation, past, strict=True)]
-    return plan
 
 
 @torch.no_grad()
@@ -550,13 +575,15 @@ def _mean_loss(model: SocialSTGCNN, scenes: Scenes, batch_size: int) -> float:
     return total / len(scenes) if math.isfinite(total) else math.inf
 
 
-def finish_results(results: dict) -> dict:
+def finish_results(results: RunResults) -> OfflineMetrics:
     """Add the averages over the last row, forgetting and BWT to a run's results.
 
     ``forgetting[j]``: scenario j's ADE after the last scenario minus its lowest ADE in any
     earlier row, in metres (positive means forgotten). ``bwt``: the mean over earlier scenarios
-    of (ADE after the last scenario - ADE right after learning it), metres; positive means the
-    error grew (backward transfer hurt), negative means later learning helped.
+    of (ADE right after learning it - ADE after the last scenario), metres, the sign of
+    Lopez-Paz and Ranzato's BWT (``dgsm.metrics.backward_transfer``): negative means the error
+    grew (forgetting), positive means later learning helped. Results without a finished
+    scenario (which ``ContinualRunner.run`` never returns) come back unchanged.
     """
     done = [i for i, row in enumerate(results["ade"]) if row[i] is not None]
     if not done:
@@ -566,11 +593,8 @@ def finish_results(results: dict) -> dict:
     for key in ("ade", "fde", "min_ade", "min_fde"):
         row = [v for v in results[key][last] if v is not None]
         final[f"avg_{key}"] = round(float(np.mean(row)), 5)
-    forgetting, transfer = [], []
-    for j in range(last):
-        earlier = [results["ade"][i][j] for i in range(j, last)]
-        forgetting.append(round(results["ade"][last][j] - min(earlier), 5))
-        transfer.append(results["ade"][last][j] - results["ade"][j][j])
-    final["forgetting"] = forgetting
+    columns = [[results["ade"][i][j] for i in range(j, last + 1)] for j in range(last)]
+    final["forgetting"] = [round(forgetting(errors), 5) for errors in columns]
+    transfer = [backward_transfer(errors[0], errors[-1]) for errors in columns]
     final["bwt"] = round(float(np.mean(transfer)), 5) if transfer else 0.0
     return final

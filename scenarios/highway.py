@@ -40,8 +40,9 @@ from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 
 from scenarios.errors import ScenarioError
-from scenarios.spec import Param, ScenarioDef, Value
-from scenarios.tracks import AGENT_TYPES, Tracks
+from scenarios.seeds import derive_seed
+from scenarios.spec import Param, ScenarioDef, Value, checked_request
+from scenarios.tracks import AGENT_TYPES, FRAME_SECONDS, Tracks
 
 _LOG = logging.getLogger(__name__)
 
@@ -86,7 +87,7 @@ def __getattr__(name: str) -> type:
 class HighwaySettings:
     """Recorder settings shared by every highway-env scenario."""
 
-    frame_dt_s: float = 0.1
+    frame_dt_s: float = FRAME_SECONDS
     """Time between recorded frames (s): the 10 Hz of the paper's data."""
     map_step_m: float = 1.0
     """Spacing of the samples along curved lanes for map_lines (m); straight lanes take 2 points."""
@@ -311,11 +312,6 @@ _CHEAP_OBSERVATION = {"type": "AttributesObservation", "attributes": ["time"]}
 """The env still observes once per reset: the cheapest observation highway-env offers."""
 
 
-def episode_seed(seed: int, episode: int) -> int:
-    """The highway-env reset seed of episode ``episode`` (0, 1, ...) of a run seeded ``seed``."""
-    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
-
-
 def _driver_constants(params: Mapping[str, Value]) -> dict[str, float]:
     """The IDMVehicle constants set by a run's driver parameters (m, s, m/s2)."""
     return {
@@ -445,7 +441,7 @@ class HighwayRun:
         """Reset the env with the next derived seed (retrying on failure) and install the ego."""
         consecutive = 0
         while True:
-            seed = episode_seed(self._seed, self.episodes)
+            seed = derive_seed(self._seed, self.episodes)
             self.episodes += 1
             try:
                 self._env.reset(seed=seed)
@@ -597,42 +593,8 @@ class HighwaySource:
         chunk_frames: int,
     ) -> HighwayRun:
         """An endless run of ``scenario`` as Tracks chunks of ``chunk_frames`` 0.1 s frames."""
-        where = f"highway:{scenario}"
-        if scenario not in _SCENARIOS:
-            raise ScenarioError(
-                f"unknown scenario {where}; valid names: {', '.join(sorted(_SCENARIOS))}"
-            )
-        if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
-            raise ScenarioError(f"{where}: seed must be a non-negative integer, got {seed!r}")
-        if isinstance(chunk_frames, bool) or not isinstance(chunk_frames, int) or chunk_frames < 1:
-            raise ScenarioError(
-                f"{where}: chunk_frames must be a positive integer, got {chunk_frames!r}"
-            )
-        definition = _SCENARIOS[scenario].definition
-        resolved = _checked_params(definition, params, where)
+        resolved = checked_request(self, scenario, params, seed, options, chunk_frames)
         return HighwayRun(_SCENARIOS[scenario], resolved, int(seed), chunk_frames, self.settings)
-
-
-def _checked_params(
-    definition: ScenarioDef, params: Mapping[str, Value], where: str
-) -> dict[str, Value]:
-    """All parameters of ``definition``: given ones checked, missing ones at their defaults."""
-    for name in params:
-        if definition.param(name) is None:
-            valid = ", ".join(p.name for p in definition.params)
-            raise ScenarioError(f"{where}: unknown parameter {name!r}; valid parameters: {valid}")
-    resolved: dict[str, Value] = {}
-    for param in definition.params:
-        value = params.get(param.name, param.default)
-        if param.kind is not str:
-            if isinstance(value, str | bool) or not isinstance(value, int | float | np.number):
-                raise ScenarioError(f"{where}: parameter {param.name}={value!r} is not a number")
-            if param.kind is int and not float(value).is_integer():
-                raise ScenarioError(f"{where}: parameter {param.name}={value!r} must be an integer")
-            value = param.kind(value)
-        param.check(value, where)
-        resolved[param.name] = value
-    return resolved
 
 
 SOURCE = HighwaySource()

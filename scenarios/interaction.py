@@ -43,8 +43,8 @@ import pyarrow.compute as pc
 import pyarrow.csv as pacsv
 
 from scenarios.errors import ScenarioError
-from scenarios.spec import Param, ScenarioDef, Value
-from scenarios.tracks import AGENT_TYPES, FLOAT_COLUMNS, INT_COLUMNS, Tracks
+from scenarios.spec import Param, RecordingRun, ScenarioDef, Value, checked_request
+from scenarios.tracks import AGENT_TYPES, FLOAT_COLUMNS, FRAME_SECONDS, INT_COLUMNS, Tracks
 
 WGS84_A = 6378137.0
 """WGS84 semi-major axis, metres."""
@@ -69,7 +69,7 @@ PAPER_ALIASES = (
 class InteractionConfig:
     """How INTERACTION files map onto Tracks: frame time, pedestrian ids and sizes, map origin."""
 
-    dt: float = 0.1
+    dt: float = FRAME_SECONDS
     pedestrian_id_offset: int = 1_000_000
     pedestrian_length: float = 0.5
     pedestrian_width: float = 0.5
@@ -622,19 +622,12 @@ class InteractionSource:
         seed: int,
         options: Mapping[str, str],
         chunk_frames: int,
-    ) -> Iterator[Tracks]:
+    ) -> RecordingRun:
         """One Tracks per recording (v1.0) or case (v1.2), sorted; seed and chunking are unused."""
+        agents = checked_request(self, scenario, params, seed, options, chunk_frames)[AGENTS.name]
         root = self.root(options)
-        found = self._found(root)
         name = dict(PAPER_ALIASES).get(scenario, scenario)
-        if name not in found:
-            raise ScenarioError(
-                f"unknown scenario interaction:{scenario}; scenarios found under {root}: "
-                f"{', '.join(found)}"
-            )
-        agents = params.get(AGENTS.name, AGENTS.default)
-        AGENTS.check(agents, f"interaction:{scenario}")
-        where = found[name]
+        where = self._found(root)[name]
         map_lines = self._map_lines(root, name)
         codes = np.array(AGENT_CODES[str(agents)], dtype=np.int8)
         recordings = (
@@ -642,7 +635,7 @@ class InteractionSource:
             if where.folder is not None
             else self._cases_v12(where, codes, map_lines)
         )
-        return self._nonempty(recordings, f"interaction:{scenario}", str(agents))
+        return RecordingRun(self._nonempty(recordings, f"interaction:{scenario}", str(agents)))
 
     def _map_lines(self, root: Path, scenario: str) -> tuple[np.ndarray, ...]:
         """The scenario's map polylines, or none when no map file exists."""

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import importlib
-from collections.abc import Iterator, Mapping
+from collections.abc import Generator, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Protocol
 from urllib.parse import parse_qsl
 
 import numpy as np
 
+from scenarios import seeds
 from scenarios.errors import ScenarioError
 from scenarios.tracks import Tracks
 
@@ -110,14 +111,97 @@ class ScenarioDef:
         return next((p for p in self.params if p.name == name), None)
 
 
+def checked_params(
+    definition: ScenarioDef, params: Mapping[str, Value], where: str
+) -> dict[str, Value]:
+    """All parameters of ``definition``: given ones checked, missing ones at their defaults."""
+    for name in params:
+        if definition.param(name) is None:
+            valid = ", ".join(p.name for p in definition.params)
+            raise ScenarioError(f"{where}: unknown parameter {name!r}; valid parameters: {valid}")
+    resolved: dict[str, Value] = {}
+    for param in definition.params:
+        value = params.get(param.name, param.default)
+        if param.kind is not str:
+            if isinstance(value, str | bool) or not isinstance(value, int | float | np.number):
+                raise ScenarioError(f"{where}: parameter {param.name}={value!r} is not a number")
+            if param.kind is int and not float(value).is_integer():
+                raise ScenarioError(f"{where}: parameter {param.name}={value!r} must be an integer")
+            value = param.kind(value)
+        param.check(value, where)
+        resolved[param.name] = value
+    return resolved
+
+
+def checked_request(
+    source: Source,
+    scenario: str,
+    params: Mapping[str, Value],
+    seed: int,
+    options: Mapping[str, str],
+    chunk_frames: int,
+) -> dict[str, Value]:
+    """The one check of a ``Source.open`` request, which every source makes first: a scenario
+    the source offers, a non-negative integer seed, a positive integer ``chunk_frames`` (for a
+    simulator) and known, well-typed parameters in range. Returns every parameter's value
+    (missing ones at their defaults); ScenarioError naming ``source:scenario`` otherwise."""
+    where = f"{source.name}:{scenario}"
+    definitions = source.scenarios(options)
+    if scenario not in definitions:
+        raise ScenarioError(
+            f"unknown scenario {where}; valid names: {', '.join(sorted(definitions))}"
+        )
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise ScenarioError(f"{where}: seed must be a non-negative integer, got {seed!r}")
+    if source.simulated and (
+        isinstance(chunk_frames, bool) or not isinstance(chunk_frames, int) or chunk_frames < 1
+    ):
+        raise ScenarioError(
+            f"{where}: chunk_frames must be a positive integer, got {chunk_frames!r}"
+        )
+    return checked_params(definitions[scenario], params, where)
+
+
+class Run(Protocol):
+    """What ``Source.open`` returns: an iterator of Tracks with ``faults``, the simulator
+    restarts it survived so far (0 for recordings), and ``close()``, which releases the
+    simulator or the files (call it once done, also after an error)."""
+
+    faults: int
+
+    def __iter__(self) -> Iterator[Tracks]: ...
+
+    def __next__(self) -> Tracks: ...
+
+    def close(self) -> None: ...
+
+
+class RecordingRun:
+    """The Run of a recorded source: its recordings one by one, never a fault."""
+
+    faults = 0
+
+    def __init__(self, recordings: Generator[Tracks, None, None]) -> None:
+        self._recordings = recordings
+
+    def __iter__(self) -> RecordingRun:
+        return self
+
+    def __next__(self) -> Tracks:
+        return next(self._recordings)
+
+    def close(self) -> None:
+        self._recordings.close()
+
+
 class Source(Protocol):
     """What every data source module provides (see scenarios/highway.py for an example).
 
     ``open`` yields Tracks: for a simulator an endless iterator of consecutive chunks of one
     continuous run (``chunk_frames`` frames each, track ids stable and never reused, frames
     counting on across episodes); for a recorded data set one Tracks per recording, then stops.
-    A simulator's iterator has ``faults`` (restarts so far) and ``close()``. A recorded source
-    may also offer ``fingerprint(scenario, options) -> str`` (its files' sizes and times), which
+    Either is a ``Run`` (``faults`` and ``close()``). A recorded source may also offer
+    ``fingerprint(scenario, options) -> str`` (its files' sizes and times), which
     the cache key includes so edited data is re-read.
     """
 
@@ -133,7 +217,7 @@ class Source(Protocol):
         seed: int,
         options: Mapping[str, str],
         chunk_frames: int,
-    ) -> Iterator[Tracks]: ...
+    ) -> Run: ...
 
 
 SOURCES: dict[str, str] = {
@@ -167,7 +251,7 @@ class Spec:
         """All parameter values of this spec's variant for ``seed``: given ones, others drawn."""
         definition = scenario_def(self.source, self.name, options or {})
         given = dict(self.given)
-        rng = np.random.default_rng([seed, 0x5CE7])
+        rng = seeds.rng(seed, seeds.VARIATION)
         return {
             p.name: given[p.name] if p.name in given else p.draw(rng) for p in definition.params
         }

@@ -5,7 +5,7 @@ TOML file::
 
     endless = "cycle"            # optional: cycle | random | drift
     [[scenario]]
-    spec = "highway:merge?vehicles=20"
+    spec = "highway:merge?vehicles_count=20"
     seed = 3                     # optional: fixes this scenario's seed
     [[scenario]]
     spec = "sumo:roundabout"
@@ -25,9 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
+from scenarios import seeds
 from scenarios.cache import cache_root
 from scenarios.errors import ScenarioError
 from scenarios.samples import FORMAT_VERSION, SampleSet
+from scenarios.seeds import derive_seed
 from scenarios.spec import Spec, Value, get_source, parse_spec, scenario_def
 from scenarios.tracks import Tracks
 from scenarios.windows import WindowConfig, make_samples, split_counts
@@ -57,11 +59,6 @@ class Stream:
             item.seed if item.seed is not None else derive_seed(seed, i)
             for i, item in enumerate(self.items)
         ]
-
-
-def derive_seed(seed: int, index: int) -> int:
-    """A seed for the ``index``-th element derived from ``seed`` (stable across runs)."""
-    return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
 
 
 def parse_stream(text: str, options: Mapping[str, str] | None = None) -> Stream:
@@ -121,7 +118,7 @@ def endless_variants(
     """
     if mode not in ENDLESS_MODES:
         raise ScenarioError(f"endless mode {mode!r} not one of {', '.join(ENDLESS_MODES)}")
-    rng = np.random.default_rng([seed, 0xE5D])
+    rng = seeds.rng(seed, seeds.ENDLESS_CHOICE)
     items = stream.items
     if mode == "drift":
         yield from _drift(stream, seed, drift_steps)
@@ -200,13 +197,11 @@ def build_samples(
         else:
             recordings = list(run)
     finally:
-        close = getattr(run, "close", None)
-        if close:
-            close()
+        run.close()
     samples = make_samples(recordings, cfg, seed, str(spec))
     samples.config.update(
         params=dict(params),
-        faults=int(getattr(run, "faults", 0)),
+        faults=run.faults,
         stats=_stats(recordings),
     )
     if progress:

@@ -17,6 +17,12 @@ COLUMNS = (*INT_COLUMNS, *FLOAT_COLUMNS, "agent_type", "ego")
 """Every per-row column of Tracks, in order."""
 
 
+FRAME_SECONDS = 0.1
+"""Seconds per frame of the trajectory format: the 10 Hz of the paper's data and of
+INTERACTION. Every source records at this rate by default, and one tick of simloop's online
+loop is one frame."""
+
+
 @dataclass(eq=False)
 class Tracks:
     """One run (recorded or simulated) as columns, one row per (track, frame).
@@ -41,7 +47,7 @@ class Tracks:
     scenario: str
     source: str
     recording: str
-    dt: float = 0.1
+    dt: float = FRAME_SECONDS
     ego: np.ndarray | None = None
     map_lines: tuple[np.ndarray, ...] = field(default_factory=tuple)
 

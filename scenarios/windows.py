@@ -20,6 +20,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from scenarios import seeds
 from scenarios.errors import ScenarioError
 from scenarios.samples import SampleSet
 from scenarios.tracks import Tracks
@@ -191,7 +192,7 @@ def make_samples(
         )
     keep = np.arange(n_total)
     if n_total > cfg.samples_per_scenario:
-        rng = np.random.default_rng([seed, 0x57A])
+        rng = seeds.rng(seed, seeds.WINDOW_CHOICE)
         keep = np.sort(rng.choice(n_total, cfg.samples_per_scenario, replace=False))
     base = np.concatenate([[0], np.cumsum([len(c.starts) for c in cands])])
     parts_counts, parts_rows, parts_tracks = [], [], []

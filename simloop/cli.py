@@ -1,11 +1,30 @@
-"""The ``simloop`` command: scenarios, generate, data inspect."""
+"""The ``simloop`` command; each command's ``--help`` shows every option and its default.
+
+Commands:
+  scenarios   list every source, scenario and parameter (default, seeded variation, range)
+  generate    generate scene windows of a stream into one .npz sample-set file
+  data        ``data inspect``: summarise a stream or a sample-set file
+  train       train a continual learner offline over a stream, scenario after scenario
+  divergence  CKLD matrix and weighted CKLD between a stream's scenarios
+  experiment  the paper's experiments I, II, III (forgetting, memory, compare)
+  run         drive through a stream while the learner predicts and trains online
+  demo        ``run`` on the embedded demo stream, from its pretrained weights
+  stress      stream perturbations x strategies, online, compared in one report
+
+Every option that sets a config field (``TrainConfig``, ``OnlineConfig``, ``LoopConfig``,
+``DivergenceConfig``, ``WindowConfig``, ``VizConfig``, the demo's values in ``simloop.demo``)
+takes its default from that field through ``_default``.
+"""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import importlib.metadata
 import json
 import os
 import sys
+import tomllib
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -13,11 +32,11 @@ from pathlib import Path
 import torch
 
 from dgsm.divergence import DivergenceConfig, DivergenceWarning
-from dgsm.memory import DgsmError
+from dgsm.errors import DgsmError
 from dgsm.model import MODEL_VARIANTS, ModelConfig, SocialSTGCNN
 from dgsm.online import ONLINE_TRAINING, OnlineConfig
 from dgsm.strategies import STRATEGIES, make_strategy
-from dgsm.trainer import OPTIMIZERS, TrainConfig, load_model_weights
+from dgsm.trainer import CHECKPOINT, OPTIMIZERS, TrainConfig, load_model_weights
 from scenarios.errors import ScenarioError
 from scenarios.samples import SPLITS, SampleSet
 from scenarios.spec import SOURCES, get_source
@@ -44,18 +63,62 @@ from simloop.learn import (
 from simloop.loop import LoopConfig, run_online
 from simloop.progress import progress_factory
 from simloop.stress import PERTURBATIONS, run_stress
-from simloop.viz import VizConfig
+from simloop.viz import VizConfig, taken_ports, viewer_url
 
 
 class CliError(Exception):
     """A bad command line: the message is one line naming the option."""
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Help that ends each option's line with its default, except where the default is None
+    or False (an unset option, a flag): those would only say "(default: None)"."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None or action.default is False:
+            return action.help
+        return super()._get_help_string(action)
+
+
 class _Parser(argparse.ArgumentParser):
-    """An argument parser whose usage errors are one line on stderr, exit status 2."""
+    """An argument parser whose usage errors are one line on stderr, exit status 2, and whose
+    help shows each option's default."""
+
+    def __init__(self, *args, formatter_class=_HelpFormatter, **kwargs):
+        super().__init__(*args, formatter_class=formatter_class, **kwargs)
 
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _default(config, name: str):
+    """The default of field ``name`` of ``config``: a config dataclass's declared default, or
+    the field's value in a config instance (``ONLINE_TRAINING``). The one source of every
+    option default that has a home in a config, so the command line follows the configs."""
+    if name not in {f.name for f in dataclasses.fields(config)}:
+        raise AttributeError(f"{config!r} has no field {name!r}")
+    return getattr(config, name)
+
+
+def _version() -> str:
+    """The installed package's version, else the one in the source tree's pyproject.toml."""
+    try:
+        return importlib.metadata.version("simloop")
+    except importlib.metadata.PackageNotFoundError:
+        pyproject = Path(__file__).resolve().parents[1] / "pyproject.toml"
+        try:
+            with pyproject.open("rb") as file:
+                return tomllib.load(file)["project"]["version"]
+        except (OSError, KeyError, tomllib.TOMLDecodeError):
+            return "unknown"
+
+
+def _port(text: str) -> int:
+    """argparse type: a TCP port, 1..65535."""
+    value = _positive_int(text)
+    if value > 65535:
+        raise argparse.ArgumentTypeError(f"{text} is not a port (1..65535)")
+    return value
 
 
 def _positive_int(text: str) -> int:
@@ -76,13 +139,21 @@ def _add_data_options(parser: argparse.ArgumentParser) -> None:
         metavar="DIR",
         help="INTERACTION data set folder (default: $INTERACTION_ROOT)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="stream seed (default 0)")
-    parser.add_argument("--obs-frames", type=_positive_int, default=20, help="observed frames")
-    parser.add_argument("--fut-frames", type=_positive_int, default=40, help="future frames")
-    parser.add_argument("--stride", type=_positive_int, default=1, help="window stride, frames")
     parser.add_argument(
-        "--max-agents", type=_positive_int, default=16, help="agents per scene at most"
+        "--seed", type=int, default=_default(TrainConfig, "seed"), help="stream seed"
     )
+    for option, help_text in (
+        ("obs_frames", "observed frames"),
+        ("fut_frames", "future frames"),
+        ("stride", "window stride, frames"),
+        ("max_agents", "agents per scene at most"),
+    ):
+        parser.add_argument(
+            f"--{option.replace('_', '-')}",
+            type=_positive_int,
+            default=_default(WindowConfig, option),
+            help=help_text,
+        )
     parser.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
     parser.add_argument("--rebuild", action="store_true", help="rebuild cached sample sets")
     parser.add_argument(
@@ -95,15 +166,15 @@ def _add_data_options(parser: argparse.ArgumentParser) -> None:
         type=_positive_int,
         default=4,
         dest="n_scenarios",
-        help="with --endless: how many variants to take (default 4)",
+        help="with --endless: how many variants to take",
     )
     parser.add_argument(
         "--samples",
         "--samples-per-scenario",
         dest="samples",
         type=_positive_int,
-        default=10_000,
-        help="samples per scenario, a seeded uniform subsample (default 10000)",
+        default=_default(WindowConfig, "samples_per_scenario"),
+        help="samples per scenario, a seeded uniform subsample",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -114,169 +185,218 @@ def _checkpoint(text: str) -> Path | None:
     return None if text == "none" else Path(text)
 
 
-def _add_model_option(
-    parser: argparse.ArgumentParser, default: str, init_from: Path | None = None
+def _add_divergence_options(parser: argparse.ArgumentParser, min_cases: int) -> None:
+    """``--min-cases`` (default ``min_cases``) and ``--mdn-epochs`` of the divergence measure."""
+    parser.add_argument(
+        "--min-cases",
+        type=int,
+        default=min_cases,
+        help="divergence cases for a reliable CKLD (Appendix B); equal memory until then",
+    )
+    parser.add_argument(
+        "--mdn-epochs",
+        type=_positive_int,
+        default=_default(DivergenceConfig, "epochs"),
+        help="MDN epochs",
+    )
+
+
+def _add_learner_options(
+    parser: argparse.ArgumentParser, learner: TrainConfig | type[TrainConfig], strategy: bool
 ) -> None:
-    """``--model`` (the base model variant) and ``--init-from`` (its starting weights)."""
+    """Options of the learner, defaults from ``learner``: ``TrainConfig`` (the paper's) offline,
+    ``ONLINE_TRAINING`` online; ``--strategy`` unless ``strategy`` is False."""
+    if strategy:
+        parser.add_argument(
+            "--strategy",
+            default=_default(learner, "strategy"),
+            help=f"one of {', '.join(STRATEGIES)}",
+        )
     parser.add_argument(
         "--model",
         choices=MODEL_VARIANTS,
-        default=default,
+        default=_default(learner, "model"),
         help="base model: paper (the paper's Social-STGCNN) or cv-residual (a residual over "
-        f"constant velocity that starts at it; default {default})",
+        "constant velocity that starts at it)",
     )
     parser.add_argument(
         "--init-from",
         type=_checkpoint,
-        default=init_from,
+        default=_default(learner, "init_from"),
         metavar="CHECKPOINT",
-        help="start from the model weights of a `simloop train` or `simloop run` checkpoint.pt"
-        + (f" (default {init_from}; none: a fresh model)" if init_from else ""),
-    )
-
-
-def _add_train_options(parser: argparse.ArgumentParser, strategy: bool = True) -> None:
-    """Options of the learner (paper defaults)."""
-    if strategy:
-        parser.add_argument(
-            "--strategy", default="dgsm", help=f"one of {', '.join(STRATEGIES)} (default dgsm)"
-        )
-    _add_model_option(parser, TrainConfig.model)
-    parser.add_argument("--epochs", type=_positive_int, default=250, help="epochs per scenario")
-    parser.add_argument("--batch-size", type=_positive_int, default=128, help="scenes per step")
-    parser.add_argument("--lr", type=float, default=0.001, help="learning rate")
-    parser.add_argument("--clip-norm", type=float, help="gradient norm limit (default none)")
-    parser.add_argument(
-        "--optimizer", choices=sorted(OPTIMIZERS), default="sgd", help="sgd (the paper) or adam"
+        help="start from the model weights of a `simloop train` or `simloop run` checkpoint.pt "
+        "(none: a fresh model)",
     )
     parser.add_argument(
-        "--memory", type=_positive_int, default=30_000, help="repository limit M, samples"
-    )
-    parser.add_argument(
-        "--memory-cl", type=_positive_int, default=3_500, help="memory M_cl for the projection"
-    )
-    parser.add_argument(
-        "--min-cases", type=int, default=6_000, help="cases for a reliable CKLD (Appendix B)"
-    )
-    parser.add_argument("--mdn-epochs", type=_positive_int, default=60, help="MDN epochs")
-    parser.add_argument("--solver", default="daqp", help="QP solver: daqp or quadprog")
-    parser.add_argument("--device", default="cpu", help="torch device: cpu (default) or cuda")
-    parser.add_argument("--out", required=True, type=Path, help="output folder")
-    parser.add_argument("--resume", action="store_true", help="continue a killed run in --out")
-
-
-def _add_run_options(parser: argparse.ArgumentParser, default_out: Path | None) -> None:
-    """Options of the online loop (``run`` and ``demo``)."""
-    demo = default_out is not None
-    parser.add_argument("--interaction-root", metavar="DIR", help="INTERACTION data set folder")
-    parser.add_argument("--seed", type=int, default=0, help="stream seed (default 0)")
-    parser.add_argument(
-        "--endless", choices=ENDLESS_MODES, help="draw new variants of the stream forever"
-    )
-    parser.add_argument("--duration", type=float, help="stop after this many simulated seconds")
-    parser.add_argument(
-        "--seconds-per-scenario",
-        type=float,
-        default=demo_spec.SECONDS_PER_SCENARIO if demo else LoopConfig.seconds_per_scenario,
-        help="simulated seconds in each scenario",
-    )
-    parser.add_argument("--strategy", default="dgsm", help=f"one of {', '.join(STRATEGIES)}")
-    _add_model_option(parser, ONLINE_TRAINING.model, demo_spec.PRETRAINED if demo else None)
-    parser.add_argument(
-        "--train-every",
-        type=_positive_int,
-        default=demo_spec.TRAIN_EVERY if demo else LoopConfig.train_every,
-        help=f"ticks per optimiser step (default {LoopConfig.train_every}, the demo "
-        f"{demo_spec.TRAIN_EVERY})",
-    )
-    parser.add_argument(
-        "--batch-size",
-        type=_positive_int,
-        default=OnlineConfig.batch_size,
-        help=f"scenes per step (default {OnlineConfig.batch_size})",
-    )
-    parser.add_argument(
-        "--warmup-windows",
-        type=_positive_int,
-        default=OnlineConfig.warmup_windows,
-        help="training windows a scenario holds before its first optimiser step "
-        f"(default {OnlineConfig.warmup_windows})",
-    )
-    parser.add_argument(
-        "--lr",
-        type=float,
-        default=demo_spec.LEARNING_RATE if demo else ONLINE_TRAINING.learning_rate,
-        help=f"learning rate (default {ONLINE_TRAINING.learning_rate}, the demo "
-        f"{demo_spec.LEARNING_RATE} with {demo_spec.OPTIMIZER}: online learning has hundreds "
-        "of steps, not the paper's thousands)",
+        "--lr", type=float, default=_default(learner, "learning_rate"), help="learning rate"
     )
     parser.add_argument(
         "--clip-norm",
         type=float,
-        default=ONLINE_TRAINING.clip_norm,
-        help=f"gradient norm limit (default {ONLINE_TRAINING.clip_norm})",
+        default=_default(learner, "clip_norm"),
+        help="gradient norm limit",
     )
     parser.add_argument(
         "--optimizer",
         choices=sorted(OPTIMIZERS),
-        default=demo_spec.OPTIMIZER if demo else ONLINE_TRAINING.optimizer,
-        help=f"sgd or adam (default {ONLINE_TRAINING.optimizer}, the demo {demo_spec.OPTIMIZER})",
+        default=_default(learner, "optimizer"),
+        help="sgd (the paper) or adam",
     )
     parser.add_argument(
-        "--perception-radius", type=float, default=50.0, help="metres around the ego"
+        "--memory",
+        type=_positive_int,
+        default=_default(learner, "memory"),
+        help="repository limit M, samples",
     )
-    parser.add_argument("--memory", type=_positive_int, default=30_000, help="repository M")
     parser.add_argument(
         "--memory-cl",
         type=_positive_int,
-        default=demo_spec.MEMORY_CL if demo else TrainConfig.memory_cl,
-        help=f"memory M_cl (default {TrainConfig.memory_cl}, the demo {demo_spec.MEMORY_CL})",
+        default=_default(learner, "memory_cl"),
+        help="memory M_cl for the projection",
+    )
+    divergence = learner.divergence if isinstance(learner, TrainConfig) else DivergenceConfig
+    _add_divergence_options(parser, _default(divergence, "min_cases"))
+    parser.add_argument(
+        "--solver", default=_default(learner, "solver"), help="QP solver: daqp or quadprog"
     )
     parser.add_argument(
-        "--min-cases",
-        type=int,
-        default=TrainConfig.min_cases,
-        help="cases before the CKLD is trusted (equal memory until then)",
+        "--device", default=_default(learner, "device"), help="torch device: cpu or cuda"
+    )
+
+
+def _add_train_options(parser: argparse.ArgumentParser, strategy: bool = True) -> None:
+    """Options of the offline learner (the paper's defaults, ``TrainConfig``)."""
+    _add_learner_options(parser, TrainConfig, strategy)
+    parser.add_argument(
+        "--epochs",
+        type=_positive_int,
+        default=_default(TrainConfig, "epochs"),
+        help="epochs per scenario",
+    )
+    parser.add_argument(
+        "--batch-size",
+        type=_positive_int,
+        default=_default(TrainConfig, "batch_size"),
+        help="scenes per step",
+    )
+    parser.add_argument("--out", required=True, type=Path, help="output folder")
+    parser.add_argument("--resume", action="store_true", help="continue a killed run in --out")
+
+
+def _add_run_options(parser: argparse.ArgumentParser, out_required: bool = True) -> None:
+    """Options of the online loop (``run``, ``demo``, ``stress``): defaults from
+    ``LoopConfig``, ``OnlineConfig``, ``ONLINE_TRAINING`` and ``VizConfig``."""
+    parser.add_argument("--interaction-root", metavar="DIR", help="INTERACTION data set folder")
+    parser.add_argument(
+        "--seed", type=int, default=_default(ONLINE_TRAINING, "seed"), help="stream seed"
+    )
+    parser.add_argument(
+        "--endless", choices=ENDLESS_MODES, help="draw new variants of the stream forever"
+    )
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=_default(LoopConfig, "duration"),
+        help="stop after this many simulated seconds",
+    )
+    parser.add_argument(
+        "--seconds-per-scenario",
+        type=float,
+        default=_default(LoopConfig, "seconds_per_scenario"),
+        help="simulated seconds in each scenario",
+    )
+    _add_learner_options(parser, ONLINE_TRAINING, strategy=True)
+    parser.add_argument(
+        "--train-every",
+        type=_positive_int,
+        default=_default(LoopConfig, "train_every"),
+        help="ticks per optimiser step",
+    )
+    parser.add_argument(
+        "--batch-size",
+        type=_positive_int,
+        default=_default(OnlineConfig, "batch_size"),
+        help="scenes per step",
+    )
+    parser.add_argument(
+        "--warmup-windows",
+        type=_positive_int,
+        default=_default(OnlineConfig, "warmup_windows"),
+        help="training windows a scenario holds before its first optimiser step",
+    )
+    parser.add_argument(
+        "--perception-radius",
+        type=float,
+        default=_default(LoopConfig, "perception_radius"),
+        help="metres around the ego",
     )
     parser.add_argument(
         "--reallocate-every",
         type=_positive_int,
-        default=OnlineConfig.reallocate_every,
+        default=_default(OnlineConfig, "reallocate_every"),
         help="new windows between divergence re-measurements",
     )
     parser.add_argument(
         "--eval-every",
         type=_positive_int,
-        default=LoopConfig.eval_every,
-        help="ticks between held-out tests, also at each scenario's end "
-        f"(default {LoopConfig.eval_every})",
+        default=_default(LoopConfig, "eval_every"),
+        help="ticks between held-out tests, also at each scenario's end",
     )
-    parser.add_argument(
-        "--mdn-epochs",
-        type=_positive_int,
-        default=demo_spec.MDN_EPOCHS if demo else DivergenceConfig.epochs,
-        help=f"MDN epochs (default {DivergenceConfig.epochs}, the demo {demo_spec.MDN_EPOCHS})",
-    )
-    parser.add_argument("--solver", default="daqp", help="QP solver: daqp or quadprog")
-    parser.add_argument("--device", default="cpu", help="torch device: cpu (default) or cuda")
     parser.add_argument(
         "--threads",
         type=_positive_int,
         default=1,
-        help="torch CPU threads (default 1: per-tick work is tiny and shares the cores with "
-        "the simulator, where more threads stall each other)",
+        help="torch CPU threads: per-tick work is tiny and shares the cores with the "
+        "simulator, where more threads stall each other",
     )
     parser.add_argument(
         "--rerun",
         choices=("off", "save", "spawn", "connect", "serve"),
         default="save",
-        help="save (DIR/recording.rrd, default), spawn a viewer, connect, serve the web viewer",
+        help="off, save (DIR/recording.rrd), spawn a viewer, connect, serve the web viewer",
     )
-    parser.add_argument("--connect-url", help="with --rerun connect: the viewer's gRPC URL")
     parser.add_argument(
-        "--out", type=Path, default=default_out, required=not demo, help="output folder"
+        "--connect-url",
+        default=_default(VizConfig, "connect_url"),
+        help="with --rerun connect: the viewer's gRPC URL",
     )
+    parser.add_argument(
+        "--rerun-port",
+        type=_port,
+        default=_default(VizConfig, "grpc_port"),
+        help="with --rerun serve: the gRPC server's port (spawn: the viewer's)",
+    )
+    parser.add_argument(
+        "--rerun-web-port",
+        type=_port,
+        default=_default(VizConfig, "web_port"),
+        help="with --rerun serve: the web viewer's port",
+    )
+    parser.add_argument(
+        "--rerun-bind",
+        default=_default(VizConfig, "bind"),
+        help="with --rerun serve: the address the gRPC server listens on (0.0.0.0: all)",
+    )
+    parser.add_argument(
+        "--keep-serving",
+        action="store_true",
+        help="with --rerun serve: keep the viewer up after the run until Ctrl-C",
+    )
+    parser.add_argument("--out", type=Path, required=out_required, help="output folder")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+DEMO_DEFAULTS = {
+    "seconds_per_scenario": demo_spec.SECONDS_PER_SCENARIO,
+    "init_from": demo_spec.PRETRAINED,
+    "train_every": demo_spec.TRAIN_EVERY,
+    "lr": demo_spec.LEARNING_RATE,
+    "optimizer": demo_spec.OPTIMIZER,
+    "memory_cl": demo_spec.MEMORY_CL,
+    "mdn_epochs": demo_spec.MDN_EPOCHS,
+    "out": Path("runs/demo"),
+}
+"""Where ``simloop demo`` departs from ``run`` (the reasons are in ``simloop.demo``)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -285,7 +405,10 @@ def build_parser() -> argparse.ArgumentParser:
         prog="simloop",
         description="Simulation-in-the-loop testbed for continual trajectory prediction.",
     )
-    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    commands = parser.add_subparsers(
+        dest="command", required=True, metavar="COMMAND", parser_class=_Parser
+    )
 
     listing = commands.add_parser("scenarios", help="list sources, scenarios and parameters")
     listing.add_argument("--interaction-root", metavar="DIR", help="INTERACTION data set folder")
@@ -301,7 +424,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_data_options(generate)
 
     data = commands.add_parser("data", help="inspect data")
-    data_commands = data.add_subparsers(dest="data_command", required=True, metavar="COMMAND")
+    data_commands = data.add_subparsers(
+        dest="data_command", required=True, metavar="COMMAND", parser_class=_Parser
+    )
     inspect = data_commands.add_parser("inspect", help="summarise a stream or a sample-set file")
     inspect.add_argument("target", metavar="SPEC|FILE", help="a stream spec or an .npz file")
     _add_data_options(inspect)
@@ -316,21 +441,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     divergence.add_argument("--stream", required=True, help="specs, comma-separated, or a .toml")
     _add_data_options(divergence)
-    divergence.add_argument(
-        "--min-cases", type=int, default=6_000, help="cases for a reliable CKLD (Appendix B)"
-    )
-    divergence.add_argument("--mdn-epochs", type=_positive_int, default=60, help="MDN epochs")
+    _add_divergence_options(divergence, _default(DivergenceConfig, "min_cases"))
 
     run = commands.add_parser(
         "run", help="drive through a stream while the learner predicts and trains online"
     )
     run.add_argument("--stream", required=True, help="specs, comma-separated, or a .toml")
-    _add_run_options(run, default_out=None)
+    _add_run_options(run)
 
     demo = commands.add_parser(
         "demo", help="the embedded demo: D-GSM online through merge, roundabout, intersection"
     )
-    _add_run_options(demo, default_out=Path("runs/demo"))
+    _add_run_options(demo, out_required=False)
+    demo.set_defaults(**DEMO_DEFAULTS)
 
     stress = commands.add_parser(
         "stress", help="stress-test forgetting: stream perturbations x strategies, online"
@@ -339,15 +462,13 @@ def build_parser() -> argparse.ArgumentParser:
     stress.add_argument(
         "--perturbations",
         default=",".join(PERTURBATIONS),
-        help=f"comma-separated, of {', '.join(PERTURBATIONS)} (default all)",
+        help=f"comma-separated, of {', '.join(PERTURBATIONS)}",
     )
     stress.add_argument(
-        "--strategies",
-        default="vanilla,gsm,dgsm",
-        help="strategies on each (default vanilla,gsm,dgsm)",
+        "--strategies", default="vanilla,gsm,dgsm", help="strategies on each perturbation"
     )
-    _add_run_options(stress, default_out=None)
-    stress.set_defaults(rerun="off", seconds_per_scenario=30.0)
+    _add_run_options(stress)
+    stress.set_defaults(rerun=_default(VizConfig, "mode"), seconds_per_scenario=30.0)
 
     experiment = commands.add_parser("experiment", help="the paper's experiments I, II, III")
     experiment.add_argument(
@@ -357,7 +478,7 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument(
         "--strategies",
         default="vanilla,joint,gsm,dgsm",
-        help="compare: strategies side by side (default vanilla,joint,gsm,dgsm)",
+        help="compare: strategies side by side",
     )
     experiment.add_argument(
         "--memory-sizes", default="0,100,500,1000", help="memory: samples per past scenario"
@@ -575,13 +696,12 @@ def _train_config(
         learning_rate=args.lr,
         memory=args.memory,
         memory_cl=args.memory_cl,
-        min_cases=args.min_cases,
         seed=args.seed,
         device=args.device,
         solver=args.solver,
         optimizer=args.optimizer,
         clip_norm=args.clip_norm,
-        divergence={"epochs": args.mdn_epochs},
+        divergence=DivergenceConfig(min_cases=args.min_cases, epochs=args.mdn_epochs),
         init_from=str(args.init_from) if args.init_from else None,
     )
 
@@ -618,7 +738,7 @@ def _epoch_bars(args: argparse.Namespace):
 
 def _check_out(args: argparse.Namespace) -> None:
     """A fresh --out folder unless --resume: never overwrite an earlier run by accident."""
-    if not args.resume and (args.out / "checkpoint.pt").exists():
+    if not args.resume and (args.out / CHECKPOINT).exists():
         raise CliError(
             f"--out {args.out}: holds an earlier run; pass --resume to continue it or choose "
             f"another folder"
@@ -651,11 +771,8 @@ def cmd_divergence(args: argparse.Namespace) -> int:
         raise CliError(f"--min-cases {args.min_cases}: must be at least 0")
     scenarios = learner_stream(_stream_parts(args))
     first = scenarios[0].train
-    cfg = DivergenceConfig(
-        obs_len=first.obs_len,
-        fut_len=first.fut_len,
-        min_cases=args.min_cases,
-        epochs=args.mdn_epochs,
+    cfg = DivergenceConfig(min_cases=args.min_cases, epochs=args.mdn_epochs).for_windows(
+        first.obs_len, first.fut_len
     )
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", DivergenceWarning)
@@ -737,13 +854,7 @@ def _online_run(args: argparse.Namespace, stream_text: str) -> int:
     if mode and args.duration is None:
         _warn("endless stream without --duration: stop it with Ctrl-C")
     loop_cfg, train_cfg, online_cfg = _online_configs(args)
-    viz_cfg = VizConfig(
-        mode=args.rerun,
-        out_dir=args.out,
-        connect_url=args.connect_url,
-        seed=args.seed,
-        recording_name=stream_text,
-    )
+    viz_cfg = _viz_config(args, stream_text)
     metrics, sink = run_online(
         variants,
         loop_cfg,
@@ -759,7 +870,34 @@ def _online_run(args: argparse.Namespace, stream_text: str) -> int:
     print(f"wrote {args.out / 'metrics.json'}, {args.out / 'report.md'}")
     if sink.path is not None:
         print(f"open the recording with: {Path(sys.executable).parent / 'rerun'} {sink.path}")
+    if viz_cfg.keep_serving and sink.viewer_url:
+        print(f"serving {sink.viewer_url} until Ctrl-C", flush=True)
+        sink.serve_until_interrupted()
     return 130 if metrics["interrupted"] else 0
+
+
+def _viz_config(args: argparse.Namespace, stream_text: str) -> VizConfig:
+    """The Rerun settings of an online run; one line (CliError) on a taken serve port, before
+    anything is written. Prints the live viewer's URL in serve mode."""
+    if args.keep_serving and args.rerun != "serve":
+        raise CliError("--keep-serving: only with --rerun serve")
+    viz_cfg = VizConfig(
+        mode=args.rerun,
+        out_dir=args.out,
+        connect_url=args.connect_url,
+        grpc_port=args.rerun_port,
+        web_port=args.rerun_web_port,
+        bind=args.rerun_bind,
+        keep_serving=args.keep_serving,
+        seed=args.seed,
+        recording_name=stream_text,
+    )
+    taken = taken_ports(viz_cfg)
+    if taken:
+        raise CliError(f"{taken[0]} (another viewer or run?); choose another port")
+    if viz_cfg.mode == "serve":
+        print(f"watch the run live at {viewer_url(viz_cfg)}", flush=True)
+    return viz_cfg
 
 
 def cmd_stress(args: argparse.Namespace) -> int:
@@ -817,7 +955,22 @@ def _int_list(text: str, option: str) -> list[int]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point: run one command; bad input gives one line on stderr and exit status 2."""
+    """Entry point: run one command; bad input gives one line on stderr and exit status 2. A
+    reader that closes stdout early (``simloop scenarios --json | head -1``) ends the command
+    quietly with status 141, as a shell reports a process that SIGPIPE ended."""
+    try:
+        try:
+            return _dispatch(argv)
+        finally:
+            sys.stdout.flush()
+    except BrokenPipeError:
+        # What stdout still buffers goes to devnull: the flush at exit would fail again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
+
+
+def _dispatch(argv: Sequence[str] | None) -> int:
+    """Parse the command line and run its command."""
     args = build_parser().parse_args(argv)
     handlers = {
         "scenarios": cmd_scenarios,

@@ -10,8 +10,10 @@ from pathlib import Path
 import numpy as np
 
 from dgsm import divergence as div
+from dgsm import seeds
 from dgsm.data import Scenes
-from dgsm.trainer import ContinualRunner, ScenarioData, TrainConfig, derived_seed
+from dgsm.seeds import derived_seed
+from dgsm.trainer import ContinualRunner, OfflineMetrics, ScenarioData, TrainConfig
 from scenarios.cache import write_json
 from scenarios.samples import SampleSet
 from simloop import report
@@ -49,12 +51,13 @@ def train_stream(
     log: Log | None = None,
     epoch_progress=None,
     extra: dict | None = None,
-) -> dict:
-    """Run one strategy over the stream; writes ``out/metrics.json`` and ``out/report.md``."""
+) -> OfflineMetrics:
+    """Run one strategy over the stream; writes ``out/metrics.json`` (an ``OfflineMetrics``,
+    its ``config`` with ``extra``) and ``out/report.md``."""
     runner = ContinualRunner(scenarios, cfg, log=log, epoch_progress=epoch_progress)
     metrics = runner.run(out, resume=resume)
     metrics["config"] = metrics["config"] | (extra or {})
-    write_json(out / "metrics.json", metrics)
+    write_json(out / report.METRICS_FILE, metrics)
     report.write_run_report(metrics, out)
     return metrics
 
@@ -71,10 +74,10 @@ def divergence_between(
     for i, data in enumerate(scenarios):
         positions = np.concatenate([data.train.obs.numpy(), data.train.fut.numpy()], axis=2)
         mask = data.train.mask.numpy()
-        cases.append(div.build_cases(positions, mask, cfg, derived_seed(seed, 10, i)))
+        cases.append(div.build_cases(positions, mask, cfg, derived_seed(seed, seeds.CASES, i)))
     n = len(scenarios)
     estimates = [
-        div.fit_scenario(c, cfg, derived_seed(seed, 8, i), data.name)
+        div.fit_scenario(c, cfg, derived_seed(seed, seeds.ESTIMATES, i), data.name)
         for i, (c, data) in enumerate(zip(cases, scenarios, strict=True))
         if n > 1
     ]
@@ -86,7 +89,10 @@ def divergence_between(
         if not others:
             break
         measured = div.measure_divergence(
-            estimates[i], [estimates[j] for j in others], cfg, derived_seed(seed, 7, i)
+            estimates[i],
+            [estimates[j] for j in others],
+            cfg,
+            derived_seed(seed, seeds.DIVERGENCE_MATRIX, i),
         )
         reliable &= measured.reliable
         for j, to_j, w in zip(others, measured.to_past, measured.weighted, strict=True):
@@ -125,7 +131,7 @@ def experiment_forgetting(
         metrics["weighted_ckld"][1] = [measured["weighted_ckld"][1][0]]
         metrics["divergence_fallback"][1] = not measured["reliable"]
         metrics["ckld"] = measured["ckld"]
-        write_json(pair_dir / "metrics.json", metrics)
+        write_json(pair_dir / report.METRICS_FILE, metrics)
         runs.append(metrics)
     if not runs:
         raise SimloopError("experiment forgetting: every later scenario is d1 again")
@@ -169,9 +175,4 @@ def experiment_compare(
 
 def _divergence_config(cfg: TrainConfig, data: ScenarioData) -> div.DivergenceConfig:
     """The divergence config a training config implies for this stream's window lengths."""
-    return div.DivergenceConfig(
-        obs_len=data.train.obs_len,
-        fut_len=data.train.fut_len,
-        min_cases=cfg.min_cases,
-        **cfg.divergence,
-    )
+    return cfg.divergence.for_windows(data.train.obs_len, data.train.fut_len)

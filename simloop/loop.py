@@ -34,16 +34,25 @@ import numpy as np
 import psutil
 import torch
 
+from dgsm import seeds
 from dgsm.metrics import constant_velocity
 from dgsm.online import OnlineConfig, OnlineLearner
-from dgsm.trainer import TrainConfig, derived_seed
+from dgsm.seeds import derived_seed
+from dgsm.trainer import CHECKPOINT, TrainConfig
 from scenarios.cache import write_atomic, write_json
+from scenarios.seeds import derive_seed
 from scenarios.spec import Spec, get_source
-from scenarios.stream import derive_seed
-from scenarios.tracks import Tracks
+from scenarios.tracks import FRAME_SECONDS, Tracks
 from simloop import report
 from simloop.errors import SimloopError
-from simloop.report import TICK_SECONDS
+from simloop.metrics import (
+    HoldoutPoint,
+    OnlineMetrics,
+    OnlinePoint,
+    OnlineRunConfig,
+    OnlineScore,
+    Segment,
+)
 from simloop.viz import AgentsFrame, PredictionsFrame, RerunSink, VizConfig
 
 Log = Callable[[str], None]
@@ -51,7 +60,7 @@ Log = Callable[[str], None]
 
 def _ticks(seconds: float) -> int:
     """Whole ticks in ``seconds`` of simulated time (at least 1)."""
-    return max(1, int(round(seconds / TICK_SECONDS)))
+    return max(1, int(round(seconds / FRAME_SECONDS)))
 
 
 @dataclass(frozen=True)
@@ -75,7 +84,6 @@ class LoopConfig:
     """Windows a block holds at least: the shortest block is one window plus this minus 1
     ticks, and a scenario must last two such blocks (12.8 s at the defaults)."""
     chunk_frames: int = 50
-    max_agents: int = 16
     min_agents: int = 2
     scalars_every: int = 10
     max_restarts: int = 5
@@ -95,7 +103,6 @@ class LoopConfig:
             "block_ticks",
             "min_holdout_windows",
             "chunk_frames",
-            "max_agents",
             "scalars_every",
         ):
             if getattr(self, name) < 1:
@@ -110,8 +117,8 @@ class LoopConfig:
         if _ticks(self.seconds_per_scenario) < 2 * self.min_block:
             raise SimloopError(
                 f"--seconds-per-scenario {self.seconds_per_scenario:g}: at least "
-                f"{2 * self.min_block * TICK_SECONDS:.1f} s are needed to hold out "
-                f"{self.min_holdout_windows} windows of {self.window * TICK_SECONDS:.1f} s "
+                f"{2 * self.min_block * FRAME_SECONDS:.1f} s are needed to hold out "
+                f"{self.min_holdout_windows} windows of {self.window * FRAME_SECONDS:.1f} s "
                 f"after a training block"
             )
 
@@ -146,7 +153,7 @@ class ScenarioScore:
     holdout: int = 0
     seconds: float = 0.0
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> OnlineScore:
         """The figures metrics.json reports: mean ADE/FDE (m) of the model and of constant
         velocity over the scored agents, counts."""
         return {
@@ -243,9 +250,9 @@ class LoopResult:
     """What a run measured; ``as_metrics`` gives metrics.json."""
 
     online: dict[str, ScenarioScore] = field(default_factory=dict)
-    segments: list[dict] = field(default_factory=list)
-    forgetting_curve: list[dict] = field(default_factory=list)
-    online_curve: list[dict] = field(default_factory=list)
+    segments: list[Segment] = field(default_factory=list)
+    forgetting_curve: list[HoldoutPoint] = field(default_factory=list)
+    online_curve: list[OnlinePoint] = field(default_factory=list)
     sim_seconds: float = 0.0
     wall_seconds: float = 0.0
     simulator_restarts: int = 0
@@ -318,7 +325,7 @@ class OnlineLoop:
             "block_ticks": self.block,
             "params": params,
         }
-        self.sink.log_event(self.tick, self.tick * TICK_SECONDS, f"scenario {index + 1}: {spec}")
+        self.sink.log_event(self.tick, self.tick * FRAME_SECONDS, f"scenario {index + 1}: {spec}")
         self.log(
             f"[{index + 1}] {spec} (seed {seed}): {budget:.0f} s, memory "
             f"{self.learner.memory_per_past() or '-'}"
@@ -330,15 +337,21 @@ class OnlineLoop:
         restarts = 0
         source = get_source(spec.source)
         run_seed = seed
-        map_logged = False
+        map_logged = map_shown = False
         while done < ticks:
             run = source.open(spec.name, params, run_seed, self.options, self.cfg.chunk_frames)
             recording = None
             try:
                 for chunk, rows in _frames(run):
-                    if not map_logged and chunk.map_lines:
-                        self.sink.log_map(name, list(chunk.map_lines))
-                        map_logged = True
+                    if not math.isclose(chunk.dt, FRAME_SECONDS):
+                        raise SimloopError(
+                            f"{spec}: frames {chunk.dt:g} s apart; the online loop ticks every "
+                            f"{FRAME_SECONDS:g} s"
+                        )
+                    if not map_shown and (chunk.map_lines or not map_logged):
+                        sim_time = self.tick * FRAME_SECONDS
+                        self.sink.log_map(self.tick, sim_time, name, list(chunk.map_lines))
+                        map_shown, map_logged = bool(chunk.map_lines), True
                     if chunk.recording != recording:
                         recording = chunk.recording
                         history, ego_id = _History(self.cfg.window), None
@@ -350,7 +363,7 @@ class OnlineLoop:
                         break
                 else:
                     break
-            except KeyboardInterrupt:
+            except (KeyboardInterrupt, SimloopError):
                 raise
             except Exception as exc:  # noqa: BLE001 - a simulator fault of any kind is survived
                 restarts += 1
@@ -361,11 +374,9 @@ class OnlineLoop:
                     break
                 run_seed = derive_seed(run_seed, restarts)
             finally:
-                self.result.simulator_restarts += int(getattr(run, "faults", 0))
-                close = getattr(run, "close", None)
-                if close:
-                    close()
-        score.seconds += done * TICK_SECONDS
+                self.result.simulator_restarts += run.faults
+                run.close()
+        score.seconds += done * FRAME_SECONDS
         segment |= {
             "end_tick": self.tick,
             "ticks": done,
@@ -388,7 +399,7 @@ class OnlineLoop:
         last: bool,
     ) -> int | None:
         cfg, tick = self.cfg, self.tick
-        sim_time = tick * TICK_SECONDS
+        sim_time = tick * FRAME_SECONDS
         ids = chunk.track_id[rows]
         xy = np.stack([chunk.x[rows], chunk.y[rows]], axis=1)
         slots = history.write(tick, ids, xy)
@@ -410,7 +421,7 @@ class OnlineLoop:
         obs = None
         if len(candidates):
             order = candidates[np.argsort(np.hypot(*(xy[candidates] - xy[ego]).T))]
-            order = order[: cfg.max_agents]
+            order = order[: self.learner.online.max_agents]
             obs = observed[order].astype(np.float32)
             predicted = self.learner.predict(obs)
             mean = predicted.mean[0].cpu().numpy()
@@ -442,7 +453,7 @@ class OnlineLoop:
         if score.agents and (tick % (10 * cfg.scalars_every) == 0 or last):
             self._online_point(name, score)
         self.tick += 1
-        self.result.sim_seconds = self.tick * TICK_SECONDS
+        self.result.sim_seconds = self.tick * FRAME_SECONDS
         return ego_id
 
     def _resolve(self, name: str, pending: deque, history: _History, score: ScenarioScore) -> None:
@@ -467,7 +478,7 @@ class OnlineLoop:
             score.cv_ade_sum += float(ade[1])
             score.cv_fde_sum += float(fde[1])
             score.agents += int(complete.sum())
-            self.sink.log_ground_truth(made, made * TICK_SECONDS, item.track_ids[complete], future)
+            self.sink.log_ground_truth(made, made * FRAME_SECONDS, item.track_ids[complete], future)
             if complete.sum() >= cfg.min_agents:
                 first = made - cfg.obs_frames + 1 - self.segment_start
                 kinds = {
@@ -485,10 +496,12 @@ class OnlineLoop:
     def _evaluate(self, name: str) -> None:
         """A point of the forgetting curve: held-out ADE (m) of the model and of CV on every
         scenario seen so far."""
-        scores = self.learner.evaluate_holdout(derived_seed(self.train_cfg.seed, 11, self.tick))
-        point = {
+        scores = self.learner.evaluate_holdout(
+            derived_seed(self.train_cfg.seed, seeds.HOLDOUT_EVALUATION, self.tick)
+        )
+        point: HoldoutPoint = {
             "tick": self.tick,
-            "sim_time": round(self.tick * TICK_SECONDS, 1),
+            "sim_time": round(self.tick * FRAME_SECONDS, 1),
             "current": name,
             "ade": scores["ade"],
             "cv_ade": scores["cv_ade"],
@@ -497,7 +510,7 @@ class OnlineLoop:
         self.result.rss_mb.append(self._process.memory_info().rss / 2**20)
         self.sink.log_scalars(
             self.tick,
-            self.tick * TICK_SECONDS,
+            self.tick * FRAME_SECONDS,
             {
                 f"holdout_{key}/{scenario}": value
                 for key in ("ade", "cv_ade")
@@ -518,14 +531,14 @@ class OnlineLoop:
             values[f"memory/{past}"] = float(m)
         for past, w in self.learner.weighted_ckld_per_past().items():
             values[f"weighted_ckld/{past}"] = float(w)
-        self.sink.log_scalars(self.tick, self.tick * TICK_SECONDS, values)
+        self.sink.log_scalars(self.tick, self.tick * FRAME_SECONDS, values)
 
     def _online_point(self, name: str, score: ScenarioScore) -> None:
         """A point of the online curve: the scenario's online ADE (m) so far, and CV's."""
         self.result.online_curve.append(
             {
                 "tick": self.tick,
-                "sim_time": round(self.tick * TICK_SECONDS, 1),
+                "sim_time": round(self.tick * FRAME_SECONDS, 1),
                 "scenario": name,
                 "ade": score.mean(score.ade_sum),
                 "cv_ade": score.mean(score.cv_ade_sum),
@@ -533,8 +546,8 @@ class OnlineLoop:
         )
 
 
-def loop_metrics(loop: OnlineLoop, config: dict) -> dict:
-    """metrics.json of an online run."""
+def loop_metrics(loop: OnlineLoop, config: OnlineRunConfig) -> OnlineMetrics:
+    """metrics.json of an online run (``simloop.metrics.OnlineMetrics``)."""
     result = loop.result
     learner = loop.learner
     wall = max(result.wall_seconds, 1e-9)
@@ -566,7 +579,7 @@ def save_learner(out: Path, loop: OnlineLoop) -> None:
     """Checkpoint the learner atomically to ``out/checkpoint.pt``."""
     buffer = io.BytesIO()
     torch.save(loop.learner.state_dict(), buffer)
-    write_atomic(out / "checkpoint.pt", buffer.getvalue())
+    write_atomic(out / CHECKPOINT, buffer.getvalue())
 
 
 def run_online(
@@ -579,7 +592,7 @@ def run_online(
     log: Log | None = None,
     label: str = "",
     warn: Log | None = None,
-) -> tuple[dict, RerunSink]:
+) -> tuple[OnlineMetrics, RerunSink]:
     """Run the loop and, whatever happens (Ctrl-C included), write checkpoint, recording,
     ``metrics.json`` and ``report.md`` into ``viz_cfg.out_dir``; returns the metrics and sink."""
     out = Path(viz_cfg.out_dir)
@@ -591,13 +604,13 @@ def run_online(
     finally:
         sink.close()
         save_learner(out, loop)
-        config = {
+        config: OnlineRunConfig = {
             "loop": asdict(loop_cfg),
             "train": asdict(train_cfg),
             "online": asdict(online_cfg),
             "stream": label,
         }
         metrics = loop_metrics(loop, config)
-        write_json(out / "metrics.json", metrics)
+        write_json(out / report.METRICS_FILE, metrics)
         report.write_online_report(metrics, out)
     return metrics, sink

@@ -17,11 +17,11 @@ from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 
-from dgsm import divergence as div
 from dgsm.online import OnlineConfig
 from dgsm.trainer import TrainConfig
+from scenarios.seeds import derive_seed
 from scenarios.spec import Spec
-from scenarios.stream import Stream, StreamItem, cached_samples, derive_seed, endless_variants
+from scenarios.stream import Stream, StreamItem, cached_samples, endless_variants
 from scenarios.windows import WindowConfig
 from simloop import report
 from simloop.errors import SimloopError
@@ -50,7 +50,8 @@ def most_divergent_order(
         for item, item_seed in zip(stream.items, stream.seeds(seed), strict=True)
     ]
     scenarios = learner_stream(parts)
-    div_cfg = div.DivergenceConfig(min_cases=train.min_cases, **train.divergence)
+    first = scenarios[0].train
+    div_cfg = train.divergence.for_windows(first.obs_len, first.fut_len)
     weighted = divergence_between(scenarios, div_cfg, seed, log)["weighted_ckld"]
     order, left = [0], list(range(1, len(scenarios)))
     while left:

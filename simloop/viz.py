@@ -2,8 +2,9 @@
 
 Entity contract (the blueprint and the tests rely on it; units are metres and seconds):
 
-- ``world/map``: LineStrips2D, static, the road and lane polylines of the current scenario.
-  Logged once per scenario; a new scenario's map replaces the previous one.
+- ``world/map``: LineStrips2D, the road and lane polylines of the scenario in force, logged
+  on the tick its first frame arrives (empty for a scenario without a map), so scrubbing to
+  any tick shows that tick's roads; the scenario name rides along.
 - ``world/agents``: Points2D at the centres (labels = track ids, the ego in its own colour)
   and, in the same log call, LineStrips2D footprints: length x width rectangles turned by
   the heading. Rerun 0.41's Boxes2D has no rotation, so oriented outlines stand in for boxes.
@@ -17,6 +18,11 @@ Entity contract (the blueprint and the tests rely on it; units are metres and se
 - ``metrics/<name>``: Scalars, e.g. ``metrics/online_ade/<scenario>``, ``metrics/loss``.
 - ``events``: TextLog, e.g. scenario changes.
 
+Orientation: world y points up, Rerun's 2-D view points y down, and 2-D views ignore view
+coordinates; so every position is logged with y negated (``screen_xy``), which shows north
+up and keeps a counter-clockwise roundabout counter-clockwise. A selected point's y reads
+negated.
+
 Timelines: ``tick`` (sequence) and ``sim_time`` (duration, seconds). Each method makes one
 log call per entity (batched arrays), never one per agent. Inputs that are paths take
 NaN-padded arrays ``[n, T, 2]``: the non-finite points of a path are left out.
@@ -27,9 +33,11 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
+import socket
 import sys
 import threading
 import time
+import urllib.parse
 import uuid
 import warnings
 from collections.abc import Callable, Mapping, Sequence
@@ -43,6 +51,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from rerun.error_utils import catch_and_log_exceptions
 
+from scenarios.tracks import FRAME_SECONDS
 from simloop.errors import SimloopError
 
 MODES = ("off", "save", "spawn", "connect", "serve")
@@ -79,16 +88,23 @@ class VizConfig:
 
     mode: str = "off"
     out_dir: Path = Path(".")
-    """save (and spawn's fallback) writes ``out_dir / recording.rrd``."""
+    """Every mode but off writes ``out_dir / recording.rrd``; spawn, connect and serve stream
+    live beside it."""
     connect_url: str | None = None
     """connect: the viewer's URL; None is rerun's default, rerun+http://127.0.0.1:9876/proxy.
     With no viewer there, opening waits about 5 s and the first flush disables the sink."""
     grpc_port: int = 9876
     """spawn: the viewer's port; serve: the gRPC server's port."""
+    bind: str = "127.0.0.1"
+    """serve: the address the gRPC server listens on (127.0.0.1: this machine only; 0.0.0.0:
+    every interface)."""
     web_port: int = 9090
     """serve: the port of the web viewer."""
     open_browser: bool = False
     """serve: open the web viewer in the default browser."""
+    keep_serving: bool = False
+    """serve: ``close`` leaves the server and viewer up; ``serve_until_interrupted`` ends them
+    on Ctrl-C."""
     server_memory_limit: str = "1GiB"
     """serve: data the gRPC server keeps for late viewers (static data is never dropped)."""
     application_id: str = "simloop"
@@ -99,8 +115,6 @@ class VizConfig:
     """Also stamp rows with the wall clock (rerun's log_time); off keeps runs reproducible."""
     horizons_s: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0)
     """Horizons of the 1-sigma ellipses, seconds after the last observed frame."""
-    frame_dt: float = 0.1
-    """Seconds between predicted frames (10 Hz in the paper)."""
     ellipse_vertices: int = 24
     flush_every_ticks: int = 100
     """Flush the stream every this many ``log_tick`` calls; a stalled sink shows up here."""
@@ -134,8 +148,6 @@ class VizConfig:
                 raise SimloopError(f"viz {name} {port}: want a port in 1..65535")
         if not self.horizons_s or min(self.horizons_s) <= 0:
             raise SimloopError(f"viz horizons_s {self.horizons_s}: want positive seconds")
-        if not self.frame_dt > 0:
-            raise SimloopError(f"viz frame_dt {self.frame_dt}: want positive seconds")
         if self.ellipse_vertices < 3:
             raise SimloopError(f"viz ellipse_vertices {self.ellipse_vertices}: want at least 3")
         if self.flush_every_ticks < 1:
@@ -213,6 +225,40 @@ def recording_id_for(application_id: str, seed: int) -> str:
     return str(uuid.uuid5(uuid.NAMESPACE_URL, f"simloop/{application_id}/{seed}"))
 
 
+def _served_host(config: VizConfig) -> str:
+    """The host a browser on this machine reaches the served run at."""
+    return "127.0.0.1" if config.bind in ("0.0.0.0", "") else config.bind
+
+
+def grpc_url(config: VizConfig) -> str:
+    """serve: the URL of the gRPC server the run streams to."""
+    return f"rerun+http://{_served_host(config)}:{config.grpc_port}/proxy"
+
+
+def viewer_url(config: VizConfig) -> str:
+    """serve: the address of the web viewer showing the run live."""
+    quoted = urllib.parse.quote(grpc_url(config), safe="")
+    return f"http://{_served_host(config)}:{config.web_port}/?url={quoted}"
+
+
+def taken_ports(config: VizConfig) -> list[str]:
+    """serve: which of its two ports (``--rerun-port``, ``--rerun-web-port``) another program
+    holds, as option-naming texts; empty when both are free or the mode is not serve."""
+    if config.mode != "serve":
+        return []
+    taken = []
+    for option, host, port in (
+        ("--rerun-port", config.bind, config.grpc_port),
+        ("--rerun-web-port", "0.0.0.0", config.web_port),
+    ):
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+            try:
+                probe.bind((host, port))
+            except OSError:
+                taken.append(f"{option} {port}: {host}:{port} is in use")
+    return taken
+
+
 def has_display(environ: Mapping[str, str] | None = None) -> bool:
     """True where a viewer window can open: DISPLAY or WAYLAND_DISPLAY set, or macOS/Windows."""
     if sys.platform in ("darwin", "win32"):
@@ -271,11 +317,20 @@ def sigma_ellipses(
     return np.stack([x, y], axis=-1) + mean[..., None, :]
 
 
+def screen_xy(points: np.ndarray) -> np.ndarray:
+    """World positions [..., 2] (metres, y up) as logged: float32 with y negated, so that
+    Rerun's y-down 2-D view shows them y up."""
+    screen = np.array(points, dtype=np.float32)
+    screen[..., 1] *= -1.0
+    return screen
+
+
 def _strips_array(points: np.ndarray, counts: np.ndarray) -> pa.ListArray:
-    """An arrow batch of line strips from concatenated points [N, 2] and points per strip."""
+    """An arrow batch of line strips from concatenated world points [N, 2] and points per
+    strip, in screen axes (``screen_xy``)."""
     offsets = np.zeros(len(counts) + 1, dtype=np.int32)
     np.cumsum(counts, out=offsets[1:])
-    flat = pa.array(np.ascontiguousarray(points, dtype=np.float32).reshape(-1))
+    flat = pa.array(np.ascontiguousarray(screen_xy(points)).reshape(-1))
     values = pa.FixedSizeListArray.from_arrays(flat, type=_VEC2)
     return pa.ListArray.from_arrays(pa.array(offsets), values, type=_STRIPS)
 
@@ -342,6 +397,7 @@ class RerunSink:
         self.seconds = 0.0
         self._warn = warn or _warn_runtime
         self._stream: rr.RecordingStream | None = None
+        self._held: rr.RecordingStream | None = None
         self._time: tuple[int, float] | None = None
         self._ticks_since_flush = 0
         self._looks = _entity_looks(config.style)
@@ -380,28 +436,33 @@ class RerunSink:
                 self.mode = "save"
             else:
                 try:
-                    stream.spawn(port=config.grpc_port, default_blueprint=blueprint)
-                    return
+                    stream.spawn(port=config.grpc_port, connect=False)
+                    self.url = f"rerun+http://127.0.0.1:{config.grpc_port}/proxy"
                 except Exception as exc:
                     self._warn(f"rerun spawn: the viewer did not start ({exc}); saving instead")
                     self.mode = "save"
+        config.out_dir.mkdir(parents=True, exist_ok=True)
+        self.path = config.out_dir / RECORDING_FILE
+        file_sink = rr.FileSink(self.path, write_footer=config.write_footer)
         if self.mode == "save":
-            config.out_dir.mkdir(parents=True, exist_ok=True)
-            self.path = config.out_dir / RECORDING_FILE
-            stream.save(self.path, default_blueprint=blueprint, write_footer=config.write_footer)
+            stream.set_sinks(file_sink, default_blueprint=blueprint)
+        elif self.mode == "spawn":
+            stream.set_sinks(rr.GrpcSink(self.url), file_sink, default_blueprint=blueprint)
         elif self.mode == "connect":
-            stream.connect_grpc(config.connect_url, default_blueprint=blueprint)
+            stream.set_sinks(
+                rr.GrpcSink(config.connect_url), file_sink, default_blueprint=blueprint
+            )
             self.url = config.connect_url
         elif self.mode == "serve":
-            self.url = stream.serve_grpc(
-                grpc_port=config.grpc_port,
-                default_blueprint=blueprint,
-                server_memory_limit=config.server_memory_limit,
+            server = rr.GrpcServerSink(
+                config.bind, config.grpc_port, server_memory_limit=config.server_memory_limit
             )
+            stream.set_sinks(server, file_sink, default_blueprint=blueprint)
+            self.url = grpc_url(config)
             rr.serve_web_viewer(
                 web_port=config.web_port, open_browser=config.open_browser, connect_to=self.url
             )
-            self.viewer_url = f"http://localhost:{config.web_port}/?url={self.url}"
+            self.viewer_url = viewer_url(config)
 
     def _disable(self, where: str, exc: Exception, stream: rr.RecordingStream | None) -> None:
         """Count the fault, let the stream go (later calls are no-ops) and warn once.
@@ -438,18 +499,19 @@ class RerunSink:
         return rr.LineStrips2D(strips, colors=colors, radii=radii)
 
     @_guarded
-    def log_map(self, scenario: str, lines: Sequence[np.ndarray]) -> None:
-        """Log a scenario's road and lane polylines (each (k, 2) metres) as static ``world/map``.
+    def log_map(
+        self, tick: int, sim_time: float, scenario: str, lines: Sequence[np.ndarray]
+    ) -> None:
+        """Log the road and lane polylines (each (k, 2) metres) of the scenario that starts at
+        ``tick`` as ``world/map``; no lines clear the previous scenario's map.
 
         The scenario name rides along as an ``AnyValues`` field, shown on selecting the map.
         """
-        stream = self._stream
-        assert stream is not None
+        stream = self._at(tick, sim_time)
         stream.log(
             "world/map",
             self._strips("world/map", polyline_strips(lines)),
             rr.AnyValues(scenario=scenario),
-            static=True,
         )
 
     @_guarded
@@ -475,7 +537,7 @@ class RerunSink:
         stream.log(
             "world/agents",
             rr.Points2D(
-                agents.positions,
+                screen_xy(agents.positions),
                 colors=colors,
                 radii=centre_radius,
                 labels=pa.array(agents.track_ids.astype(str)),
@@ -507,7 +569,7 @@ class RerunSink:
         if predictions is None:
             return np.zeros((0, 0, 2)), np.zeros((0, vertices + 1, 2))
         frames = predictions.mean.shape[1]
-        steps = np.rint(np.asarray(self.config.horizons_s) / self.config.frame_dt).astype(int)
+        steps = np.rint(np.asarray(self.config.horizons_s) / FRAME_SECONDS).astype(int)
         index = np.unique(steps[(steps >= 1) & (steps <= frames)]) - 1
         ellipses = sigma_ellipses(
             predictions.mean[:, index],
@@ -553,8 +615,24 @@ class RerunSink:
         stream = self._stream
         assert stream is not None
         stream.flush(timeout_sec=self.config.flush_timeout_s)
-        stream.disconnect()
         self._stream = None
+        if self.config.keep_serving and self.mode == "serve":
+            self._held = stream
+        else:
+            stream.disconnect()
+
+    def serve_until_interrupted(self) -> None:
+        """keep_serving: block with the viewer up until Ctrl-C, then end the server."""
+        stream, self._held = self._held, None
+        if stream is None:
+            return
+        try:
+            while True:
+                time.sleep(0.5)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            stream.disconnect()
 
     def __enter__(self) -> RerunSink:
         return self

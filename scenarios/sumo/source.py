@@ -12,19 +12,18 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
-import numpy as np
-
 from scenarios.errors import ScenarioError
-from scenarios.spec import Param, ScenarioDef, Value
+from scenarios.seeds import SUMO_DEMAND, SUMO_RUN, derive_seed
+from scenarios.spec import Param, ScenarioDef, Value, checked_request
 from scenarios.sumo import networks
 from scenarios.sumo.demand import Bodies, Drivers, build_demand
 from scenarios.sumo.networks import CONTROLS, Layout
 from scenarios.sumo.stream import SumoStream
 from scenarios.sumo.worker import RunRequest
-from scenarios.tracks import AGENT_TYPES
+from scenarios.tracks import AGENT_TYPES, FRAME_SECONDS
 
-DEMAND_SEED_TAG = 0xDE3A
-RUN_SEED_TAG = 0x5E3D
+SUMO_SEED_BITS = 31
+"""SUMO's and randomTrips' seeds are below 2**31."""
 OPTION_PREFIX = "sumo."
 
 
@@ -32,7 +31,7 @@ OPTION_PREFIX = "sumo."
 class SumoConfig:
     """Source-wide SUMO settings (seconds, counts); scenario tunables are Params instead."""
 
-    step_length_s: float = 0.1
+    step_length_s: float = FRAME_SECONDS
     warmup_s: float = 30.0
     time_to_teleport_s: float = 120.0
     max_depart_delay_s: float = 10.0
@@ -266,11 +265,6 @@ RECIPES: dict[str, Recipe] = {
 }
 
 
-def derive_seed(seed: int, *tags: int) -> int:
-    """A seed in [0, 2**31) derived from ``seed`` and ``tags`` (SUMO's and randomTrips' range)."""
-    return int(np.random.SeedSequence([seed, *tags]).generate_state(1)[0] >> 1)
-
-
 @dataclass(frozen=True)
 class RunPlan:
     """The built inputs of one stream: net, demand and SUMO settings; makes each run's request."""
@@ -289,7 +283,7 @@ class RunPlan:
             net_file=str(self.net_file),
             additional_files=(str(self.vtypes_file),),
             route_files=(str(self.routes_file),),
-            seed=derive_seed(self.seed, RUN_SEED_TAG, run),
+            seed=derive_seed(self.seed, SUMO_RUN, run, bits=SUMO_SEED_BITS),
             step_length_s=config.step_length_s,
             warmup_steps=round(config.warmup_s / config.step_length_s),
             chunk_frames=self.chunk_frames,
@@ -332,23 +326,8 @@ class SumoSource:
         chunk_frames: int,
     ) -> RunPlan:
         """The built network and demand of a variant (cached); ScenarioError on bad input."""
-        where = f"sumo:{scenario}"
-        if scenario not in self.recipes:
-            raise ScenarioError(
-                f"unknown scenario {where}; valid names: {', '.join(sorted(self.recipes))}"
-            )
-        if seed < 0:
-            raise ScenarioError(f"{where}: seed must be a non-negative integer, got {seed}")
-        if chunk_frames < 1:
-            raise ScenarioError(f"{where}: chunk_frames must be >= 1, got {chunk_frames}")
+        values = checked_request(self, scenario, params, seed, options, chunk_frames)
         recipe = self.recipes[scenario]
-        definition = recipe.definition
-        unknown = sorted(set(params) - {p.name for p in definition.params})
-        if unknown:
-            raise ScenarioError(f"{where}: unknown parameter {unknown[0]!r}")
-        values = {p.name: params.get(p.name, p.default) for p in definition.params}
-        for param in definition.params:
-            param.check(values[param.name], where)
         config = self.config.with_options(options)
         networks.require_libsumo()
         layout = recipe.layout(values, config)
@@ -358,7 +337,7 @@ class SumoSource:
             layout,
             Drivers.from_values(values),
             config.bodies,
-            derive_seed(seed, DEMAND_SEED_TAG),
+            derive_seed(seed, SUMO_DEMAND, bits=SUMO_SEED_BITS),
             config.demand_end_s,
         )
         return RunPlan(net_file, vtypes_file, routes_file, seed, chunk_frames, config)

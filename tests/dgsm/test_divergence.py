@@ -21,7 +21,7 @@ from dgsm.divergence import (
     monte_carlo_kld,
     weighted_ckld,
 )
-from dgsm.memory import DgsmError
+from dgsm.errors import DgsmError
 
 SMALL = DivergenceConfig(
     n_components=2,

@@ -7,6 +7,7 @@ import torch
 from torch import nn
 
 import dgsm.gem as gem
+from dgsm.errors import DgsmError
 from dgsm.gem import (
     GemConfig,
     ProjectionCounters,
@@ -17,7 +18,6 @@ from dgsm.gem import (
     trainable_parameters,
     write_flat_gradient,
 )
-from dgsm.memory import DgsmError
 
 
 def conflicting_gradients(kind: str, seed: int, t: int = 4, p: int = 60):

@@ -2,7 +2,8 @@
 
 import pytest
 
-from dgsm.memory import DgsmError, allocate_memory, equal_memory
+from dgsm.errors import DgsmError
+from dgsm.memory import allocate_memory, equal_memory
 
 
 def test_most_divergent_scenario_gets_m_max_and_others_in_proportion():

@@ -9,8 +9,10 @@ from dgsm.metrics import (
     EvalConfig,
     ade_fde,
     agent_errors,
+    backward_transfer,
     constant_velocity,
     evaluate,
+    forgetting,
     min_ade_fde,
 )
 from dgsm.model import SocialSTGCNN
@@ -87,6 +89,20 @@ def test_constant_velocity_is_exact_on_straight_constant_speed_motion():
     torch.testing.assert_close(pred, fut)
     ade, fde = ade_fde(pred, fut, torch.ones(1, 2, dtype=torch.bool))
     assert ade < 1e-5 and fde < 1e-5
+
+
+def test_bwt_has_gem_sign_and_forgetting_stays_positive_when_the_error_grew():
+    # ADE 1.0 m right after learning the scenario, 1.5 m at the end: the error grew by 0.5 m
+    assert backward_transfer(1.0, 1.5) == pytest.approx(-0.5)  # GEM: negative = forgetting
+    assert forgetting([1.0, 1.5]) == pytest.approx(0.5)  # positive = forgotten
+    # a better 0.8 m in between: forgetting counts from the lowest (1.5 - 0.8), BWT does not
+    assert forgetting([1.0, 0.8, 1.5]) == pytest.approx(0.7)
+    assert backward_transfer(1.0, 1.5) == pytest.approx(-0.5)
+    # later learning that helped: 1.5 m after learning, 1.0 m at the end
+    assert backward_transfer(1.5, 1.0) == pytest.approx(0.5)
+    assert forgetting([1.5, 1.0]) == pytest.approx(-0.5)
+    assert backward_transfer(None, 1.0) is None and backward_transfer(1.0, None) is None
+    assert forgetting([1.0]) is None
 
 
 def _scenes() -> Scenes:

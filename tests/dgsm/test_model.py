@@ -353,7 +353,7 @@ def test_samples_follow_the_predicted_gaussian(step):
     assert_samples_follow_the_reported_gaussian(prediction, scenes, step)
 
 
-@pytest.mark.parametrize("field", ["n_txpcnn", "kernel_size", "learning_rate"])
+@pytest.mark.parametrize("field", ["n_txpcnn", "kernel_size", "motion_scale"])
 def test_config_rejects_non_positive_values(field):
     with pytest.raises(ValueError, match=f"ModelConfig.{field}"):
         ModelConfig(**{field: 0})

@@ -8,11 +8,11 @@ import pytest
 import torch
 
 from dgsm import divergence as div
-from dgsm.memory import DgsmError
+from dgsm.errors import DgsmError
 from dgsm.online import OnlineConfig, OnlineLearner, _CaseReservoir, _scenes
 from dgsm.trainer import TrainConfig
 
-TINY_MDN = {"epochs": 1, "n_mc": 8, "n_components": 2, "hidden_sizes": (8,)}
+TINY_MDN = div.DivergenceConfig(epochs=1, n_mc=8, n_components=2, hidden_sizes=(8,))
 
 
 def scene_windows(n: int, agents: int, x: float, seed: int) -> list[np.ndarray]:
@@ -27,10 +27,11 @@ def scene_windows(n: int, agents: int, x: float, seed: int) -> list[np.ndarray]:
     return out
 
 
-def learner(strategy: str, online: dict, **train) -> OnlineLearner:
-    options = dict(strategy=strategy, memory=1000, min_cases=30, divergence=TINY_MDN)
+def learner(strategy: str, online: dict, min_cases: int = 30, **train) -> OnlineLearner:
+    options = dict(strategy=strategy, memory=1000)
+    divergence = dataclasses.replace(TINY_MDN, min_cases=min_cases)
     return OnlineLearner(
-        TrainConfig(**(options | train)),
+        TrainConfig(**(options | train), divergence=divergence),
         OnlineConfig(
             **(
                 {
@@ -454,7 +455,11 @@ def test_the_learner_starts_from_init_from_weights(tmp_path):
 
 def test_divergence_and_projection_settings_follow_the_learners_config():
     model = OnlineLearner(
-        TrainConfig(strategy="dgsm", min_cases=77, solver="quadprog", divergence=TINY_MDN),
+        TrainConfig(
+            strategy="dgsm",
+            solver="quadprog",
+            divergence=dataclasses.replace(TINY_MDN, min_cases=77),
+        ),
         OnlineConfig(),
         obs_len=10,
         fut_len=30,
@@ -490,3 +495,24 @@ def test_a_constrained_online_step_is_counted(monkeypatch):
     assert len(model.memories) == 1
     assert model.train_step() is not None
     assert model.counters.calls == 1
+
+
+def test_the_run_seed_sets_the_initial_weights():
+    weights = [learner("vanilla", {}, seed=seed).model.state_dict() for seed in (0, 0, 1)]
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+    assert not all(torch.equal(weights[0][k], weights[2][k]) for k in weights[0])
+
+
+def test_a_divergence_config_given_as_a_dict_is_refused_in_one_line():
+    with pytest.raises(
+        DgsmError, match="^TrainConfig.divergence: want a DivergenceConfig, got dict$"
+    ):
+        TrainConfig(divergence={"epochs": 1})
+
+
+def test_a_window_wider_than_max_agents_is_refused_not_cut():
+    model = learner("vanilla", {"max_agents": 2})
+    model.begin_scenario("a")
+    window = scene_windows(1, 3, 0.0, seed=0)[0]
+    with pytest.raises(DgsmError, match="online window of 3 agents: more than .*max_agents=2"):
+        model.add_window(window, np.ones(3, dtype=bool), holdout=False)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from dgsm.memory import DgsmError
+from dgsm.errors import DgsmError
 from dgsm.repository import ScenarioRepository
 
 

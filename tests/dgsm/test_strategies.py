@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from dgsm.data import Scenes
+from dgsm.errors import DgsmError
 from dgsm.gem import (
     GemConfig,
     ProjectedAdam,
@@ -12,7 +13,6 @@ from dgsm.gem import (
     flat_gradient,
     trainable_parameters,
 )
-from dgsm.memory import DgsmError
 from dgsm.model import ModelConfig, SocialSTGCNN
 from dgsm.strategies import StepContext, concat_scenes, make_strategy
 from dgsm.trainer import TrainConfig, make_optimizer, optimizer_step

@@ -9,10 +9,17 @@ import torch
 from dgsm import divergence as div
 from dgsm import trainer as trainer_module
 from dgsm.data import Scenes
-from dgsm.memory import DgsmError
+from dgsm.errors import DgsmError
 from dgsm.model import ModelConfig, SocialSTGCNN
 from dgsm.strategies import STRATEGIES, make_strategy
-from dgsm.trainer import ContinualRunner, ScenarioData, TrainConfig, finish_results
+from dgsm.trainer import (
+    ContinualRunner,
+    OfflineMetrics,
+    RunResults,
+    ScenarioData,
+    TrainConfig,
+    finish_results,
+)
 
 
 def straight_scenes(n: int, speed: float, heading: float, seed: int, agents: int = 3) -> Scenes:
@@ -39,7 +46,14 @@ def scenario(name: str, speed: float, heading: float, seed: int, n: int = 40) ->
 
 
 STREAM = [scenario("a", 5.0, 0.0, 0), scenario("b", 12.0, 1.5, 10)]
-FAST = dict(epochs=2, batch_size=16, memory=200, memory_cl=20, min_cases=0, k_samples=5)
+FAST = dict(
+    epochs=2,
+    batch_size=16,
+    memory=200,
+    memory_cl=20,
+    divergence=div.DivergenceConfig(min_cases=0),
+    k_samples=5,
+)
 
 
 def run(tmp_path, strategy="gsm", scenarios=STREAM, **options):
@@ -57,6 +71,17 @@ def test_results_have_the_documented_layout(tmp_path):
     assert len(metrics["forgetting"]) == 1
     assert metrics["min_ade"][1][1] <= metrics["ade"][1][1] + 1e-6
     json.dumps(metrics)
+    assert set(metrics) == OfflineMetrics.__required_keys__
+
+
+def test_results_hold_exactly_the_keys_of_their_types():
+    results = trainer_module._empty_results(["a", "b"], TrainConfig())
+    assert set(results) == RunResults.__required_keys__
+    for key in ("ade", "fde", "min_ade", "min_fde"):
+        results[key] = [[1.0, None], [1.5, 2.0]]
+    final = finish_results(results)
+    assert set(final) == OfflineMetrics.__required_keys__
+    assert OfflineMetrics.__optional_keys__ == {"memory_per_task"}
 
 
 def test_same_seed_same_results_other_seed_differs(tmp_path):
@@ -152,7 +177,7 @@ def test_dgsm_fits_a_past_scenario_again_only_when_its_kept_cases_change(tmp_pat
 
     monkeypatch.setattr(div, "fit_mdn", counted)
     scenarios = [*STREAM, scenario("c", 8.0, -1.0, 20)]
-    tiny = {"epochs": 1, "n_mc": 8, "n_components": 2}
+    tiny = div.DivergenceConfig(min_cases=0, epochs=1, n_mc=8, n_components=2)
     run(tmp_path / "kept", "dgsm", scenarios, memory=400, divergence=tiny)
     assert fits == [100, 100, 100, 100]  # b and a; then c and b (a's 100 cases unchanged)
     del fits[:]
@@ -181,8 +206,7 @@ def test_dgsm_falls_back_to_equal_memory_below_min_cases(tmp_path):
         "dgsm",
         scenarios,
         memory_cl=40,
-        min_cases=1000,
-        divergence={"epochs": 1, "n_mc": 8, "n_components": 2},
+        divergence=div.DivergenceConfig(min_cases=1000, epochs=1, n_mc=8, n_components=2),
     )
     assert metrics["allocation"][2] == [20, 20]
     assert metrics["divergence_fallback"][2] is True
@@ -217,7 +241,8 @@ def test_forgetting_and_bwt_follow_their_definitions():
     }
     final = finish_results(results)
     assert final["forgetting"] == [pytest.approx(0.2), pytest.approx(0.5)]
-    assert final["bwt"] == pytest.approx(((1.2 - 1.0) + (2.5 - 2.0)) / 2)
+    # GEM's sign on errors: ADE right after learning minus ADE at the end; both grew
+    assert final["bwt"] == pytest.approx(((1.0 - 1.2) + (2.0 - 2.5)) / 2)
     assert final["avg_ade"] == pytest.approx((1.2 + 2.5 + 3.0) / 3, abs=1e-5)
 
 

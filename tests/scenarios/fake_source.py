@@ -16,6 +16,8 @@ from scenarios.tracks import Tracks
 class _Run:
     """Endless chunks: a vehicle enters each frame with probability ``rate``, lives ``life``."""
 
+    faults = 0
+
     def __init__(
         self, params: Mapping[str, Value], seed: int, chunk_frames: int, weave: bool = False
     ) -> None:

@@ -238,8 +238,9 @@ def test_unknown_scenario_lists_scenarios_found_under_the_root(tmp_path):
         parse_spec("interaction:DR_NOSUCH", options(tmp_path))
     with pytest.raises(ScenarioError) as caught:
         SOURCE.open("DR_NOSUCH", {}, 0, options(tmp_path), 300)
-    assert str(tmp_path) in str(caught.value)
-    assert f"{ZS0}, {MA}" in str(caught.value)
+    assert str(caught.value) == (
+        f"unknown scenario interaction:DR_NOSUCH; valid names: {ZS0}, {MA}, d1"
+    )
 
 
 def test_bad_agents_parameter_is_rejected(tmp_path):

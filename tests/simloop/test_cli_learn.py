@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from dgsm.trainer import ContinualRunner
+from dgsm.trainer import ContinualRunner, OfflineMetrics
 from scenarios import spec as spec_module
 from simloop.cli import main
 
@@ -26,29 +26,6 @@ TINY = [
     "2",
     "--quiet",
 ]
-METRIC_KEYS = {
-    "strategy",
-    "scenarios",
-    "ade",
-    "fde",
-    "min_ade",
-    "min_fde",
-    "avg_ade",
-    "avg_fde",
-    "avg_min_ade",
-    "avg_min_fde",
-    "forgetting",
-    "bwt",
-    "ckld",
-    "weighted_ckld",
-    "allocation",
-    "memory_samples_used",
-    "train_seconds",
-    "seconds_per_epoch",
-    "projections",
-    "qp_failures",
-    "config",
-}
 
 
 @pytest.fixture(autouse=True)
@@ -61,7 +38,7 @@ def test_train_writes_metrics_and_report_and_refuses_to_overwrite(tmp_path, caps
     out = tmp_path / "run"
     assert main(["train", "--stream", STREAM, "--strategy", "dgsm", "--out", str(out), *TINY]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
-    assert METRIC_KEYS <= set(metrics)
+    assert set(metrics) == OfflineMetrics.__required_keys__
     assert metrics["scenarios"] == ["fake:lanes", "fake:weave", "fake:lanes"]
     assert metrics["ade"][0][1] is None and metrics["ade"][2][0] is not None
     assert len(metrics["weighted_ckld"][1]) == 1

@@ -1,6 +1,7 @@
 """The online loop and its commands as a user runs them, on the test-only fake source."""
 
 import json
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -15,19 +16,12 @@ from simloop import viz
 from simloop.cli import main
 from simloop.errors import SimloopError
 from simloop.loop import LoopConfig
+from simloop.metrics import OnlineMetrics
 from tests.scenarios import fake_source
 from tests.simloop.test_report import png_links, section, table_rows
 from tests.simloop.test_viz import chunks_by_entity
+from tests.typed_keys import key_mismatches
 
-RUN_KEYS = {
-    "online",
-    "forgetting_curve",
-    "realtime_factor",
-    "seconds",
-    "rerun_seconds",
-    "faults",
-    "config",
-}
 FAST = [
     "--seconds-per-scenario",
     "15",
@@ -59,7 +53,9 @@ def test_run_writes_metrics_report_and_a_valid_recording(tmp_path, capsys):
     out = tmp_path / "run"
     assert run(out) == 0
     metrics = json.loads((out / "metrics.json").read_text())
-    assert RUN_KEYS <= set(metrics)
+    # what loop_metrics wrote and what its type names are the same keys, entries included
+    assert key_mismatches(metrics, OnlineMetrics) == []
+    assert all(metrics[key] for key in ("online", "segments", "forgetting_curve", "online_curve"))
     online = metrics["online"]["fake:lanes"]
     assert online["predictions"] > 50 and online["train_steps"] > 10
     assert online["ade"] > 0 and online["fde"] >= online["ade"] * 0.5
@@ -327,6 +323,19 @@ def test_ctrl_c_stops_cleanly_with_everything_written(tmp_path, monkeypatch):
     assert (out / "report.md").exists() and (out / "recording.rrd").stat().st_size > 0
 
 
+def test_a_source_recording_at_another_rate_is_refused_in_one_line(tmp_path, monkeypatch, capsys):
+    from_rows = fake_source.Tracks.from_rows
+    monkeypatch.setattr(
+        fake_source.Tracks, "from_rows", lambda rows, **meta: from_rows(rows, **meta, dt=0.2)
+    )
+    out = tmp_path / "slow"
+    assert run(out, "fake:lanes") == 2
+    err = capsys.readouterr().err
+    assert err.strip().splitlines() == [
+        "simloop: error: fake:lanes: frames 0.2 s apart; the online loop ticks every 0.1 s"
+    ]
+
+
 def test_bad_options_are_one_line_errors(tmp_path, capsys):
     assert (
         main(
@@ -427,3 +436,51 @@ def test_blocks_scale_with_the_scenario_and_keep_the_default_for_long_ones():
     LoopConfig(seconds_per_scenario=12.8)
     with pytest.raises(SimloopError, match=r"block_ticks 60: must be at least 64"):
         LoopConfig(block_ticks=60)
+
+
+def test_each_scenario_logs_its_map_on_its_first_tick(tmp_path):
+    out = tmp_path / "maps"
+    assert run(out, "fake:lanes,fake:weave") == 0
+    chunks = chunks_by_entity(out / "recording.rrd")["world/map"]
+    assert not any(chunk.is_static for chunk in chunks)
+    rows = sorted(
+        (tick, scenario)
+        for chunk in chunks
+        for tick, scenario in zip(
+            chunk.to_record_batch()["tick"].to_pylist(),
+            chunk.to_record_batch()["scenario"].to_pylist(),
+            strict=True,
+        )
+    )
+    assert rows == [(0, ["fake:lanes"]), (150, ["fake:weave"])]  # 15 s per scenario
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def test_serve_prints_the_live_viewer_url_and_keeps_the_recording(tmp_path, capsys):
+    grpc, web = _free_port(), _free_port()
+    out = tmp_path / "served"
+    ports = ["--rerun-port", str(grpc), "--rerun-web-port", str(web)]
+    assert run(out, "fake:lanes", "--rerun", "serve", *ports) == 0
+    url = f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
+    assert f"watch the run live at {url}" in capsys.readouterr().out.splitlines()
+    assert "world/map" in chunks_by_entity(out / "recording.rrd")
+
+
+def test_a_taken_serve_port_is_refused_in_one_line_before_the_run(tmp_path, capsys):
+    out = tmp_path / "taken"
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        port = holder.getsockname()[1]
+        ports = ["--rerun-port", str(port), "--rerun-web-port", str(_free_port())]
+        assert run(out, "fake:lanes", "--rerun", "serve", *ports) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"simloop: error: --rerun-port {port}: 127.0.0.1:{port} is in use (another viewer or "
+        "run?); choose another port"
+    ]
+    assert not out.exists()

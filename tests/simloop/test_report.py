@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from dgsm.trainer import OfflineMetrics
 from simloop.errors import SimloopError
 from simloop.report import (
     DEFAULT_STYLE,
@@ -22,6 +23,7 @@ from simloop.report import (
     write_memory_report,
     write_run_report,
 )
+from tests.typed_keys import key_mismatches
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 MEMORY_STRATEGIES = {"gsm", "dgsm", "replay", "agem"}
@@ -34,8 +36,9 @@ def lower(n, value):
 
 def make_metrics(
     names, strategy="dgsm", ade=None, fde=None, fallback=(), m_cl=3500, weighted_ckld=None
-):
-    """A metrics dict shaped like dgsm.trainer's, with distinct numbers in every cell."""
+) -> OfflineMetrics:
+    """An ``OfflineMetrics`` as dgsm.trainer makes it, with distinct numbers in every cell
+    (``test_example_metrics_hold_exactly_the_keys_of_their_type`` keeps its keys the type's)."""
     n = len(names)
     ade = ade or lower(n, lambda i, j: 1.0 + 0.37 * j + 0.211 * (i - j) + 0.0137 * i)
     fde = fde or [[None if v is None else round(2.1 * v + 0.05, 5) for v in row] for row in ade]
@@ -61,13 +64,11 @@ def make_metrics(
     memory = [int(sum(a)) for a in allocation]
     seconds_per_epoch = [round(0.5 + 0.0004 * m + 0.01 * c, 4) for c, m in enumerate(memory)]
     last = n - 1
-    metrics = {
+    matrices = {"ade": ade, "fde": fde, "min_ade": scale(ade, 0.6), "min_fde": scale(fde, 0.55)}
+    return {
         "strategy": strategy,
         "scenarios": list(names),
-        "ade": ade,
-        "fde": fde,
-        "min_ade": scale(ade, 0.6),
-        "min_fde": scale(fde, 0.55),
+        **matrices,
         "cv_ade": [round(3.0 + 0.1 * c, 5) for c in range(n)],
         "cv_fde": [round(7.0 + 0.2 * c, 5) for c in range(n)],
         "ckld": [
@@ -80,19 +81,23 @@ def make_metrics(
         "memory_samples_used": memory,
         "train_seconds": [round(3 * s, 3) for s in seconds_per_epoch],
         "seconds_per_epoch": seconds_per_epoch,
+        "epochs_run": [3] * n,
+        "best_epoch": [1 + c % 3 for c in range(n)],
         "projections": 17,
         "qp_failures": 1,
+        "skipped_steps": 2,
         "config": {"strategy": strategy, "seed": 0},
+        **{f"avg_{key}": round(float(np.mean(m[last])), 5) for key, m in matrices.items()},
+        "forgetting": [
+            round(ade[last][j] - min(ade[i][j] for i in range(j, last)), 5) for j in range(last)
+        ],
+        # GEM's sign: ADE right after learning j minus ADE of j at the end
+        "bwt": (
+            round(float(np.mean([ade[j][j] - ade[last][j] for j in range(last)])), 5)
+            if last
+            else 0.0
+        ),
     }
-    for key in ("ade", "fde", "min_ade", "min_fde"):
-        metrics[f"avg_{key}"] = round(float(np.mean(metrics[key][last])), 5)
-    metrics["forgetting"] = [
-        round(ade[last][j] - min(ade[i][j] for i in range(j, last)), 5) for j in range(last)
-    ]
-    metrics["bwt"] = (
-        round(float(np.mean([ade[last][j] - ade[j][j] for j in range(last)])), 5) if last else 0.0
-    )
-    return metrics
 
 
 def png_links(report: Path) -> list[Path]:
@@ -135,7 +140,7 @@ def test_run_report_shows_matrices_summary_and_links_to_images(tmp_path):
     }
     for link in links:
         assert_readable_png(link)
-    for word in ("metres", "seconds", "nats", "positive means the error grew"):
+    for word in ("metres", "seconds", "nats", "negative means the error grew", "(GEM)"):
         assert word in text
     summary = table_rows(section(text, "Summary"))[0]
     cv_ade, cv_fde = (sum(metrics[k]) / 3 for k in ("cv_ade", "cv_fde"))
@@ -213,6 +218,29 @@ def test_load_metrics_names_the_file_and_line(tmp_path):
         load_metrics(partial)
 
 
+def test_example_metrics_hold_exactly_the_keys_of_their_type():
+    for strategy in ("dgsm", "gsm", "vanilla"):
+        metrics = make_metrics(["a", "b", "c"], strategy)
+        assert key_mismatches(metrics, OfflineMetrics) == [], strategy
+        assert set(metrics) == OfflineMetrics.__required_keys__
+
+
+def test_metrics_values_are_checked_by_the_type_of_their_field(tmp_path):
+    metrics = make_metrics(["a", "b"])
+    for key, value, message in (
+        ("skipped_steps", -1, "key 'skipped_steps' is -1, not a non-negative integer"),
+        ("strategy", 3, "key 'strategy' is 3, not a string"),
+        ("bwt", None, "key 'bwt' is None, not a number"),
+        ("config", [], r"key 'config' is \[\], not an object"),
+        ("train_seconds", [1.0, "x"], "key 'train_seconds' is .*, not a list of numbers"),
+        ("epochs_run", [3], r"key 'epochs_run' must hold one entry per scenario \(2\)"),
+        ("ckld", None, r"key 'ckld' must be a 2 x 2 matrix \(nested lists\)"),
+    ):
+        with pytest.raises(SimloopError, match=f"^metrics: {message}$"):
+            write_run_report(dict(metrics, **{key: value}), tmp_path / "bad")
+    assert not (tmp_path / "bad").exists()
+
+
 def test_summary_table_lists_final_errors_and_bwt_sign():
     metrics = make_metrics(["merge", "roundabout", "intersection"], strategy="gsm")
     text = summary_table(metrics)
@@ -237,7 +265,7 @@ def test_summary_table_lists_final_errors_and_bwt_sign():
         f"{sum(metrics['cv_fde']) / 3:.3f}" if k == "cv" else f"{metrics[k]:.3f}"
         for k in ("avg_fde", "cv", "avg_min_ade", "avg_min_fde")
     ]
-    assert f"BWT {metrics['bwt']:+.3f} m (positive = error grew)" in text
+    assert f"BWT {metrics['bwt']:+.3f} m (negative = error grew)" in text
 
 
 def test_model_to_cv_ratio_is_na_where_cv_is_exact():

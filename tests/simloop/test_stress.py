@@ -87,8 +87,8 @@ SCRIPT = {"fake:lanes": [1.0, 0.625, 0.25, 1.25, 1.5], "fake:weave": [0.75]}
 CV = {"fake:lanes": 0.125, "fake:weave": 0.5}
 # Earlier scenarios: lanes (weave runs at the end).
 # forgetting(lanes) = last 1.5 - lowest before the last 0.25 (tick 210) = +1.25
-# BWT(lanes) = last 1.5 - at the end of its first segment 0.625 (tick 149) = +0.875
-# (the first value, 1.0, would give +0.5 for either; a flipped sign -0.875)
+# BWT(lanes) = at the end of its first segment 0.625 (tick 149) - last 1.5 = -0.875, GEM's sign
+# (the first value, 1.0, would give -0.5; the opposite sign +0.875)
 
 
 def test_stress_reports_forgetting_and_bwt_of_the_held_out_curve(tmp_path, monkeypatch):
@@ -109,7 +109,7 @@ def test_stress_reports_forgetting_and_bwt_of_the_held_out_curve(tmp_path, monke
     figure = json.loads((out / "stress.json").read_text())["runs"]["abrupt"]["vanilla"]
     assert figure["earlier_scenarios"] == ["fake:lanes"]
     assert figure["forgetting"] == {"fake:lanes": 1.25} and figure["mean_forgetting"] == 1.25
-    assert figure["bwt_per_scenario"] == {"fake:lanes": 0.875} and figure["bwt"] == 0.875
+    assert figure["bwt_per_scenario"] == {"fake:lanes": -0.875} and figure["bwt"] == -0.875
     # last held-out ADE per scenario and their mean: (1.5 + 0.75) / 2
     assert figure["final_holdout_ade"] == {"fake:lanes": 1.5, "fake:weave": 0.75}
     assert figure["mean_final_holdout_ade"] == 1.125
@@ -117,4 +117,4 @@ def test_stress_reports_forgetting_and_bwt_of_the_held_out_curve(tmp_path, monke
     (row,) = table_rows(
         section((out / "report.md").read_text(), "Figures per perturbation and strategy")
     )
-    assert row[:4] == ["abrupt", "vanilla", "+1.250", "+0.875"]
+    assert row[:4] == ["abrupt", "vanilla", "+1.250", "-0.875"]

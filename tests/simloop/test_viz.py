@@ -49,6 +49,8 @@ def run_loop(sink, ticks=6, gt_tick=1, seed=0):
     """Drive a sink as the loop does; the ground truth of ``gt_tick`` is logged at the end."""
     rng = np.random.default_rng(seed)
     sink.log_map(
+        0,
+        0.0,
         "sumo:merge",
         [np.array([[0.0, 0.0], [100.0, 0.0]]), np.array([[0.0, 3.5], [50.0, 3.5], [100.0, 4.0]])],
     )
@@ -98,9 +100,10 @@ def test_save_writes_a_verified_rrd_with_the_contract_entities_and_timelines(tmp
     chunks = chunks_by_entity(sink.path)
     assert CONTRACT <= set(chunks)
     (map_chunk,) = chunks["world/map"]
-    assert map_chunk.is_static
+    assert not map_chunk.is_static
     assert map_chunk.to_record_batch()["scenario"].to_pylist() == [["sumo:merge"]]
-    for name in CONTRACT - {"world/map"}:
+    assert map_chunk.to_record_batch()["tick"].to_pylist() == [0]
+    for name in CONTRACT:
         for chunk in chunks[name]:
             assert {"tick", "sim_time"} <= set(chunk.timeline_names), name
     ticks = [t for c in chunks["world/agents"] for t in c.to_record_batch()["tick"].to_pylist()]
@@ -366,10 +369,15 @@ def at_tick(recording, entity, tick):
     return row
 
 
+def world_xy(logged) -> np.ndarray:
+    """Logged positions (y negated for Rerun's y-down view) back in world axes, float [k, 2]."""
+    return np.array(logged, dtype=np.float64).reshape(-1, 2) * [1.0, -1.0] + 0.0
+
+
 def strips_at(recording, entity, tick):
-    """The line strips of ``entity`` at ``tick`` as float arrays [k, 2]."""
+    """The line strips of ``entity`` at ``tick`` in world axes, float arrays [k, 2]."""
     strips = at_tick(recording, entity, tick)["LineStrips2D:strips"]
-    return [np.array(strip, dtype=np.float64).reshape(-1, 2) for strip in strips]
+    return [world_xy(strip) for strip in strips]
 
 
 def test_each_agent_point_is_labelled_with_its_track_id(recording):
@@ -379,7 +387,7 @@ def test_each_agent_point_is_labelled_with_its_track_id(recording):
     ):
         row = at_tick(recording, "world/agents", tick)
         assert row["Points2D:labels"] == ids
-        assert row["Points2D:positions"] == positions
+        assert world_xy(row["Points2D:positions"]).tolist() == positions
 
 
 def test_the_ego_has_its_own_colour_and_the_other_agents_share_the_agent_colour(recording):
@@ -525,11 +533,31 @@ def test_the_saved_blueprint_puts_the_world_map_beside_the_metric_series_with_cv
 )
 def test_the_map_holds_each_road_line_as_one_strip(tmp_path, lines):
     sink = RerunSink(VizConfig(mode="save", out_dir=tmp_path))
-    sink.log_map("sumo:merge", lines)
+    sink.log_map(0, 0.0, "sumo:merge", lines)
     sink.close()
     assert sink.failures == 0
     (row,) = rows_by_entity(sink.path)["world/map"]
-    strips = [np.array(s, dtype=np.float64).reshape(-1, 2) for s in row["LineStrips2D:strips"]]
+    strips = [world_xy(s) for s in row["LineStrips2D:strips"]]
     assert len(strips) == len(lines)
     for strip, line in zip(strips, lines, strict=True):
         np.testing.assert_array_equal(strip, line)
+
+
+def _signed_area(path: np.ndarray) -> float:
+    """Shoelace area of a closed-up path (y up): positive when it turns counter-clockwise."""
+    x, y = path[:, 0], path[:, 1]
+    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+
+
+def test_a_counter_clockwise_turn_stays_counter_clockwise_on_screen(tmp_path):
+    turn = np.linspace(0.0, np.pi, 20)
+    path = np.stack([10.0 * np.cos(turn), 10.0 * np.sin(turn)], axis=-1)  # world, y up
+    agents, _, _ = make_frames(np.random.default_rng(0), n_agents=2)
+    sink = RerunSink(VizConfig(mode="save", out_dir=tmp_path))
+    sink.log_tick(0, 0.0, agents, np.stack([path, path + 50.0]))
+    sink.close()
+    (row,) = rows_by_entity(sink.path)["world/history"]
+    logged = np.array(row["LineStrips2D:strips"][0], dtype=np.float64).reshape(-1, 2)
+    on_screen = logged * [1.0, -1.0]  # Rerun's 2-D view draws y down: what a person sees, y up
+    assert _signed_area(path) > 0
+    assert _signed_area(on_screen) == pytest.approx(_signed_area(path), rel=1e-5)

@@ -1,0 +1,161 @@
+"""The metrics of an online run (``metrics.json`` of ``simloop run|demo``, one per stress run),
+as types: ``simloop.loop.loop_metrics`` produces an ``OnlineMetrics`` and
+``simloop.report.online.check_online_metrics`` checks one against these types.
+
+Its own module, imported by both, because ``simloop.loop`` imports ``simloop.report``. Errors
+in metres (m), times in seconds (s; a tick is ``scenarios.tracks.FRAME_SECONDS``), weighted
+CKLD in nats, memory in samples; a scenario is named ``source:name``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, TypedDict
+
+
+class OnlineScore(TypedDict):
+    """Online (prequential) figures of one scenario, summed over its visits: each prediction
+    is scored once its future has happened, before the learner trains on it."""
+
+    ade: float | None
+    """Mean ADE of the model over the scored agents, m; null before any agent was scored."""
+    fde: float | None
+    """Mean FDE of the model, m."""
+    cv_ade: float | None
+    """Mean ADE of constant velocity on the same agents and futures, m."""
+    cv_fde: float | None
+    """Mean FDE of constant velocity, m."""
+    predictions: int
+    """Ticks with a batched prediction, count."""
+    scored_agents: int
+    """Agents whose prediction was scored, count."""
+    train_steps: int
+    """Optimiser steps taken while in the scenario, count."""
+    windows: int
+    """Windows turned into training samples, count."""
+    holdout_windows: int
+    """Windows held out for evaluation, count."""
+    sim_seconds: float
+    """Simulated time spent in the scenario, s."""
+
+
+class Segment(TypedDict):
+    """One stretch of the stream: a scenario variant from start to end (recorded once it
+    ended; an interrupted run's last stretch has none)."""
+
+    index: int
+    """Position in the stream, from 0."""
+    scenario: str
+    """The scenario's name, ``source:name``."""
+    spec: str
+    """The spec it ran, parameters included."""
+    seed: int
+    """The variant's seed."""
+    start_tick: int
+    """First tick of the segment (ticks count over the whole run)."""
+    block_ticks: int
+    """Length of its held-out and training blocks, ticks."""
+    params: dict[str, Any]
+    """Every parameter value of the variant (given or drawn)."""
+    end_tick: int
+    """Tick after its last one."""
+    ticks: int
+    """Ticks it ran."""
+    memory: dict[str, int]
+    """Memory samples allocated to each past scenario at its end, samples."""
+    weighted_ckld: dict[str, float]
+    """Weighted CKLD to each past scenario at its end, nats."""
+    divergence_fallback: bool
+    """True where the CKLD was unreliable and memory was split equally."""
+    divergence_cases: int
+    """Divergence cases (traffic windows) the learner has seen, count."""
+
+
+class HoldoutPoint(TypedDict):
+    """A point of the forgetting curve: a held-out evaluation of every scenario seen."""
+
+    tick: int
+    """Tick of the evaluation."""
+    sim_time: float
+    """Simulated time of the evaluation, s."""
+    current: str
+    """The scenario running then."""
+    ade: dict[str, float]
+    """Held-out ADE of the model per scenario with held-out windows, m."""
+    cv_ade: dict[str, float]
+    """Held-out ADE of constant velocity on the same windows, m."""
+
+
+class OnlinePoint(TypedDict):
+    """A point of the online curve: the running online ADE of the current scenario."""
+
+    tick: int
+    """Tick of the point."""
+    sim_time: float
+    """Simulated time, s."""
+    scenario: str
+    """The scenario running."""
+    ade: float
+    """Online ADE of the model in it so far, m."""
+    cv_ade: float
+    """Online ADE of constant velocity on the same agents so far, m."""
+
+
+class Faults(TypedDict):
+    """Faults the run survived."""
+
+    simulator_restarts: int
+    """Simulator runs restarted after a fault, count."""
+    sink_failures: int
+    """Rerun logging calls that failed, count."""
+
+
+class OnlineRunConfig(TypedDict):
+    """The options of the run."""
+
+    loop: dict[str, Any]
+    """``asdict(simloop.loop.LoopConfig)``."""
+    train: dict[str, Any]
+    """``asdict(dgsm.trainer.TrainConfig)``; ``strategy`` names the learner's strategy."""
+    online: dict[str, Any]
+    """``asdict(dgsm.online.OnlineConfig)``."""
+    stream: str
+    """The stream's label (a perturbation's name in stress runs; may be empty)."""
+
+
+class OnlineMetrics(TypedDict):
+    """An online run's metrics."""
+
+    online: dict[str, OnlineScore]
+    """Online figures per scenario."""
+    segments: list[Segment]
+    """The finished segments, in order."""
+    forgetting_curve: list[HoldoutPoint]
+    """Every held-out evaluation, in order."""
+    online_curve: list[OnlinePoint]
+    """The running online ADE at logging ticks, in order."""
+    realtime_factor: float
+    """Simulated seconds per wall-clock second."""
+    sim_seconds: float
+    """Simulated time, s."""
+    seconds: float
+    """Wall-clock time, s."""
+    rerun_seconds: float
+    """Wall-clock time spent logging to Rerun, s."""
+    rerun_share: float
+    """``rerun_seconds`` over the wall-clock time (a fraction, 0 to 1)."""
+    faults: Faults
+    """Faults the run survived."""
+    train_steps: int
+    """Optimiser steps over the run, count."""
+    skipped_steps: int
+    """Steps skipped for a non-finite loss or gradient, count."""
+    projections: int
+    """Gradient projections, count."""
+    qp_failures: int
+    """Projections whose quadratic programme failed, count."""
+    interrupted: bool
+    """True when the run was stopped early (Ctrl-C)."""
+    rss_mb: list[float]
+    """Resident memory of the process at each held-out evaluation, MB (2**20 bytes)."""
+    config: OnlineRunConfig
+    """The options of the run."""
