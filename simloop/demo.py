@@ -22,16 +22,22 @@ from pathlib import Path
 
 import torch
 
+from dgsm.trainer import CHECKPOINT
 from scenarios.cache import write_atomic
 
 STREAM = (
     "highway:merge?vehicles_count=20&lanes_count=2,"
-    "sumo:roundabout?flow=900&radius=25&arms=4&ring_lanes=1,"
-    "sumo:intersection?flow=900&control=priority&lanes=1"
+    "sumo:roundabout?flow=900&radius=25&arms=4&ring_lanes=1&arm_length=60,"
+    "sumo:intersection?flow=900&control=priority&lanes=1&arm_length=80"
 )
 """Dense traffic on fixed maps: a seed varies only the drivers and the demand, so the weights
 pretrained on other seeds (``PRETRAIN_SEED``) know the roads; across map variants (another
-roundabout radius or arm count) they did not beat constant velocity."""
+roundabout radius or arm count) they did not beat constant velocity. The junctions' arms are
+short (roundabout 60 m, default 150 m; intersection 80 m, default 200 m) so that the ego's 50 m
+neighbourhood holds the junction: with the default arms the ego (the oldest vehicle) spent its
+first 20 s on a straight arm, and the held-out block (10-20 s) was free flow, where constant
+velocity errs 0.2 m on the roundabout and a model that has learned junction traffic can only
+lose (held-out ADE 2.4x CV there)."""
 SECONDS_PER_SCENARIO = 50.0
 OPTIMIZER = "sgd"
 LEARNING_RATE = 0.01
@@ -49,18 +55,21 @@ MEMORY_CL = 300
 default 3,500 every past scenario's allocation exceeds what it holds, so D-GSM would keep all
 of each and allocate nothing; 300 gives the most divergent past scenario 150 windows and the
 others their share by weighted CKLD."""
-MDN_EPOCHS = 30
-"""Half the default 60: the demo's four MDN fits of 10,000 cases each are most of its time."""
+MDN_EPOCHS = 20
+"""A third of the default 60: the demo's four MDN fits of 10,000 cases each are most of its
+time. Measured (seed 0): 30 epochs took the demo to 3 min 0 s with the weighted CKLD of the
+intersection to merge 182 and to the roundabout 67 nats (memory 150 / 55), 20 epochs to
+2 min 21 s with 193 and 62 nats (150 / 48), the same prediction figures."""
 PRETRAINED = Path(__file__).parent / "assets" / "demo-pretrained.pt"
 PRETRAIN_SEED = 1000
-PRETRAIN_ARGS = [
+PRETRAIN_ARGS = [  # 45 min on 2 shared CPU cores, most of it training
     "train",
     "--stream",
     ",".join(dict.fromkeys(STREAM.split(","))),
     "--seed",
     str(PRETRAIN_SEED),
     "--samples",
-    "3000",
+    "10000",
     "--strategy",
     "joint",
     "--model",
@@ -74,8 +83,12 @@ PRETRAIN_ARGS = [
     "--batch-size",
     "64",
     "--epochs",
-    "4",
+    "10",
 ]
+"""Joint training on 10,000 windows per scenario for 10 epochs: test ADE / CV after the third
+scenario merge 0.19, roundabout 0.43, intersection 0.66 (3,000 windows for 4 epochs, with 200 m
+intersection arms: 0.40, 0.93, 1.06, and the demo's roundabout then stayed at 0.95 x CV
+online)."""
 
 
 def export_weights(checkpoint: Path, out: Path) -> None:
@@ -103,7 +116,7 @@ def main() -> int:
         status = simloop_main([*PRETRAIN_ARGS, "--out", str(out)])
         if status != 0:
             return status
-        export_weights(out / "checkpoint.pt", PRETRAINED)
+        export_weights(out / CHECKPOINT, PRETRAINED)
     print(f"wrote {PRETRAINED}")
     return 0
 
