@@ -283,6 +283,35 @@ def _add_train_options(parser: argparse.ArgumentParser, strategy: bool = True) -
     parser.add_argument("--resume", action="store_true", help="continue a killed run in --out")
 
 
+_LOOP_OPTIONS = (
+    ("--train-every", _positive_int, LoopConfig, "train_every", "ticks per optimiser step"),
+    ("--batch-size", _positive_int, OnlineConfig, "batch_size", "scenes per step"),
+    (
+        "--warmup-windows",
+        _positive_int,
+        OnlineConfig,
+        "warmup_windows",
+        "training windows a scenario holds before its first optimiser step",
+    ),
+    ("--perception-radius", float, LoopConfig, "perception_radius", "metres around the ego"),
+    (
+        "--reallocate-every",
+        _positive_int,
+        OnlineConfig,
+        "reallocate_every",
+        "new windows between divergence re-measurements",
+    ),
+    (
+        "--eval-every",
+        _positive_int,
+        LoopConfig,
+        "eval_every",
+        "ticks between held-out tests, also at each scenario's end",
+    ),
+)
+"""(flag, type, config, field, help) of the online loop's numeric options."""
+
+
 def _add_run_options(parser: argparse.ArgumentParser, out_required: bool = True) -> None:
     """Options of the online loop (``run``, ``demo``, ``stress``): defaults from
     ``LoopConfig``, ``OnlineConfig``, ``ONLINE_TRAINING`` and ``VizConfig``."""
@@ -306,42 +335,8 @@ def _add_run_options(parser: argparse.ArgumentParser, out_required: bool = True)
         help="simulated seconds in each scenario",
     )
     _add_learner_options(parser, ONLINE_TRAINING, strategy=True)
-    parser.add_argument(
-        "--train-every",
-        type=_positive_int,
-        default=_default(LoopConfig, "train_every"),
-        help="ticks per optimiser step",
-    )
-    parser.add_argument(
-        "--batch-size",
-        type=_positive_int,
-        default=_default(OnlineConfig, "batch_size"),
-        help="scenes per step",
-    )
-    parser.add_argument(
-        "--warmup-windows",
-        type=_positive_int,
-        default=_default(OnlineConfig, "warmup_windows"),
-        help="training windows a scenario holds before its first optimiser step",
-    )
-    parser.add_argument(
-        "--perception-radius",
-        type=float,
-        default=_default(LoopConfig, "perception_radius"),
-        help="metres around the ego",
-    )
-    parser.add_argument(
-        "--reallocate-every",
-        type=_positive_int,
-        default=_default(OnlineConfig, "reallocate_every"),
-        help="new windows between divergence re-measurements",
-    )
-    parser.add_argument(
-        "--eval-every",
-        type=_positive_int,
-        default=_default(LoopConfig, "eval_every"),
-        help="ticks between held-out tests, also at each scenario's end",
-    )
+    for flag, kind, config, name, text in _LOOP_OPTIONS:
+        parser.add_argument(flag, type=kind, default=_default(config, name), help=text)
     parser.add_argument(
         "--threads",
         type=_positive_int,
