@@ -443,10 +443,11 @@ class RerunSink:
                     self.mode = "save"
         config.out_dir.mkdir(parents=True, exist_ok=True)
         self.path = config.out_dir / RECORDING_FILE
-        file_sink = rr.FileSink(self.path, write_footer=config.write_footer)
         if self.mode == "save":
-            stream.set_sinks(file_sink, default_blueprint=blueprint)
-        elif self.mode == "spawn":
+            stream.save(self.path, default_blueprint=blueprint, write_footer=config.write_footer)
+            return
+        file_sink = rr.FileSink(self.path, write_footer=config.write_footer)
+        if self.mode == "spawn":
             stream.set_sinks(rr.GrpcSink(self.url), file_sink, default_blueprint=blueprint)
         elif self.mode == "connect":
             stream.set_sinks(
