@@ -233,9 +233,15 @@ class _History:
         return self.xy[slots][:, columns]
 
 
-def _frames(run: Iterator[Tracks]) -> Iterator[tuple[Tracks, np.ndarray]]:
-    """(chunk, row indices) of each frame of a source's chunks, in frame order."""
+def _frames(run: Iterator[Tracks], spec: Spec) -> Iterator[tuple[Tracks, np.ndarray]]:
+    """(chunk, row indices) of each frame of a source's chunks, in frame order; SimloopError
+    on a chunk recorded at another rate than one frame per tick."""
     for chunk in run:
+        if not math.isclose(chunk.dt, FRAME_SECONDS):
+            raise SimloopError(
+                f"{spec}: frames {chunk.dt:g} s apart; the online loop ticks every "
+                f"{FRAME_SECONDS:g} s"
+            )
         if len(chunk) == 0:
             continue
         order = np.argsort(chunk.frame, kind="stable")
@@ -337,21 +343,16 @@ class OnlineLoop:
         restarts = 0
         source = get_source(spec.source)
         run_seed = seed
-        map_logged = map_shown = False
+        map_logged = False
         while done < ticks:
             run = source.open(spec.name, params, run_seed, self.options, self.cfg.chunk_frames)
             recording = None
             try:
-                for chunk, rows in _frames(run):
-                    if not math.isclose(chunk.dt, FRAME_SECONDS):
-                        raise SimloopError(
-                            f"{spec}: frames {chunk.dt:g} s apart; the online loop ticks every "
-                            f"{FRAME_SECONDS:g} s"
-                        )
-                    if not map_shown and (chunk.map_lines or not map_logged):
+                for chunk, rows in _frames(run, spec):
+                    if not map_logged:
                         sim_time = self.tick * FRAME_SECONDS
                         self.sink.log_map(self.tick, sim_time, name, list(chunk.map_lines))
-                        map_shown, map_logged = bool(chunk.map_lines), True
+                        map_logged = True
                     if chunk.recording != recording:
                         recording = chunk.recording
                         history, ego_id = _History(self.cfg.window), None
