@@ -40,7 +40,10 @@ MODULES: dict[str, tuple[str, ...]] = {
     ),
     "dgsm/memory.py": ("tests/dgsm/test_memory.py", "tests/dgsm/test_strategies.py"),
     "dgsm/online.py": ("tests/dgsm/test_online.py",),
-    "simloop/loop.py": ("tests/simloop/test_loop.py", "tests/simloop/test_stress.py"),
+    # the loop's bookkeeping by value, in-process (seconds); test_loop and test_stress run the
+    # whole command per test (minutes for each surviving mutant) and are left out, so the
+    # loop's score is a lower bound
+    "simloop/loop.py": ("tests/simloop/test_loop_core.py",),
     "simloop/viz.py": ("tests/simloop/test_viz.py",),
 }
 """Each mutated module and the test files that cover it."""

@@ -182,7 +182,6 @@ class _Pending:
     slots: np.ndarray
     mean: np.ndarray
     cv: np.ndarray
-    within: np.ndarray
 
 
 class _History:
@@ -336,6 +335,27 @@ class OnlineLoop:
             f"[{index + 1}] {spec} (seed {seed}): {budget:.0f} s, memory "
             f"{self.learner.memory_per_past() or '-'}"
         )
+        try:
+            self._drive(name, spec, params, seed, ticks, score)
+        finally:
+            done = self.tick - self.segment_start
+            score.seconds += done * FRAME_SECONDS
+            segment |= {
+                "end_tick": self.tick,
+                "ticks": done,
+                "memory": self.learner.memory_per_past(),
+                "weighted_ckld": self.learner.weighted_ckld_per_past(),
+                "divergence_fallback": self.learner.plan.fallback,
+                "divergence_cases": self.learner.traffic.seen,
+            }
+            self.result.segments.append(segment)
+
+    def _drive(
+        self, name: str, spec: Spec, params: dict, seed: int, ticks: int, score: ScenarioScore
+    ) -> None:
+        """Run ``ticks`` ticks of ``spec``, reopening a simulator whose run raises (a fresh
+        history: the reopened run's agents are new) up to ``max_restarts`` times. Only the
+        simulator's faults are survived: an error of the learner or the loop propagates."""
         history = _History(self.cfg.window)
         pending: deque[tuple[int, _Pending]] = deque()
         ego_id: int | None = None
@@ -346,9 +366,22 @@ class OnlineLoop:
         map_logged = False
         while done < ticks:
             run = source.open(spec.name, params, run_seed, self.options, self.cfg.chunk_frames)
+            frames = _frames(run, spec)
             recording = None
             try:
-                for chunk, rows in _frames(run, spec):
+                while done < ticks:
+                    try:
+                        chunk, rows = next(frames)
+                    except StopIteration:  # a recording that ends ends its scenario
+                        return
+                    except SimloopError:
+                        raise
+                    except Exception as exc:  # noqa: BLE001 - a simulator fault of any kind
+                        restarts += 1
+                        if self._fault(spec, exc, restarts):
+                            return
+                        run_seed = derive_seed(run_seed, restarts)
+                        break
                     if not map_logged:
                         sim_time = self.tick * FRAME_SECONDS
                         self.sink.log_map(self.tick, sim_time, name, list(chunk.map_lines))
@@ -360,33 +393,18 @@ class OnlineLoop:
                     last = done + 1 >= ticks
                     ego_id = self._tick(name, chunk, rows, history, pending, ego_id, score, last)
                     done += 1
-                    if done >= ticks:
-                        break
-                else:
-                    break
-            except (KeyboardInterrupt, SimloopError):
-                raise
-            except Exception as exc:  # noqa: BLE001 - a simulator fault of any kind is survived
-                restarts += 1
-                self.result.simulator_restarts += 1
-                self.log(f"    simulator fault ({type(exc).__name__}: {exc}); restart {restarts}")
-                if restarts > self.cfg.max_restarts:
-                    self.log(f"    {spec}: {restarts} faults, moving on to the next scenario")
-                    break
-                run_seed = derive_seed(run_seed, restarts)
             finally:
                 self.result.simulator_restarts += run.faults
                 run.close()
-        score.seconds += done * FRAME_SECONDS
-        segment |= {
-            "end_tick": self.tick,
-            "ticks": done,
-            "memory": self.learner.memory_per_past(),
-            "weighted_ckld": self.learner.weighted_ckld_per_past(),
-            "divergence_fallback": self.learner.plan.fallback,
-            "divergence_cases": self.learner.traffic.seen,
-        }
-        self.result.segments.append(segment)
+
+    def _fault(self, spec: Spec, exc: Exception, restarts: int) -> bool:
+        """Count and log a simulator fault; True once it is more than ``max_restarts``."""
+        self.result.simulator_restarts += 1
+        self.log(f"    simulator fault ({type(exc).__name__}: {exc}); restart {restarts}")
+        if restarts <= self.cfg.max_restarts:
+            return False
+        self.log(f"    {spec}: {restarts} faults, moving on to the next scenario")
+        return True
 
     def _tick(
         self,
@@ -427,7 +445,7 @@ class OnlineLoop:
             predicted = self.learner.predict(obs)
             mean = predicted.mean[0].cpu().numpy()
             cv = constant_velocity(torch.from_numpy(obs[None]), cfg.fut_frames)[0].numpy()
-            pending.append((tick, _Pending(ids[order], slots[order], mean, cv, order)))
+            pending.append((tick, _Pending(ids[order], slots[order], mean, cv)))
             score.predictions += 1
             prediction_frame = PredictionsFrame(
                 ids[order], mean, predicted.sigma[0].cpu().numpy(), predicted.rho[0].cpu().numpy()
