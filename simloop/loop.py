@@ -40,6 +40,7 @@ from dgsm.online import OnlineConfig, OnlineLearner
 from dgsm.seeds import derived_seed
 from dgsm.trainer import CHECKPOINT, TrainConfig
 from scenarios.cache import write_atomic, write_json
+from scenarios.errors import ScenarioError
 from scenarios.seeds import derive_seed
 from scenarios.spec import Spec, get_source
 from scenarios.tracks import FRAME_SECONDS, Tracks
@@ -355,7 +356,8 @@ class OnlineLoop:
     ) -> None:
         """Run ``ticks`` ticks of ``spec``, reopening a simulator whose run raises (a fresh
         history: the reopened run's agents are new) up to ``max_restarts`` times. Only the
-        simulator's faults are survived: an error of the learner or the loop propagates."""
+        simulator's faults are survived: a data error or a source that gives up
+        (ScenarioError), and any error of the learner or the loop, propagate."""
         history = _History(self.cfg.window)
         pending: deque[tuple[int, _Pending]] = deque()
         ego_id: int | None = None
@@ -374,7 +376,7 @@ class OnlineLoop:
                         chunk, rows = next(frames)
                     except StopIteration:  # a recording that ends ends its scenario
                         return
-                    except SimloopError:
+                    except (SimloopError, ScenarioError):  # bad data or a source giving up
                         raise
                     except Exception as exc:  # noqa: BLE001 - a simulator fault of any kind
                         restarts += 1

@@ -31,6 +31,7 @@ from dgsm.online import OnlineConfig
 from dgsm.seeds import derived_seed
 from dgsm.trainer import TrainConfig
 from scenarios import spec as spec_module
+from scenarios.errors import ScenarioError
 from scenarios.seeds import derive_seed
 from scenarios.spec import Param, ScenarioDef, parse_spec
 from scenarios.tracks import Tracks
@@ -88,6 +89,8 @@ class _ScriptRun:
         self.chunks += 1
         if self.chunks == int(self.params["interrupt_chunk"]):
             raise KeyboardInterrupt
+        if self.chunks == 2 and self.params["bad_data"] == "yes":
+            raise ScenarioError("tracks.csv:51: column x='abc' is not a number")
         if self.failing and self.chunks == int(self.params["fail_chunk"]):
             raise RuntimeError("scripted simulator crash")
         if self.chunks == 1 and self.params["empty_first"] == "yes":
@@ -154,6 +157,7 @@ class ScriptSource:
             Param("label", "x", "which scenario opened a run"),
             Param("fail_runs", 0, "the first this many opened runs crash", 0, 100),
             Param("fail_chunk", 1, "the chunk at which a crashing run raises", 1, 100),
+            Param("bad_data", "no", "the second chunk is a data error", choices=("no", "yes")),
             Param("faults", 0, "faults a run reports having survived itself", 0, 100),
             Param("interrupt_chunk", 0, "Ctrl-C at this chunk (0: never)", 0, 100),
             Param("switch_at", 0, "a new recording every this many frames (0: never)", 0, 1000),
@@ -718,6 +722,12 @@ def test_an_error_of_the_learner_is_not_taken_for_a_simulator_fault(monkeypatch)
     monkeypatch.setattr(ScriptedLearner, "predict", broken)
     with pytest.raises(ValueError, match="a bug in the learner"):
         run_loop(("script:a",))
+    assert len(OPENED) == 1
+
+
+def test_a_data_error_of_the_source_ends_the_run_instead_of_restarting_it():
+    with pytest.raises(ScenarioError, match=r"^tracks.csv:51: column x='abc' is not a number$"):
+        run_loop(("script:a?bad_data=yes",))
     assert len(OPENED) == 1
 
 

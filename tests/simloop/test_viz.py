@@ -343,10 +343,14 @@ def rows_by_entity(path, blueprint=False):
     return rows
 
 
-@pytest.fixture(scope="module")
-def recorded(tmp_path_factory):
-    """The recording and blueprint rows of the hand-made run, saved once for the module."""
-    sink = RerunSink(VizConfig(mode="save", out_dir=tmp_path_factory.mktemp("content")))
+@pytest.fixture
+def recorded(tmp_path):
+    """The recording and blueprint rows of the hand-made run.
+
+    Saved anew for each test (a few ms): with a module-wide recording, only the first test
+    would be seen to run the sink, and mutation testing would miss what the others check."""
+    sink = RerunSink(VizConfig(mode="save", out_dir=tmp_path))
+    sink.log_map(0, 0.0, "merge", [np.array([[0.0, 0.0], [100.0, 0.0]])])
     sink.log_tick(0, 0.0, TICK0_AGENTS, TICK0_HISTORY, TICK0_PREDICTIONS)
     sink.log_scalars(0, 0.0, {"online_ade/merge": 1.25, "online_cv_ade/merge": 2.0})
     sink.log_tick(1, 0.1, TICK1_AGENTS, TICK1_HISTORY)
@@ -399,6 +403,28 @@ def test_the_ego_has_its_own_colour_and_the_other_agents_share_the_agent_colour(
             others = colors[:ego_index] + colors[ego_index + 1 :]
             assert colors[ego_index] == EGO_RGBA and colors[ego_index] not in others, column
             assert others == [AGENT_RGBA] * (n - 1), column
+
+
+# VizStyle's documented colour (packed 0xRRGGBBAA) and line radius (m) of each line entity:
+# map (150, 150, 150) 0.1; history (120, 160, 190) and predictions (244, 162, 97) 0.12;
+# uncertainty (244, 200, 140) 0.08; ground truth (42, 157, 143) 0.12.
+LINE_LOOKS = {
+    "world/map": (0x969696FF, 0.1),
+    "world/history": (0x78A0BEFF, 0.12),
+    "world/predictions": (0xF4A261FF, 0.12),
+    "world/predictions/uncertainty": (0xF4C88CFF, 0.08),
+    "world/ground_truth": (0x2A9D8FFF, 0.12),
+}
+
+
+def test_each_line_entity_has_its_style_colour_and_radius(recording):
+    for entity, (rgba, radius) in LINE_LOOKS.items():
+        row = at_tick(recording, entity, 0)
+        assert row["LineStrips2D:colors"] == [rgba], entity
+        assert row["LineStrips2D:radii"] == [pytest.approx(radius)], entity
+    agents = at_tick(recording, "world/agents", 0)  # centres 0.4 m, footprint lines 0.08 m
+    assert agents["Points2D:radii"] == [pytest.approx(0.4)]
+    assert agents["LineStrips2D:radii"] == [pytest.approx(0.08)]
 
 
 def test_agent_footprints_are_length_by_width_boxes_turned_by_the_heading(recording):
@@ -499,6 +525,7 @@ def test_the_saved_blueprint_puts_the_world_map_beside_the_metric_series_with_cv
     (root_id,) = one("viewport", "ViewportBlueprint:root_container")
     root = f"container/{uuid.UUID(bytes=bytes(root_id))}"
     assert one(root, "ContainerBlueprint:container_kind") == [2]  # ContainerKind.Horizontal
+    assert one(root, "ContainerBlueprint:col_shares") == [3.0, 2.0]  # the map gets 3/5
     map_view, column = one(root, "ContainerBlueprint:contents")
     assert views[map_view] == ("map", "2D", "world", ["$origin/**"])
     assert one(column, "ContainerBlueprint:container_kind") == [3]  # ContainerKind.Vertical
