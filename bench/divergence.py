@@ -89,7 +89,7 @@ def measure(n_windows: int = 6000, seed: int = 0, config: DivergenceConfig | Non
     under what conditions the seconds were measured.
     """
     config = config or DivergenceConfig()
-    frames = config.obs_len + config.fut_len
+    frames = config.obs_frames + config.fut_frames
     cases = [
         build_cases(*synthetic_windows(traffic, n_windows, frames, seed + i), config, seed + i)
         for i, traffic in enumerate((HIGHWAY, ROUNDABOUT))

@@ -50,7 +50,7 @@ def synthetic_scenes(config: BenchConfig, model: ModelConfig) -> Scenes:
     """Seeded scenes of vehicles on gently curving paths with position noise, metres."""
     rng = np.random.default_rng(config.seed)
     shape = (config.n_scenes, config.n_agents)
-    frames = model.obs_len + model.pred_len
+    frames = model.obs_frames + model.fut_frames
     start = rng.uniform(-config.spread, config.spread, (*shape, 1, 2))
     heading0 = rng.uniform(-np.pi, np.pi, (*shape, 1))
     yaw_rate = rng.normal(0.0, config.yaw_rate_std, (*shape, 1))
@@ -60,7 +60,7 @@ def synthetic_scenes(config: BenchConfig, model: ModelConfig) -> Scenes:
     positions = start + np.cumsum(step, axis=2)
     positions += rng.normal(0.0, config.position_noise, positions.shape)
     mask = np.ones(shape, dtype=bool)
-    return Scenes.from_positions(positions.astype(np.float32), mask, model.obs_len)
+    return Scenes.from_positions(positions.astype(np.float32), mask, model.obs_frames)
 
 
 class _TimedTrainer:

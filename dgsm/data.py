@@ -96,17 +96,19 @@ class Scenes:
         cls,
         positions: ArrayLike,
         mask: ArrayLike,
-        obs_len: int = OBS_LEN,
+        obs_frames: int = OBS_LEN,
         device: str | torch.device = "cpu",
     ) -> Scenes:
-        """Scenes from whole windows [S, A, To + Tf, 2] (m), split after ``obs_len`` frames."""
+        """Scenes from whole windows [S, A, To + Tf, 2] (m), split after ``obs_frames`` frames."""
         positions = torch.as_tensor(positions)
-        if positions.ndim != 4 or not 2 <= obs_len < positions.shape[2]:
+        if positions.ndim != 4 or not 2 <= obs_frames < positions.shape[2]:
             raise ValueError(
-                f"Scenes.from_positions: obs_len={obs_len} does not split positions of shape "
+                f"Scenes.from_positions: obs_frames={obs_frames} does not split positions of shape "
                 f"{tuple(positions.shape)} into [S, A, To, 2] and [S, A, Tf, 2]"
             )
-        return cls.from_arrays(positions[:, :, :obs_len], positions[:, :, obs_len:], mask, device)
+        return cls.from_arrays(
+            positions[:, :, :obs_frames], positions[:, :, obs_frames:], mask, device
+        )
 
     @classmethod
     def _subset(cls, obs: torch.Tensor, fut: torch.Tensor, mask: torch.Tensor) -> Scenes:
@@ -128,12 +130,12 @@ class Scenes:
         return self._subset(self.obs[index], self.fut[index], self.mask[index])
 
     @property
-    def obs_len(self) -> int:
+    def obs_frames(self) -> int:
         """Observed frames per window (To)."""
         return self.obs.shape[2]
 
     @property
-    def fut_len(self) -> int:
+    def fut_frames(self) -> int:
         """Future frames per window (Tf)."""
         return self.fut.shape[2]
 

@@ -61,9 +61,9 @@ class DivergenceWarning(UserWarning):
 class DivergenceConfig:
     """Tunables of the divergence measure; paper values where the paper gives them."""
 
-    obs_len: int = 20
+    obs_frames: int = 20
     """Observed frames per window (To, 2 s at 10 Hz)."""
-    fut_len: int = 40
+    fut_frames: int = 40
     """Future frames per window (Tf, 4 s at 10 Hz)."""
     n_vehicles: int = 5
     """N: nearest vehicles in the Laplacian, the target included (paper: 5)."""
@@ -109,8 +109,8 @@ class DivergenceConfig:
 
     def __post_init__(self) -> None:
         positive_ints = (
-            "obs_len",
-            "fut_len",
+            "obs_frames",
+            "fut_frames",
             "n_vehicles",
             "n_eigenvectors",
             "history_stride",
@@ -127,16 +127,17 @@ class DivergenceConfig:
             value = getattr(self, name)
             if int(value) != value or value < 1:
                 raise DgsmError(f"DivergenceConfig.{name}={value} must be an integer >= 1")
-        if self.obs_len < 2:
-            raise DgsmError(f"DivergenceConfig.obs_len={self.obs_len} must be >= 2")
+        if self.obs_frames < 2:
+            raise DgsmError(f"DivergenceConfig.obs_frames={self.obs_frames} must be >= 2")
         if self.n_eigenvectors > self.n_vehicles:
             raise DgsmError(
                 f"DivergenceConfig.n_eigenvectors={self.n_eigenvectors} must be <= "
                 f"n_vehicles={self.n_vehicles}"
             )
-        if self.history_stride >= self.obs_len or self.future_stride > self.fut_len:
+        if self.history_stride >= self.obs_frames or self.future_stride > self.fut_frames:
             raise DgsmError(
-                "DivergenceConfig: history_stride must be < obs_len and future_stride <= fut_len"
+                "DivergenceConfig: history_stride must be < obs_frames and future_stride <= "
+                "fut_frames"
             )
         if not 0 < self.decay <= 1:
             raise DgsmError(f"DivergenceConfig.decay={self.decay} must be in (0, 1]")
@@ -159,10 +160,10 @@ class DivergenceConfig:
                 f"{self.max_cases}, the most cases a scenario's MDN uses: no CKLD could be reliable"
             )
 
-    def for_windows(self, obs_len: int, fut_len: int) -> DivergenceConfig:
-        """This config for windows of ``obs_len`` observed and ``fut_len`` future frames: the
+    def for_windows(self, obs_frames: int, fut_frames: int) -> DivergenceConfig:
+        """This config for windows of ``obs_frames`` observed and ``fut_frames`` future frames: the
         one way a learner's divergence config meets its data."""
-        return replace(self, obs_len=obs_len, fut_len=fut_len)
+        return replace(self, obs_frames=obs_frames, fut_frames=fut_frames)
 
     @property
     def weight_past(self) -> float:
@@ -178,14 +179,14 @@ class DivergenceConfig:
     @property
     def history_frames(self) -> list[int]:
         """Frame indices of the history points, oldest first, the last observed frame last."""
-        return list(range(self.obs_len - 1, -1, -self.history_stride))[::-1]
+        return list(range(self.obs_frames - 1, -1, -self.history_stride))[::-1]
 
     @property
     def future_frames(self) -> list[int]:
         """Frame indices of the future points (after the last observed frame)."""
-        last = self.obs_len - 1
+        last = self.obs_frames - 1
         return list(
-            range(last + self.future_stride, self.obs_len + self.fut_len, self.future_stride)
+            range(last + self.future_stride, self.obs_frames + self.fut_frames, self.future_stride)
         )
 
     @property
@@ -267,7 +268,7 @@ def build_cases(
     config = config or DivergenceConfig()
     windows = torch.as_tensor(positions)
     present = torch.as_tensor(mask).to(torch.bool)
-    frames = config.obs_len + config.fut_len
+    frames = config.obs_frames + config.fut_frames
     if windows.ndim != 4 or windows.shape[2] != frames or windows.shape[3] != 2:
         raise DgsmError(
             f"build_cases: positions has shape {tuple(windows.shape)}, want [S, A, {frames}, 2]"
@@ -325,7 +326,7 @@ def _target_cases(
     near_history = torch.where(near_usable[:, :, None, None], near_history, 0.0)
     eigenvectors = _laplacian_eigenvectors(near_history, near_usable, config)
     track = windows[scene, target].to(torch.float64)
-    origin = track[:, config.obs_len - 1]
+    origin = track[:, config.obs_frames - 1]
     past = track[:, config.history_frames[:-1]] - origin[:, None]
     future = track[:, config.future_frames] - origin[:, None]
     condition = torch.cat([past.flatten(1), eigenvectors.flatten(1)], dim=1)

@@ -86,10 +86,11 @@ def min_ade_fde(
     return masked_mean(ade, mask), masked_mean(fde, mask)
 
 
-def constant_velocity(obs: torch.Tensor, fut_len: int) -> torch.Tensor:
-    """Future positions [S, A, fut_len, 2] (m) extrapolating the last observed per-step velocity."""
+def constant_velocity(obs: torch.Tensor, fut_frames: int) -> torch.Tensor:
+    """Future positions [S, A, fut_frames, 2] (m) extrapolating the last observed per-step
+    velocity."""
     velocity = obs[:, :, -1] - obs[:, :, -2]
-    steps = torch.arange(1, fut_len + 1, dtype=obs.dtype, device=obs.device)
+    steps = torch.arange(1, fut_frames + 1, dtype=obs.dtype, device=obs.device)
     return obs[:, :, -1, None] + steps[:, None] * velocity[:, :, None]
 
 
@@ -117,7 +118,7 @@ def evaluate(
         mask = batch.focal_mask() if config.focal_only else batch.mask
         weights = mask.to(batch.obs.dtype)
         prediction = model.predict(batch, config.n_samples, generator=generator)
-        cv = constant_velocity(batch.obs, batch.fut_len)
+        cv = constant_velocity(batch.obs, batch.fut_frames)
         per_agent = (
             *agent_errors(prediction.mean, batch.fut),
             *agent_min_errors(prediction.samples, batch.fut),

@@ -48,8 +48,8 @@ class ModelConfig:
     """Every tunable of the base model; defaults are the paper's (Table 3). The optimiser's
     settings live in ``dgsm.trainer.TrainConfig``."""
 
-    obs_len: int = OBS_LEN
-    pred_len: int = FUT_LEN
+    obs_frames: int = OBS_LEN
+    fut_frames: int = FUT_LEN
     input_size: int = 2
     output_size: int = 5
     n_stgcnn: int = 1
@@ -105,9 +105,9 @@ class ModelConfig:
                 continue
             if not isinstance(value, bool) and value <= 0:
                 raise ValueError(f"ModelConfig.{field.name}={value} must be positive")
-        if self.variant == "cv-residual" and self.frame_steps >= self.obs_len:
+        if self.variant == "cv-residual" and self.frame_steps >= self.obs_frames:
             raise ValueError(
-                f"ModelConfig.frame_steps={self.frame_steps} must be < obs_len={self.obs_len}"
+                f"ModelConfig.frame_steps={self.frame_steps} must be < obs_frames={self.obs_frames}"
             )
         if self.kernel_size % 2 != 1:
             raise ValueError(f"ModelConfig.kernel_size={self.kernel_size} must be odd")
@@ -408,9 +408,9 @@ class ResidualHead(nn.Module):
     def __init__(self, context_size: int, config: ModelConfig) -> None:
         super().__init__()
         self.config = config
-        self.steps, self.scale = config.pred_len, config.motion_scale
+        self.steps, self.scale = config.fut_frames, config.motion_scale
         width = config.head_hidden
-        inputs = context_size + 2 * config.obs_len + 5 * config.neighbours
+        inputs = context_size + 2 * config.obs_frames + 5 * config.neighbours
         inputs += 4 if config.position_scale else 0
         self.hidden = nn.Sequential(
             nn.Linear(inputs, width),
@@ -418,14 +418,14 @@ class ResidualHead(nn.Module):
             nn.Linear(width, width),
             PReLU(init=config.prelu_init),
         )
-        self.mean = nn.Linear(width, 2 * config.pred_len)
-        self.spread = nn.Linear(width, 3 * config.pred_len)
+        self.mean = nn.Linear(width, 2 * config.fut_frames)
+        self.spread = nn.Linear(width, 3 * config.fut_frames)
         with torch.no_grad():
             for layer in (self.mean, self.spread):
                 layer.weight.zero_()
             self.mean.bias.zero_()
             initial = torch.tensor([config.initial_log_sigma] * 2 + [0.0])
-            self.spread.bias.copy_(initial.repeat(config.pred_len))
+            self.spread.bias.copy_(initial.repeat(config.fut_frames))
         self.register_buffer("bounds", torch.tensor([LOG_SIGMA_BOUND] * 2 + [RAW_RHO_BOUND]))
 
     def forward(
@@ -578,8 +578,8 @@ class SocialSTGCNN(nn.Module):
             padding = (cfg.kernel_size - 1) // 2
             self.txpcnns = nn.ModuleList(
                 nn.Conv2d(
-                    cfg.obs_len if i == 0 else cfg.pred_len,
-                    cfg.pred_len,
+                    cfg.obs_frames if i == 0 else cfg.fut_frames,
+                    cfg.fut_frames,
                     cfg.kernel_size,
                     padding=padding,
                 )
@@ -590,10 +590,10 @@ class SocialSTGCNN(nn.Module):
             self.head = None
             if cfg.variant == "paper":
                 self.txp_output = nn.Conv2d(
-                    cfg.pred_len, cfg.pred_len, cfg.kernel_size, padding=padding
+                    cfg.fut_frames, cfg.fut_frames, cfg.kernel_size, padding=padding
                 )
             else:
-                self.head = ResidualHead(cfg.pred_len * cfg.output_size, cfg)
+                self.head = ResidualHead(cfg.fut_frames * cfg.output_size, cfg)
         for conv in (*self.txpcnns, self.txp_output):
             if conv is not None:
                 conv.to(memory_format=torch.channels_last)
@@ -637,7 +637,7 @@ class SocialSTGCNN(nn.Module):
         x = x.permute(3, 1, 0, 2).contiguous(memory_format=torch.channels_last)
         txp_mask = None
         if padded:
-            txp_shape = (n_scenes, self.config.pred_len, x.shape[2], n_agents)
+            txp_shape = (n_scenes, self.config.fut_frames, x.shape[2], n_agents)
             txp_mask = mask[:, None, None, :].to(x.dtype).expand(txp_shape)
             txp_mask = txp_mask.contiguous(memory_format=torch.channels_last)
         x = _masked(self.txp_prelus[0](self.txpcnns[0](x)), txp_mask)
@@ -734,10 +734,14 @@ class SocialSTGCNN(nn.Module):
         )
 
     def _check_lengths(self, scenes: Scenes) -> None:
-        if (scenes.obs_len, scenes.fut_len) != (self.config.obs_len, self.config.pred_len):
+        if (scenes.obs_frames, scenes.fut_frames) != (
+            self.config.obs_frames,
+            self.config.fut_frames,
+        ):
             raise ValueError(
-                f"SocialSTGCNN: scenes have To={scenes.obs_len}, Tf={scenes.fut_len}; "
-                f"ModelConfig has obs_len={self.config.obs_len}, pred_len={self.config.pred_len}"
+                f"SocialSTGCNN: scenes have To={scenes.obs_frames}, Tf={scenes.fut_frames}; "
+                f"ModelConfig has obs_frames={self.config.obs_frames}, "
+                f"fut_frames={self.config.fut_frames}"
             )
 
 

@@ -168,18 +168,18 @@ class OnlineLearner:
         self,
         cfg: TrainConfig,
         online: OnlineConfig,
-        obs_len: int = 20,
-        fut_len: int = 40,
+        obs_frames: int = 20,
+        fut_frames: int = 40,
         log: Callable[[str], None] | None = None,
     ) -> None:
         self.cfg, self.online = cfg, online
-        self.obs_len, self.fut_len = obs_len, fut_len
+        self.obs_frames, self.fut_frames = obs_frames, fut_frames
         self.log = log or (lambda message: None)
         self.strategy = make_strategy(cfg.strategy)
         self.model = SocialSTGCNN(
             ModelConfig(
-                obs_len=obs_len,
-                pred_len=fut_len,
+                obs_frames=obs_frames,
+                fut_frames=fut_frames,
                 variant=cfg.model,
             ),
             seed=derived_seed(cfg.seed, seeds.MODEL_INIT),
@@ -189,7 +189,7 @@ class OnlineLearner:
             load_model_weights(cfg.init_from, self.model)
         self.optimizer = make_optimizer(cfg, self.model)
         self.repository = ScenarioRepository(cfg.memory, derived_seed(cfg.seed, seeds.REPOSITORY))
-        self.div_cfg = cfg.divergence.for_windows(obs_len, fut_len)
+        self.div_cfg = cfg.divergence.for_windows(obs_frames, fut_frames)
         self.gem = GemConfig(cfg.margin, cfg.eps, cfg.solver)
         self.counters = ProjectionCounters()
         self.generator = torch.Generator().manual_seed(derived_seed(cfg.seed, seeds.TRAIN_DRAWS))
@@ -216,7 +216,7 @@ class OnlineLearner:
     @property
     def frames(self) -> int:
         """Frames per window."""
-        return self.obs_len + self.fut_len
+        return self.obs_frames + self.fut_frames
 
     def begin_scenario(self, name: str) -> None:
         """Consolidate the previous scenario and start ``name`` with the fallback allocation."""
@@ -242,13 +242,13 @@ class OnlineLearner:
             return
         positions, mask = self.recent.arrays()
         samples = {
-            "obs": positions[:, :, : self.obs_len],
-            "fut": positions[:, :, self.obs_len :],
+            "obs": positions[:, :, : self.obs_frames],
+            "fut": positions[:, :, self.obs_frames :],
             "mask": mask,
         }
         self.repository.add(self.current, samples, self._current_cases().as_arrays())
         if self.strategy.trains_on_past:
-            self._keep_training_windows(_scenes(positions, mask, self.obs_len, self.cfg.device))
+            self._keep_training_windows(_scenes(positions, mask, self.obs_frames, self.cfg.device))
         self.recent.clear()
 
     @cached_property
@@ -312,7 +312,7 @@ class OnlineLearner:
                 self.estimates,
             )
         self.memories = [
-            _scenes(*_window_arrays(self.repository.memory(r, m)), self.obs_len, self.cfg.device)
+            _scenes(*_window_arrays(self.repository.memory(r, m)), self.obs_frames, self.cfg.device)
             for r, m in zip(self.plan.past, self.plan.allocation, strict=True)
             if m > 0
         ]
@@ -355,7 +355,7 @@ class OnlineLearner:
         pick = torch.randint(
             len(positions), (min(self.online.batch_size, len(positions)),), generator=self.generator
         ).numpy()
-        batch = _scenes(positions[pick], mask[pick], self.obs_len, self.cfg.device)
+        batch = _scenes(positions[pick], mask[pick], self.obs_frames, self.cfg.device)
         memories = [self._minibatch(m) for m in self.memories]
         past_train = self._past_training_minibatches()
         batch = self.strategy.training_set(batch, past_train)
@@ -380,7 +380,7 @@ class OnlineLearner:
         """The model's Gaussian future of every agent of one scene obs [A, To, 2] (metres)."""
         scenes = Scenes.from_arrays(
             obs[None],
-            np.zeros((1, len(obs), self.fut_len, 2), dtype=np.float32),
+            np.zeros((1, len(obs), self.fut_frames, 2), dtype=np.float32),
             np.ones((1, len(obs)), dtype=bool),
             self.cfg.device,
         )
@@ -396,7 +396,7 @@ class OnlineLearner:
             positions, mask = buffer.arrays()
             scores = evaluate(
                 self.model,
-                _scenes(positions, mask, self.obs_len, self.cfg.device),
+                _scenes(positions, mask, self.obs_frames, self.cfg.device),
                 EvalConfig(n_samples=self.online.eval_samples, seed=seed),
             )
             for key, by_scenario in result.items():
@@ -444,9 +444,9 @@ def _window_arrays(arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarra
     return np.concatenate([arrays["obs"], arrays["fut"]], axis=2), arrays["mask"]
 
 
-def _scenes(positions: np.ndarray, mask: np.ndarray, obs_len: int, device: str) -> Scenes:
+def _scenes(positions: np.ndarray, mask: np.ndarray, obs_frames: int, device: str) -> Scenes:
     """Scenes from windows with any mask layout: present agents moved first, padding trimmed."""
     order = np.argsort(~mask, axis=1, kind="stable")
     positions = np.take_along_axis(positions, order[:, :, None, None], axis=1)
     mask = np.take_along_axis(mask, order, axis=1)
-    return Scenes.from_positions(positions, mask, obs_len, device).trimmed()
+    return Scenes.from_positions(positions, mask, obs_frames, device).trimmed()

@@ -379,11 +379,11 @@ class ContinualRunner:
         first = scenarios[0].train
         self.model_config = model_config or ModelConfig(
             variant=cfg.model,
-            obs_len=first.obs_len,
-            pred_len=first.fut_len,
+            obs_frames=first.obs_frames,
+            fut_frames=first.fut_frames,
         )
         self.strategy: Strategy = make_strategy(cfg.strategy)
-        self.div_cfg = cfg.divergence.for_windows(first.obs_len, first.fut_len)
+        self.div_cfg = cfg.divergence.for_windows(first.obs_frames, first.fut_frames)
         self.log = log or (lambda message: None)
         self.epoch_progress = epoch_progress
         self.names = list(dict.fromkeys(s.name for s in scenarios))

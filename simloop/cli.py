@@ -701,13 +701,15 @@ def _train_config(
     )
 
 
-def _check_init_from(cfg: TrainConfig, obs_len: int, fut_len: int) -> None:
+def _check_init_from(cfg: TrainConfig, obs_frames: int, fut_frames: int) -> None:
     """Refuse a bad ``--init-from`` before anything is written to --out: load its weights into
     a throwaway model of the run's variant and shapes (the global RNG is left untouched)."""
     if cfg.init_from is None:
         return
     with torch.random.fork_rng(devices=[]):
-        model = SocialSTGCNN(ModelConfig(obs_len=obs_len, pred_len=fut_len, variant=cfg.model))
+        model = SocialSTGCNN(
+            ModelConfig(obs_frames=obs_frames, fut_frames=fut_frames, variant=cfg.model)
+        )
     load_model_weights(cfg.init_from, model)
 
 
@@ -767,7 +769,7 @@ def cmd_divergence(args: argparse.Namespace) -> int:
     scenarios = learner_stream(_stream_parts(args))
     first = scenarios[0].train
     cfg = DivergenceConfig(min_cases=args.min_cases, epochs=args.mdn_epochs).for_windows(
-        first.obs_len, first.fut_len
+        first.obs_frames, first.fut_frames
     )
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", DivergenceWarning)

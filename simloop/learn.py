@@ -175,4 +175,4 @@ def experiment_compare(
 
 def _divergence_config(cfg: TrainConfig, data: ScenarioData) -> div.DivergenceConfig:
     """The divergence config a training config implies for this stream's window lengths."""
-    return cfg.divergence.for_windows(data.train.obs_len, data.train.fut_len)
+    return cfg.divergence.for_windows(data.train.obs_frames, data.train.fut_frames)

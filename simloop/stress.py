@@ -51,7 +51,7 @@ def most_divergent_order(
     ]
     scenarios = learner_stream(parts)
     first = scenarios[0].train
-    div_cfg = train.divergence.for_windows(first.obs_len, first.fut_len)
+    div_cfg = train.divergence.for_windows(first.obs_frames, first.fut_frames)
     weighted = divergence_between(scenarios, div_cfg, seed, log)["weighted_ckld"]
     order, left = [0], list(range(1, len(scenarios)))
     while left:

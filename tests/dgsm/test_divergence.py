@@ -56,8 +56,8 @@ def windows(n_scenes: int, n_agents: int, seed: int, frames: int = 60, spread: f
 
 def reference_laplacian(positions: np.ndarray, mask: np.ndarray, config: DivergenceConfig):
     """L = D - A [N, N] of one scene over the N nearest vehicles, written out step by step."""
-    history_frames = list(range(config.obs_len - 1, -1, -config.history_stride))[::-1]
-    last = positions[:, config.obs_len - 1]
+    history_frames = list(range(config.obs_frames - 1, -1, -config.history_stride))[::-1]
+    last = positions[:, config.obs_frames - 1]
     others = [a for a in range(1, len(mask)) if mask[a]]
     others.sort(key=lambda a: np.linalg.norm(last[a] - last[0]))
     nodes = ([0] + others)[: config.n_vehicles]
@@ -85,7 +85,7 @@ def test_condition_and_future_shapes():
     assert cases.condition.shape == (70, 2 * 9 + 3 * 5) == (70, config.condition_size)
     assert cases.future.shape == (70, 40) == (70, config.future_size)
     assert cases.condition.dtype == cases.future.dtype == torch.float32
-    other = DivergenceConfig(obs_len=10, fut_len=20, n_vehicles=4, n_eigenvectors=2)
+    other = DivergenceConfig(obs_frames=10, fut_frames=20, n_vehicles=4, n_eigenvectors=2)
     small = build_cases(*windows(3, 2, seed=1, frames=30), other)
     assert small.condition.shape == (6, 2 * 4 + 2 * 4)
     assert small.future.shape == (6, 20)
@@ -96,9 +96,9 @@ def test_condition_and_future_shapes():
 
 def reference_case(positions: np.ndarray, mask: np.ndarray, config: DivergenceConfig):
     """The single-target case of agent 0 of one window [A, T, 2], written out step by step."""
-    history_frames = list(range(config.obs_len - 1, -1, -config.history_stride))[::-1]
-    future_frames = list(range(config.obs_len + 1, config.obs_len + config.fut_len, 2))
-    origin = positions[0, config.obs_len - 1]
+    history_frames = list(range(config.obs_frames - 1, -1, -config.history_stride))[::-1]
+    future_frames = list(range(config.obs_frames + 1, config.obs_frames + config.fut_frames, 2))
+    origin = positions[0, config.obs_frames - 1]
     past = positions[0, history_frames[:-1]] - origin
     future = positions[0, future_frames] - origin
     values, vectors = np.linalg.eigh(reference_laplacian(positions, mask, config))

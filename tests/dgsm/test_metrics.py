@@ -132,7 +132,7 @@ def test_evaluate_focal_only_scores_agent_zero():
     scenes = _scenes()
     figures = evaluate(SocialSTGCNN(seed=0), scenes, EvalConfig(focal_only=True))
     assert figures["n_agents"] == len(scenes)
-    cv = constant_velocity(scenes.obs, scenes.fut_len)
+    cv = constant_velocity(scenes.obs, scenes.fut_frames)
     assert figures["cv_ade"] == pytest.approx(
         ade_fde(cv, scenes.fut, scenes.focal_mask())[0], rel=1e-6
     )

@@ -87,7 +87,7 @@ def _assert_same_per_scene(batched_out, single_outs, scenes, atol=1e-5):
 def test_scenes_split_windows_and_zero_padding():
     positions = np.arange(2 * 3 * 60 * 2, dtype=np.float32).reshape(2, 3, 60, 2)
     mask = np.array([[True, True, False], [True, False, False]])
-    scenes = Scenes.from_positions(positions, mask, obs_len=20)
+    scenes = Scenes.from_positions(positions, mask, obs_frames=20)
     assert scenes.obs.shape == (2, 3, 20, 2) and scenes.fut.shape == (2, 3, 40, 2)
     assert torch.equal(scenes.fut[0, 1, 0], torch.from_numpy(positions[0, 1, 20]))
     assert not scenes.obs[0, 2].any() and not scenes.fut[1, 1:].any()
@@ -362,13 +362,13 @@ def test_config_rejects_non_positive_values(field):
 def test_model_rejects_scenes_of_other_lengths():
     positions = np.zeros((1, 1, 30, 2), np.float32)
     with pytest.raises(ValueError, match="To=10, Tf=20"):
-        SocialSTGCNN().loss(Scenes.from_positions(positions, np.ones((1, 1), bool), obs_len=10))
+        SocialSTGCNN().loss(Scenes.from_positions(positions, np.ones((1, 1), bool), obs_frames=10))
 
 
 def test_other_window_lengths_work_when_configured():
     positions = np.cumsum(np.ones((2, 2, 12, 2), np.float32), axis=2)
-    scenes = Scenes.from_positions(positions, np.ones((2, 2), bool), obs_len=4)
-    model = SocialSTGCNN(ModelConfig(obs_len=4, pred_len=8))
+    scenes = Scenes.from_positions(positions, np.ones((2, 2), bool), obs_frames=4)
+    model = SocialSTGCNN(ModelConfig(obs_frames=4, fut_frames=8))
     assert model.predict(scenes, k=2).samples.shape == (2, 2, 2, 8, 2)
 
 

@@ -37,14 +37,14 @@ def _randomised(model: SocialSTGCNN, seed: int) -> SocialSTGCNN:
 def test_untrained_model_predicts_constant_velocity():
     scenes = _scenes([2, 5, 3, 1], width=5, seed=3)
     prediction = SocialSTGCNN(CV_RESIDUAL, seed=0).predict(scenes, k=0)
-    expected = constant_velocity(scenes.obs, scenes.fut_len) * scenes.mask[:, :, None, None]
+    expected = constant_velocity(scenes.obs, scenes.fut_frames) * scenes.mask[:, :, None, None]
     torch.testing.assert_close(prediction.mean, expected, rtol=0, atol=1e-5)
 
 
 def test_paper_variant_does_not_start_at_constant_velocity():
     scenes = _scenes([3], width=3, seed=3)
     prediction = SocialSTGCNN(seed=0).predict(scenes, k=0)
-    expected = constant_velocity(scenes.obs, scenes.fut_len)
+    expected = constant_velocity(scenes.obs, scenes.fut_frames)
     assert (prediction.mean - expected).abs().max() > 1.0
 
 
@@ -75,7 +75,7 @@ def test_trained_briefly_on_mixed_speeds_the_predicted_speed_stays_within_ten_pe
     test, speed = _platoons([3.0, 10.0, 25.0], 60, seed=2)
     mean = model.predict(test, k=0).mean
     travelled = torch.linalg.vector_norm(mean[:, :, -1] - test.obs[:, :, -1], dim=-1)
-    predicted = (travelled / (test.fut_len * 0.1)).mean(dim=1).numpy()
+    predicted = (travelled / (test.fut_frames * 0.1)).mean(dim=1).numpy()
     for true in (3.0, 10.0, 25.0):
         group = predicted[speed == true]
         assert abs(group.mean() - true) <= 0.1 * true, (true, group.mean())

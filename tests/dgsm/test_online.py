@@ -461,11 +461,11 @@ def test_divergence_and_projection_settings_follow_the_learners_config():
             divergence=dataclasses.replace(TINY_MDN, min_cases=77),
         ),
         OnlineConfig(),
-        obs_len=10,
-        fut_len=30,
+        obs_frames=10,
+        fut_frames=30,
     )
     cfg = model.div_cfg
-    assert (cfg.obs_len, cfg.fut_len, cfg.min_cases, cfg.epochs) == (10, 30, 77, 1)
+    assert (cfg.obs_frames, cfg.fut_frames, cfg.min_cases, cfg.epochs) == (10, 30, 77, 1)
     assert model.gem.solver == "quadprog"
 
 

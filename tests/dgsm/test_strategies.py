@@ -19,7 +19,7 @@ from dgsm.trainer import TrainConfig, make_optimizer, optimizer_step
 from tests.dgsm.test_projected_adam import _scenes
 from tests.dgsm.test_trainer import sample_keys
 
-CONFIG = ModelConfig(obs_len=8, pred_len=12)
+CONFIG = ModelConfig(obs_frames=8, fut_frames=12)
 SLACK = 1e-2
 """Cosine by which a GEM-projected gradient may still oppose a past one: the default relative
 regulariser (eps 1e-3) leaves active constraints slightly below zero. Conflicts are < -0.1."""

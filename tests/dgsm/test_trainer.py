@@ -249,7 +249,7 @@ def test_forgetting_and_bwt_follow_their_definitions():
 def test_weights_without_a_readable_variant_count_as_paper_and_are_refused_by_name(tmp_path):
     """A hand-made file whose results.config is not a mapping: the paper variant is assumed,
     so loading it into a cv-residual model is a DgsmError naming the file, not a crash."""
-    model = SocialSTGCNN(ModelConfig(obs_len=20, pred_len=40, variant="cv-residual"))
+    model = SocialSTGCNN(ModelConfig(obs_frames=20, fut_frames=40, variant="cv-residual"))
     path = tmp_path / "hand-made.pt"
     torch.save({"model": model.state_dict(), "results": {"config": "cv-residual"}}, path)
     with pytest.raises(DgsmError, match=f"--init-from {path}: weights of the paper model"):

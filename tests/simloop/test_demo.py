@@ -24,7 +24,7 @@ def test_shipped_weights_load_into_the_cv_residual_model_and_moved_off_constant_
     )
     scenes = Scenes.from_positions(positions.astype(np.float32), np.ones((1, 3), bool))
     mean = model.predict(scenes, k=0).mean
-    assert (mean - constant_velocity(scenes.obs, scenes.fut_len)).abs().max() > 0.05
+    assert (mean - constant_velocity(scenes.obs, scenes.fut_frames)).abs().max() > 0.05
 
 
 def test_demo_defaults_come_from_the_demo_spec():
