@@ -1,6 +1,7 @@
 """The metrics of an online run (``metrics.json`` of ``simloop run|demo``, one per stress run),
 as types: ``simloop.loop.loop_metrics`` produces an ``OnlineMetrics`` and
-``simloop.report.online.check_online_metrics`` checks one against these types.
+``simloop.report.online.check_online_metrics`` checks one against these types;
+``simloop.report.online.stress_summary`` reduces one to ``StressFigures`` (``stress.json``).
 
 Its own module, imported by both, because ``simloop.loop`` imports ``simloop.report``. Errors
 in metres (m), times in seconds (s; a tick is ``scenarios.tracks.FRAME_SECONDS``), weighted
@@ -39,8 +40,8 @@ class OnlineScore(TypedDict):
 
 
 class Segment(TypedDict):
-    """One stretch of the stream: a scenario variant from start to end (recorded once it
-    ended; an interrupted run's last stretch has none)."""
+    """One stretch of the stream: a scenario variant from start to end (an interrupted run's
+    last stretch ends where it was stopped)."""
 
     index: int
     """Position in the stream, from 0."""
@@ -159,3 +160,41 @@ class OnlineMetrics(TypedDict):
     """Resident memory of the process at each held-out evaluation, MB (2**20 bytes)."""
     config: OnlineRunConfig
     """The options of the run."""
+
+
+class StressFigures(TypedDict):
+    """What one stress run (a perturbation under a strategy) is reduced to in ``stress.json``.
+    Means skip scenarios without a value and are null when none has one."""
+
+    strategy: str
+    """The run's strategy."""
+    stream: list[str]
+    """The scenario of each segment, in order."""
+    final_scenario: str | None
+    """The scenario running at the end."""
+    earlier_scenarios: list[str]
+    """Every scenario seen but the final one."""
+    forgetting: dict[str, float | None]
+    """Per earlier scenario: its last held-out ADE minus the lowest before it, m (positive:
+    forgotten)."""
+    mean_forgetting: float | None
+    """Mean of ``forgetting``, m."""
+    bwt_per_scenario: dict[str, float | None]
+    """Per earlier scenario: held-out ADE at the end of its first segment minus the last one,
+    m (GEM's sign: negative means the error grew)."""
+    bwt: float | None
+    """Mean of ``bwt_per_scenario``, m."""
+    final_holdout_ade: dict[str, float]
+    """The last held-out ADE per scenario, m."""
+    mean_final_holdout_ade: float | None
+    """Mean of ``final_holdout_ade``, m."""
+    final_holdout_cv_ade: dict[str, float]
+    """Constant velocity's last held-out ADE per scenario, m."""
+    mean_final_holdout_cv_ade: float | None
+    """Mean of ``final_holdout_cv_ade``, m."""
+    mean_online_ade: float | None
+    """Mean over scenarios of the online ADE, m."""
+    mean_online_cv_ade: float | None
+    """Mean over scenarios of constant velocity's online ADE, m."""
+    interrupted: bool
+    """True when the run was stopped early."""

@@ -37,7 +37,7 @@ from dgsm.metrics import backward_transfer
 from dgsm.metrics import forgetting as metrics_forgetting
 from scenarios.tracks import FRAME_SECONDS
 from simloop.errors import SimloopError
-from simloop.metrics import OnlineMetrics
+from simloop.metrics import OnlineMetrics, StressFigures
 from simloop.report.common import (
     CV_NOTE,
     DEFAULT_STYLE,
@@ -243,7 +243,7 @@ def _holdout_histories(metrics: Mapping, names: Sequence[str]) -> dict[str, _Hol
     return histories
 
 
-def stress_summary(metrics: dict) -> dict:
+def stress_summary(metrics: dict) -> StressFigures:
     """Forgetting, BWT and held-out/online ADE figures of one online run (all in metres).
 
     ``forgetting[j]`` = last held-out ADE of j minus its lowest held-out ADE before that last

@@ -7,7 +7,7 @@ import pytest
 
 from simloop import metrics as online_types
 from simloop.errors import SimloopError
-from simloop.metrics import OnlineMetrics
+from simloop.metrics import OnlineMetrics, StressFigures
 from simloop.report import (
     DEFAULT_STYLE,
     REPORT_FILE,
@@ -145,6 +145,8 @@ def test_example_metrics_hold_exactly_the_keys_of_their_types():
 
 def test_stress_summary_forgetting_and_bwt_on_a_hand_checked_stream():
     figures = stress_summary(make_online_metrics())
+    # what stress.json holds per run and what its type names are the same keys
+    assert key_mismatches(figures, StressFigures) == []
     assert figures["final_scenario"] == "c"
     assert figures["earlier_scenarios"] == ["a", "b"]
     assert figures["forgetting"] == pytest.approx({"a": 1.2, "b": 0.1})
