@@ -19,6 +19,7 @@ takes its default from that field through ``_default``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import importlib.metadata
 import json
@@ -868,8 +869,9 @@ def _online_run(args: argparse.Namespace, stream_text: str) -> int:
     if sink.path is not None:
         print(f"open the recording with: {Path(sys.executable).parent / 'rerun'} {sink.path}")
     if viz_cfg.keep_serving and sink.viewer_url:
-        print(f"serving {sink.viewer_url} until Ctrl-C", flush=True)
-        sink.serve_until_interrupted()
+        with contextlib.suppress(KeyboardInterrupt):  # a Ctrl-C right after the line, too
+            print(f"serving {sink.viewer_url} until Ctrl-C", flush=True)
+            sink.serve_until_interrupted()
     return 130 if metrics["interrupted"] else 0
 
 
