@@ -463,7 +463,7 @@ class OnlineLoop:
         self.sink.log_tick(
             tick, sim_time, agents, observed[order] if obs is not None else None, prediction_frame
         )
-        self._resolve(name, pending, history, score)
+        self._resolve(pending, history, score)
         if tick % cfg.train_every == 0:
             if self.learner.train_step() is not None:
                 score.train_steps += 1
@@ -477,7 +477,7 @@ class OnlineLoop:
         self.result.sim_seconds = self.tick * FRAME_SECONDS
         return ego_id
 
-    def _resolve(self, name: str, pending: deque, history: _History, score: ScenarioScore) -> None:
+    def _resolve(self, pending: deque, history: _History, score: ScenarioScore) -> None:
         """Score the prediction whose future has just become known, and CV on the same agents
         and future; learn from it (or hold it out)."""
         cfg, tick = self.cfg, self.tick

@@ -54,6 +54,7 @@ ACCEL = 0.002
 LIFE_4 = (30, 100)
 TRACKS = (0, 1, 2, 3, 4)
 OPENED: list[tuple[str, int]] = []
+OPTIONS: list[dict] = []
 
 
 def position(track: int, f: int) -> tuple[float, float]:
@@ -169,6 +170,7 @@ class ScriptSource:
         return {name: ScenarioDef(name, "scripted lanes", params) for name in ("a", "b", "c")}
 
     def open(self, scenario, params, seed, options, chunk_frames) -> _ScriptRun:
+        OPTIONS.append(dict(options))
         return _ScriptRun(params, seed, chunk_frames)
 
 
@@ -229,6 +231,7 @@ class ScriptedLearner:
         )
 
     def add_window(self, positions: np.ndarray, mask: np.ndarray, holdout: bool) -> None:
+        assert positions.dtype == np.float32 and mask.dtype == bool
         assert mask.all() and len(mask) == len(positions)
         self.windows.append((self.current, positions.copy(), holdout))
 
@@ -286,6 +289,7 @@ def script(monkeypatch):
     monkeypatch.setitem(spec_module.SOURCES, "script", __name__)
     monkeypatch.setattr(loop_module, "OnlineLearner", ScriptedLearner)
     OPENED.clear()
+    OPTIONS.clear()
 
 
 LOOP = dict(eval_every=40, train_every=4, seconds_per_scenario=15)
@@ -403,21 +407,20 @@ def test_a_scenario_score_reports_means_per_scored_agent_rounded_to_a_tenth_of_a
 
 def test_history_keeps_the_last_window_of_each_agent_and_nan_where_it_was_absent():
     history = _History(window=3, slots=2)
-    a = history.write(0, np.array([7, 9]), np.array([[0.0, 0.0], [5.0, 5.0]]))
+    a = history.write(0, np.array([0, 9]), np.array([[0.0, 0.0], [5.0, 5.0]]))
     b = history.write(1, np.array([9]), np.array([[6.0, 5.0]]))
     assert a.tolist() == [0, 1] and b.tolist() == [1]
     np.testing.assert_array_equal(
         history.paths(1, a, 2), [[[0, 0], [np.nan, np.nan]], [[5, 5], [6, 5]]]
     )
-    # frame 3 overwrites frame 0's column: agent 7's only position is gone
     history.write(2, np.array([9]), np.array([[7.0, 5.0]]))
-    history.write(3, np.array([9]), np.array([[8.0, 5.0]]))
-    assert np.isnan(history.paths(3, a[:1], 3)).all()
-    np.testing.assert_array_equal(history.paths(3, b, 3)[0, :, 0], [6, 7, 8])
-    # agent 7 was last seen a window ago: a new agent takes its slot, which starts empty
-    c = history.write(4, np.array([9, 4]), np.array([[9.0, 5.0], [1.0, 1.0]]))
-    assert c.tolist() == [1, 0] and 7 not in history.slot_of and history.track_of[0] == 4
-    np.testing.assert_array_equal(history.paths(4, c[1:], 2), [[[np.nan, np.nan], [1, 1]]])
+    # tick 3: agent 0 was last seen a window ago (tick 0), so a new agent takes its slot, which
+    # starts empty, and agent 0 is forgotten; agent 9 keeps its slot and its last 3 frames
+    c = history.write(3, np.array([9, 4]), np.array([[8.0, 5.0], [1.0, 1.0]]))
+    assert c.tolist() == [1, 0] and 0 not in history.slot_of and history.track_of[0] == 4
+    assert len(history.last_seen) == 2
+    np.testing.assert_array_equal(history.paths(3, c[1:], 3), [[[np.nan] * 2] * 2 + [[1, 1]]])
+    np.testing.assert_array_equal(history.paths(3, c[:1], 3)[0, :, 0], [6, 7, 8])
 
 
 def test_history_grows_when_every_slot_is_in_use():
@@ -429,6 +432,8 @@ def test_history_grows_when_every_slot_is_in_use():
     assert history.track_of[slots].tolist() == ids.tolist()
     again = history.write(1, ids[::-1], np.zeros((5, 2)))
     assert again.tolist() == slots[::-1].tolist()
+    # the grown slots start empty (NaN): frames before tick 0 are unknown
+    assert np.isnan(history.paths(1, slots, 5)[:, :3]).all()
 
 
 def test_one_run_of_two_scenarios_by_value():
@@ -551,9 +556,10 @@ def test_one_run_of_two_scenarios_by_value():
         "script:a": 1.0,
         "script:b": 2.0,
     }
-    assert len(result.rss_mb) == 9 and all(v > 0 for v in result.rss_mb)
+    assert len(result.rss_mb) == 9 and all(50 < v < 50_000 for v in result.rss_mb)  # MB
 
     # scalars every 10 ticks; online figures once an agent was scored, memory in scenario 2
+    assert all(round(t, 6) == tick / 10 for tick, t, _ in sink.scalars)
     scalars = {tick: values for tick, _, values in sink.scalars if "projections" in values}
     assert sorted(scalars) == list(range(0, 300, 10))
     assert set(scalars[50]) == {"projections"}
@@ -601,6 +607,20 @@ def test_one_run_of_two_scenarios_by_value():
     assert engine.logged[1] == "[2] script:b?label=b (seed 12): 15 s, memory {'script:a': 16}"
 
 
+def test_blocks_are_counted_from_each_scenario_start():
+    # 30 s scenarios: blocks of 100 ticks (capped), the second of every 4 held out, so in each
+    # scenario held-out windows lie in ticks 100-199 (made 119-159) and training ones in 0-99
+    # or 200-299 (made 19-59, 219-259); the second scenario starts 3 blocks in, on tick 300
+    engine, _ = run_loop(loop={"seconds_per_scenario": 30})
+    for name in ("script:a", "script:b"):
+        kept = [(window_frames(p)[19], h) for n, p, h in engine.learner.windows if n == name]
+        assert [m for m, h in kept if h] == list(range(119, 160))
+        assert [m for m, h in kept if not h] == [*range(19, 60), *range(219, 260)]
+        score = engine.result.online[name]
+        assert (score.windows, score.holdout) == (82, 41)
+    assert [s["block_ticks"] for s in engine.result.segments] == [100, 100]
+
+
 def test_loop_metrics_reports_what_the_run_measured():
     engine, _ = run_loop(("script:a?faults=2",))
     engine.result.wall_seconds, engine.result.sim_seconds = 0.2468, 15.26
@@ -631,6 +651,8 @@ def test_at_most_max_agents_nearest_the_ego_are_predicted():
         nearest = min(others, key=lambda t: math.dist(position(t, tick), position(0, tick)))
         assert predictions.track_ids.tolist() == [0, nearest] and history.shape == (2, 20, 2)
     assert all(len(obs) == 2 for obs in engine.learner.predicted)
+    # two agents are enough for a window (min_agents)
+    assert engine.learner.windows and all(len(p) == 2 for _, p, _ in engine.learner.windows)
 
 
 def test_the_ego_stays_the_flagged_agent_while_it_is_there():
@@ -771,10 +793,11 @@ def test_run_online_writes_checkpoint_metrics_and_report_even_after_ctrl_c(tmp_p
         train,
         online,
         VizConfig(mode="save", out_dir=out),
-        {},
+        {"script_probe": "1"},
         logged.append,
         "script:a,script:b?interrupt_chunk=2",
     )
+    assert OPTIONS == [{"script_probe": "1"}] * 2
     assert metrics["interrupted"] is True and logged[-1] == "interrupted: finishing cleanly"
     assert [s["ticks"] for s in metrics["segments"]] == [150, 50]
     assert json.loads((out / "metrics.json").read_text()) == json.loads(json.dumps(metrics))
@@ -791,3 +814,18 @@ def test_run_online_writes_checkpoint_metrics_and_report_even_after_ctrl_c(tmp_p
     assert not sink.enabled and sink.path == out / "recording.rrd"
     assert (out / "recording.rrd").stat().st_size > 0
     assert [p.name for p in out.iterdir() if p.name.startswith(".")] == []
+
+
+def test_run_online_reuses_its_folder_and_hands_warnings_to_the_caller(tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    out.mkdir()
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    warned: list[str] = []
+    viz_cfg = VizConfig(mode="spawn", out_dir=out)
+    metrics, _ = run_online(
+        iter([]), LoopConfig(), TrainConfig(), OnlineConfig(), viz_cfg, warn=warned.append
+    )
+    assert warned == ["rerun spawn: no display (DISPLAY/WAYLAND_DISPLAY); saving instead"]
+    assert metrics["config"]["stream"] == "" and metrics["segments"] == []
+    assert (out / "metrics.json").exists() and (out / "checkpoint.pt").exists()
