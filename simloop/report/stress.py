@@ -2,9 +2,9 @@
 
 ``write_stress_report`` takes ``runs[perturbation][strategy]`` (each an online run's metrics,
 checked by ``online.check_online_metrics``) and writes into its ``out_dir``: ``stress.json``
-(the ``online.stress_summary`` of every run, metres), ``report.md``, one
-``holdout_ade_<n>_<perturbation>.png`` per perturbation with a held-out evaluation and
-``stress_forgetting.png``.
+(the ``online.stress_summary`` of every run, a ``simloop.metrics.StressFigures``, metres),
+``report.md``, one ``holdout_ade_<n>_<perturbation>.png`` per perturbation with a held-out
+evaluation and ``stress_forgetting.png``.
 
 Metrics keys read per run: those of ``online.stress_summary`` (forgetting, BWT, held-out and
 online ADE), ``segments`` (``scenario``, ``start_tick``, ``end_tick``), ``forgetting_curve``
