@@ -44,7 +44,7 @@ MODULES: dict[str, tuple[str, ...]] = {
     # whole command per test (minutes for each surviving mutant) and are left out, so the
     # loop's score is a lower bound
     "simloop/loop.py": ("tests/simloop/test_loop_core.py",),
-    "simloop/viz.py": ("tests/simloop/test_viz.py",),
+    "simloop/viz.py": ("tests/simloop/test_viz.py", "tests/simloop/test_viz_sink.py"),
 }
 """Each mutated module and the test files that cover it."""
 KILLED = ("killed", "timeout", "caught by type check", "segfault")

@@ -371,7 +371,7 @@ def _add_run_options(parser: argparse.ArgumentParser, out_required: bool = True)
     parser.add_argument(
         "--rerun-bind",
         default=_default(VizConfig, "bind"),
-        help="with --rerun serve: the address the gRPC server listens on (0.0.0.0: all)",
+        help="with --rerun serve: the IPv4 address the gRPC server listens on (0.0.0.0: all)",
     )
     parser.add_argument(
         "--keep-serving",

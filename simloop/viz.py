@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import ipaddress
 import os
 import socket
 import sys
@@ -90,14 +91,14 @@ class VizConfig:
     out_dir: Path = Path(".")
     """Every mode but off writes ``out_dir / recording.rrd``; spawn, connect and serve stream
     live beside it."""
-    connect_url: str | None = None
-    """connect: the viewer's URL; None is rerun's default, rerun+http://127.0.0.1:9876/proxy.
-    With no viewer there, opening waits about 5 s and the first flush disables the sink."""
+    connect_url: str = "rerun+http://127.0.0.1:9876/proxy"
+    """connect: the viewer's URL (a viewer started with ``rerun`` listens here). With no viewer
+    there, opening waits about 5 s and the first flush disables the sink."""
     grpc_port: int = 9876
     """spawn: the viewer's port; serve: the gRPC server's port."""
     bind: str = "127.0.0.1"
-    """serve: the address the gRPC server listens on (127.0.0.1: this machine only; 0.0.0.0:
-    every interface)."""
+    """serve: the IPv4 address the gRPC server listens on (127.0.0.1: this machine only;
+    0.0.0.0 or empty: every interface)."""
     web_port: int = 9090
     """serve: the port of the web viewer."""
     open_browser: bool = False
@@ -142,6 +143,14 @@ class VizConfig:
         object.__setattr__(self, "out_dir", Path(self.out_dir))
         if self.mode not in MODES:
             raise SimloopError(f"viz mode {self.mode!r}: want one of {', '.join(MODES)}")
+        if self.bind:
+            try:
+                ipaddress.IPv4Address(self.bind)
+            except ValueError:
+                raise SimloopError(
+                    f"--rerun-bind {self.bind!r}: want an IPv4 address (127.0.0.1: this "
+                    "machine only; 0.0.0.0: every interface)"
+                ) from None
         for name in ("grpc_port", "web_port"):
             port = getattr(self, name)
             if not 0 < port < 65536:
