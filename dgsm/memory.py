@@ -70,7 +70,8 @@ class MemoryPlan:
 
     ``to_past[r]`` = CKLD(p_c || p_r), ``from_past[r]`` = CKLD(p_r || p_c) and
     ``weighted_ckld[r]`` in nats, empty when the strategy measures no divergence; ``fallback``
-    is True when the divergence was unreliable and memory was split equally instead.
+    is True when the divergence was not measured or unreliable and memory was split equally
+    instead, and ``reason`` says which.
     """
 
     past: list[int]
@@ -79,6 +80,7 @@ class MemoryPlan:
     to_past: list[float] = field(default_factory=list)
     from_past: list[float] = field(default_factory=list)
     fallback: bool = False
+    reason: str = ""
 
 
 def plan_memory(
@@ -103,6 +105,8 @@ def plan_memory(
     log = log or (lambda message: None)
     past = [r for r, name in enumerate(repository.names) if name != current]
     plan = MemoryPlan(past, [], fallback=bool(past) and strategy.uses_divergence)
+    if plan.fallback:
+        plan.reason = "divergence not measured yet"
     measured = None
     if past and strategy.uses_divergence and current_cases is not None:
         with warnings.catch_warnings(record=True) as caught:
@@ -125,9 +129,10 @@ def plan_memory(
         plan.from_past = [round(float(v), 5) for v in report.from_past]
         plan.fallback = not report.reliable
         if plan.fallback:
-            minimum = cfg.divergence.min_cases
-            log(f"    fewer than {minimum} divergence cases: equal memory allocation")
+            plan.reason = f"fewer than {div_cfg.min_cases} divergence cases"
+            log(f"    {plan.reason}: equal memory allocation")
         else:
+            plan.reason = ""
             measured = plan.weighted_ckld
     allocation = strategy.allocate(len(past), cfg.memory_cl, measured)
     if cfg.memory_per_task is not None and strategy.uses_memory:

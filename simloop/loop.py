@@ -290,6 +290,7 @@ class OnlineLoop:
         self.tick = 0
         self.segment_start = 0
         self.block = loop.block_ticks
+        self._plan: object = None
         self._process = psutil.Process()
 
     def run(self) -> LoopResult:
@@ -473,6 +474,9 @@ class OnlineLoop:
             self._scalars(name, score)
         if score.agents and (tick % (10 * cfg.scalars_every) == 0 or last):
             self._online_point(name, score)
+        if self.learner.plan is not self._plan:
+            self._plan = self.learner.plan
+            self._plan_event()
         self.tick += 1
         self.result.sim_seconds = self.tick * FRAME_SECONDS
         return ego_id
@@ -538,6 +542,25 @@ class OnlineLoop:
                 for scenario, value in scores[key].items()
             },
         )
+
+    def _plan_event(self) -> None:
+        """An event for a new memory allocation: memory per past scenario and the weighted
+        CKLD behind it, or why it was split equally (a warning)."""
+        memory = self.learner.memory_per_past()
+        if not memory:
+            return
+        plan = self.learner.plan
+        weighted = {} if plan.fallback else self.learner.weighted_ckld_per_past()
+        parts = [
+            f"{past} {m}"
+            + (f" (weighted CKLD {weighted[past]:.1f} nats)" if past in weighted else "")
+            for past, m in memory.items()
+        ]
+        text = "memory " + ", ".join(parts)
+        if plan.fallback:
+            text += f": split equally, {plan.reason}"
+        level = "WARN" if plan.fallback else "INFO"
+        self.sink.log_event(self.tick, self.tick * FRAME_SECONDS, text, level)
 
     def _scalars(self, name: str, score: ScenarioScore) -> None:
         values: dict[str, float] = {"projections": float(self.learner.counters.projections)}

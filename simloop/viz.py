@@ -16,7 +16,8 @@ Entity contract (the blueprint and the tests rely on it; units are metres and se
 - ``world/ground_truth``: LineStrips2D, the actual future, logged on the tick the prediction
   was made (so it lines up with that tick's prediction) once it is known.
 - ``metrics/<name>``: Scalars, e.g. ``metrics/online_ade/<scenario>``, ``metrics/loss``.
-- ``events``: TextLog, e.g. scenario changes.
+- ``events``: TextLog: scenario changes and memory allocations (a WARN when the divergence
+  fell back to an equal split, with the reason).
 
 Orientation: world y points up, Rerun's 2-D view points y down, and 2-D views ignore view
 coordinates; so every position is logged with y negated (``screen_xy``), which shows north

@@ -69,9 +69,25 @@ def test_reallocation_waits_for_min_cases_counted_per_agent(monkeypatch):
     windows = scene_windows(12, 3, 0.0, seed=1)
     feed(model, windows[:9])
     assert measured == []  # 9 windows of 3 agents: 27 cases < min_cases = 30
+    assert model.plan.fallback and model.plan.reason == "divergence not measured yet"
     feed(model, windows[9:10])
     assert measured == [30]
     assert model.plan.weighted_ckld == [1.0] and not model.plan.fallback
+    assert model.plan.reason == ""
+
+
+def test_an_unreliable_divergence_says_why_memory_was_split_equally(monkeypatch):
+    def unreliable(current, past, config, seed):
+        weighted = np.ones(len(past))
+        return div.DivergenceReport(weighted, weighted, weighted, (len(current), 1), False)
+
+    monkeypatch.setattr(div, "measure_divergence", unreliable)
+    model = learner("dgsm", {})
+    model.begin_scenario("a")
+    feed(model, scene_windows(12, 3, 0.0, seed=0))
+    model.begin_scenario("b")
+    feed(model, scene_windows(12, 3, 0.0, seed=1))
+    assert model.plan.fallback and model.plan.reason == "fewer than 30 divergence cases"
 
 
 def test_a_re_measurement_refits_only_the_current_scenario_and_changed_past_ones(fit_counts):

@@ -196,6 +196,8 @@ class ScriptedLearner:
     def begin_scenario(self, name: str) -> None:
         self.events.append(("begin", name))
         self.current = name
+        self.scenario_traffic = 0
+        self.plan = SimpleNamespace(fallback=True, reason="divergence not measured yet")
 
     def end_scenario(self) -> None:
         self.events.append(("end", self.current))
@@ -216,6 +218,9 @@ class ScriptedLearner:
     def add_traffic(self, paths: np.ndarray) -> None:
         assert paths.shape[1:] == (60, 2) and np.isfinite(paths).all()
         self.traffic.seen += len(paths)
+        self.scenario_traffic += len(paths)
+        if self.plan.fallback and self.scenario_traffic >= 100:  # "measured" from 100 cases
+            self.plan = SimpleNamespace(fallback=False, reason="")
 
     def predict(self, obs: np.ndarray) -> SimpleNamespace:
         assert obs.dtype == np.float32  # what the model's weights take
@@ -281,7 +286,7 @@ class SpySink:
         self.scalars.append((tick, sim_time, dict(values)))
 
     def log_event(self, tick, sim_time, text, level="INFO"):
-        self.events.append((tick, round(sim_time, 6), text))
+        self.events.append((tick, round(sim_time, 6), text, level))
 
 
 @pytest.fixture(autouse=True)
@@ -599,9 +604,14 @@ def test_one_run_of_two_scenarios_by_value():
 
     # the sink: one map and one event per scenario, on its first tick
     assert sink.maps == [(0, 0.0, "script:a", 3), (150, 15.0, "script:b", 3)]
+    # and an event for each new memory plan once there is a past scenario: split equally at
+    # the start of scenario 2, by divergence once it has 100 traffic cases (4 a tick from its
+    # tick 59: tick 150 + 83)
     assert sink.events == [
-        (0, 0.0, "scenario 1: script:a?label=a"),
-        (150, 15.0, "scenario 2: script:b?label=b"),
+        (0, 0.0, "scenario 1: script:a?label=a", "INFO"),
+        (150, 15.0, "scenario 2: script:b?label=b", "INFO"),
+        (150, 15.0, "memory script:a 16: split equally, divergence not measured yet", "WARN"),
+        (233, 23.3, "memory script:a 16 (weighted CKLD 1.5 nats)", "INFO"),
     ]
     assert engine.logged[0] == "[1] script:a?label=a (seed 11): 15 s, memory -"
     assert engine.logged[1] == "[2] script:b?label=b (seed 12): 15 s, memory {'script:a': 16}"
