@@ -1,9 +1,16 @@
 """Dynamic memory allocation: m_max to the most divergent past scenario, the rest in proportion."""
 
+import warnings
+
+import numpy as np
 import pytest
 
+from dgsm import divergence as div
 from dgsm.errors import DgsmError
-from dgsm.memory import allocate_memory, equal_memory
+from dgsm.memory import allocate_memory, equal_memory, plan_memory
+from dgsm.repository import ScenarioRepository
+from dgsm.strategies import make_strategy
+from dgsm.trainer import TrainConfig
 
 
 def test_most_divergent_scenario_gets_m_max_and_others_in_proportion():
@@ -59,3 +66,92 @@ def test_bad_input_raises_one_line_naming_the_parameter(divergence, m_cl, fragme
     with pytest.raises(DgsmError, match=r"^[^\n]*$") as error:
         allocate_memory(divergence, m_cl)
     assert fragment in str(error.value)
+
+
+# plan_memory: which past scenarios get memory, how much, and why, with the divergence stubbed
+
+
+def _repository() -> ScenarioRepository:
+    """a (30 samples), c (the current scenario) and b (10 samples), 40 cases each."""
+    repository = ScenarioRepository(total_samples=120, seed=0)
+    cases = {"condition": np.zeros((40, 3)), "future": np.zeros((40, 2))}
+    for name, n in (("a", 30), ("c", 5), ("b", 10)):
+        repository.add(name, {"x": np.zeros((n, 1))}, cases)
+    return repository
+
+
+class _Estimates:
+    def __init__(self):
+        self.asked = []
+
+    def estimate(self, name, cases, config):
+        self.asked.append((name, len(cases.condition)))
+        return name
+
+
+def _plan(strategy: str, monkeypatch, report=None, current_cases=True, **train):
+    calls = []
+
+    def measure(current, past, config, seed):
+        calls.append(past)
+        warnings.warn(div.DivergenceWarning("a scripted warning"), stacklevel=1)
+        return report
+
+    monkeypatch.setattr(div, "measure_divergence", measure)
+    cfg = TrainConfig(strategy=strategy, memory_cl=40, **train)
+    logged: list[str] = []
+    cases = div.DivergenceCases(np.zeros((50, 3)), np.zeros((50, 2))) if current_cases else None
+    estimates = _Estimates()
+    plan = plan_memory(
+        make_strategy(strategy),
+        _repository(),
+        "c",
+        cases,
+        cfg,
+        cfg.divergence,
+        seed=3,
+        log=logged.append,
+        estimates=estimates,
+    )
+    return plan, calls, logged, estimates
+
+
+def _report(weighted, reliable=True):
+    weighted = np.asarray(weighted, dtype=float)
+    return div.DivergenceReport(weighted, weighted / 2, weighted * 2, (50, 40, 40), reliable)
+
+
+def test_dgsm_allocates_by_the_measured_divergence_capped_by_what_each_scenario_kept(monkeypatch):
+    plan, calls, logged, estimates = _plan("dgsm", monkeypatch, _report([1.0000049, 4.0]))
+    # the current scenario (slot 1) gets none; b, the most divergent, gets m_max = 40 // 2 = 20
+    # but kept only 10; a gets 20 * 1/4 = 5
+    assert plan.past == [0, 2] and plan.allocation == [5, 10]
+    assert plan.weighted_ckld == [1.0, 4.0] and plan.to_past == [0.5, 2.0]
+    assert plan.from_past == [2.00001, 8.0]  # 2.0000098 to 5 decimals
+    assert not plan.fallback and plan.reason == ""
+    assert calls == [["a", "b"]] and estimates.asked == [("a", 40), ("b", 40)]
+    assert logged == ["    warning: a scripted warning"]
+
+
+def test_dgsm_splits_equally_and_says_why_when_the_divergence_is_unreliable(monkeypatch):
+    plan, _, logged, _ = _plan("dgsm", monkeypatch, _report([1.0, 4.0], reliable=False))
+    # equal: 40 // 2 = 20 each, b capped at the 10 it kept
+    assert plan.allocation == [20, 10] and plan.weighted_ckld == [1.0, 4.0]
+    assert plan.fallback and plan.reason == "fewer than 6000 divergence cases"
+    assert logged[-1] == "    fewer than 6000 divergence cases: equal memory allocation"
+
+
+def test_dgsm_without_cases_splits_equally_and_measures_nothing(monkeypatch):
+    plan, calls, logged, _ = _plan("dgsm", monkeypatch, current_cases=False)
+    assert plan.allocation == [20, 10] and plan.weighted_ckld == [] and calls == []
+    assert plan.fallback and plan.reason == "divergence not measured yet" and logged == []
+
+
+def test_gsm_splits_equally_without_measuring_and_memory_per_task_overrides(monkeypatch):
+    plan, calls, _, _ = _plan("gsm", monkeypatch)
+    assert plan.allocation == [20, 10] and calls == []
+    assert not plan.fallback and plan.reason == "" and plan.weighted_ckld == []
+    plan, _, _, _ = _plan("gsm", monkeypatch, memory_per_task=7)
+    assert plan.allocation == [7, 7]
+    plan, _, _, _ = _plan("vanilla", monkeypatch, memory_per_task=7)
+    assert plan.allocation == [0, 0]
