@@ -81,10 +81,11 @@ def _repository() -> ScenarioRepository:
 
 
 class _Estimates:
-    def __init__(self):
-        self.asked = []
+    def __init__(self, config):
+        self.asked, self.config = [], config
 
     def estimate(self, name, cases, config):
+        assert config is self.config
         self.asked.append((name, len(cases.condition)))
         return name
 
@@ -93,6 +94,7 @@ def _plan(strategy: str, monkeypatch, report=None, current_cases=True, **train):
     calls = []
 
     def measure(current, past, config, seed):
+        assert current is cases and config is cfg.divergence and seed == 3
         calls.append(past)
         warnings.warn(div.DivergenceWarning("a scripted warning"), stacklevel=1)
         return report
@@ -101,7 +103,7 @@ def _plan(strategy: str, monkeypatch, report=None, current_cases=True, **train):
     cfg = TrainConfig(strategy=strategy, memory_cl=40, **train)
     logged: list[str] = []
     cases = div.DivergenceCases(np.zeros((50, 3)), np.zeros((50, 2))) if current_cases else None
-    estimates = _Estimates()
+    estimates = _Estimates(cfg.divergence)
     plan = plan_memory(
         make_strategy(strategy),
         _repository(),
@@ -122,12 +124,13 @@ def _report(weighted, reliable=True):
 
 
 def test_dgsm_allocates_by_the_measured_divergence_capped_by_what_each_scenario_kept(monkeypatch):
-    plan, calls, logged, estimates = _plan("dgsm", monkeypatch, _report([1.0000049, 4.0]))
+    plan, calls, logged, estimates = _plan("dgsm", monkeypatch, _report([1.2345678, 4.0]))
     # the current scenario (slot 1) gets none; b, the most divergent, gets m_max = 40 // 2 = 20
-    # but kept only 10; a gets 20 * 1/4 = 5
-    assert plan.past == [0, 2] and plan.allocation == [5, 10]
-    assert plan.weighted_ckld == [1.0, 4.0] and plan.to_past == [0.5, 2.0]
-    assert plan.from_past == [2.00001, 8.0]  # 2.0000098 to 5 decimals
+    # but kept only 10; a gets 20 * 1.23457 / 4 = 6.17, rounded to 6
+    assert plan.past == [0, 2] and plan.allocation == [6, 10]
+    # divergences to 5 decimals: 1.2345678, its half 0.6172839 and double 2.4691356
+    assert plan.weighted_ckld == [1.23457, 4.0] and plan.to_past == [0.61728, 2.0]
+    assert plan.from_past == [2.46914, 8.0]
     assert not plan.fallback and plan.reason == ""
     assert calls == [["a", "b"]] and estimates.asked == [("a", 40), ("b", 40)]
     assert logged == ["    warning: a scripted warning"]
