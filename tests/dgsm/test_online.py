@@ -532,3 +532,36 @@ def test_a_window_wider_than_max_agents_is_refused_not_cut():
     window = scene_windows(1, 3, 0.0, seed=0)[0]
     with pytest.raises(DgsmError, match="online window of 3 agents: more than .*max_agents=2"):
         model.add_window(window, np.ones(3, dtype=bool), holdout=False)
+
+
+def test_training_draws_its_batches_from_the_learners_own_seeded_generator():
+    def trained(global_seed: int) -> torch.Tensor:
+        model = learner("gsm", {"batch_size": 4, "memory_batch": 4})
+        for name in "ab":
+            model.begin_scenario(name)
+            feed(model, scene_windows(12, 3, 0.0, ord(name)))
+        torch.manual_seed(global_seed)  # whatever else drew from torch's global generator
+        for _ in range(3):
+            assert model.train_step() is not None
+        return torch.cat([p.detach().flatten() for p in model.model.parameters()])
+
+    assert torch.equal(trained(1), trained(2))
+
+
+def test_held_out_errors_are_reported_to_a_tenth_of_a_millimetre():
+    model = learner("vanilla", {})
+    model.begin_scenario("a")
+    for window in held_out_windows(3, seed=0, accel=0.01):  # CV misses accelerating agents
+        model.add_window(window, np.ones(2, bool), holdout=True)
+    scores = model.evaluate_holdout(seed=0)
+    values = [scores["ade"]["a"], scores["cv_ade"]["a"]]
+    assert all(v > 0 and v == round(v, 4) for v in values)
+    assert any(v != round(v, 3) for v in values)
+
+
+def test_strategies_without_divergence_report_memory_but_no_weighted_ckld():
+    model = learner("gsm", {}, memory_cl=18)
+    for name in ("a", "b"):
+        model.begin_scenario(name)
+        feed(model, scene_windows(12, 3, 0.0, ord(name)))
+    assert model.memory_per_past() == {"a": 12} and model.weighted_ckld_per_past() == {}
