@@ -53,15 +53,24 @@ def feed(model: OnlineLearner, windows: list[np.ndarray]) -> None:
         model.add_window(window, np.ones(len(window), dtype=bool), holdout=False)
 
 
-def test_reallocation_waits_for_min_cases_counted_per_agent(monkeypatch):
-    measured = []
+def stub_divergence(monkeypatch, weighted: list[float], reliable: bool = True) -> list[int]:
+    """Every weighted-CKLD measurement returns ``weighted`` (one per past scenario, in
+    repository order) and ``reliable``; the list returned records each call's current case
+    count."""
+    calls = []
 
     def fake_measure(current, past, config, seed):
-        measured.append(len(current))
-        weighted = np.ones(len(past))
-        return div.DivergenceReport(weighted, weighted, weighted, (len(current), 1), True)
+        calls.append(len(current))
+        w = np.array(weighted[: len(past)])
+        n_cases = (len(current), *[len(current)] * len(past))
+        return div.DivergenceReport(w, w, w, n_cases, reliable)
 
     monkeypatch.setattr(div, "measure_divergence", fake_measure)
+    return calls
+
+
+def test_reallocation_waits_for_min_cases_counted_per_agent(monkeypatch):
+    measured = stub_divergence(monkeypatch, [1.0])
     model = learner("dgsm", {})
     model.begin_scenario("a")
     feed(model, scene_windows(12, 3, 0.0, seed=0))
@@ -77,11 +86,7 @@ def test_reallocation_waits_for_min_cases_counted_per_agent(monkeypatch):
 
 
 def test_an_unreliable_divergence_says_why_memory_was_split_equally(monkeypatch):
-    def unreliable(current, past, config, seed):
-        weighted = np.ones(len(past))
-        return div.DivergenceReport(weighted, weighted, weighted, (len(current), 1), False)
-
-    monkeypatch.setattr(div, "measure_divergence", unreliable)
+    stub_divergence(monkeypatch, [1.0], reliable=False)
     model = learner("dgsm", {})
     model.begin_scenario("a")
     feed(model, scene_windows(12, 3, 0.0, seed=0))
@@ -185,20 +190,6 @@ def test_the_traffic_reservoir_keeps_a_seeded_uniform_sample_of_every_case_offer
     assert not np.array_equal(ticks, kept(seed=1))
     early, late = (ticks < 50).sum(), (ticks >= 50).sum()
     assert 70 <= early <= 130 and 70 <= late <= 130  # uniform: about 100 each, not the first 200
-
-
-def stub_divergence(monkeypatch, weighted: list[float]) -> list[int]:
-    """Every weighted-CKLD measurement returns ``weighted`` (one per past scenario, in
-    repository order), reliable; the list returned records each call's current case count."""
-    calls = []
-
-    def fake_measure(current, past, config, seed):
-        calls.append(len(current))
-        w = np.array(weighted[: len(past)])
-        return div.DivergenceReport(w, w, w, (len(current), *[len(current)] * len(past)), True)
-
-    monkeypatch.setattr(div, "measure_divergence", fake_measure)
-    return calls
 
 
 @pytest.mark.parametrize(

@@ -13,6 +13,24 @@ from scenarios.spec import Param, ScenarioDef, Value
 from scenarios.tracks import Tracks
 
 
+def car_tracks(cols: dict[str, list], **meta) -> Tracks:
+    """Tracks of cars from columns track_id, frame, x, y, ego: 4.5 x 1.8 m, heading 0 and no
+    velocities (nothing reads them in these tests)."""
+    kinds = {"track_id": np.int64, "frame": np.int64, "ego": bool, "x": float, "y": float}
+    rows = {k: np.asarray(cols[k], dtype=kind) for k, kind in kinds.items()}
+    n = len(rows["track_id"])
+    zeros = np.zeros(n)
+    rows |= {
+        "vx": zeros,
+        "vy": zeros,
+        "heading": zeros,
+        "length": zeros + 4.5,
+        "width": zeros + 1.8,
+        "agent_type": np.zeros(n, dtype=int),
+    }
+    return Tracks.from_rows(rows, **meta)
+
+
 class _Run:
     """Endless chunks: a vehicle enters each frame with probability ``rate``, lives ``life``."""
 
@@ -57,20 +75,9 @@ class _Run:
                 age = self.frame - born
                 cols["y"].append(3.5 * (tid % 3) + (2.0 * np.sin(0.05 * age) if self.weave else 0))
             self.frame += 1
-        n = len(cols["track_id"])
-        rows = {k: np.asarray(v) for k, v in cols.items()}
-        zeros = np.zeros(n)
-        rows |= {
-            "vx": zeros,
-            "vy": zeros,
-            "heading": zeros,
-            "length": zeros + 4.5,
-            "width": zeros + 1.8,
-            "agent_type": np.zeros(n, dtype=int),
-        }
         lanes = tuple(np.array([[0.0, 3.5 * k], [300.0, 3.5 * k]]) for k in range(3))
-        return Tracks.from_rows(
-            rows,
+        return car_tracks(
+            cols,
             scenario="weave" if self.weave else "lanes",
             source="fake",
             recording="run",

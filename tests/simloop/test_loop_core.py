@@ -46,6 +46,7 @@ from simloop.loop import (
     run_online,
 )
 from simloop.viz import VizConfig
+from tests.scenarios.fake_source import car_tracks
 
 K = np.arange(1, 41)
 OFFSET = 0.1
@@ -125,22 +126,9 @@ def _chunk(frames, params) -> Tracks:
             cols["x"].append(x)
             cols["y"].append(y)
             cols["ego"].append(flagged)
-    rows = {k: np.asarray(v, dtype=bool if k == "ego" else float) for k, v in cols.items()}
-    rows["track_id"] = rows["track_id"].astype(np.int64)
-    rows["frame"] = rows["frame"].astype(np.int64)
-    n = len(rows["track_id"])
-    zeros = np.zeros(n)
-    rows |= {
-        "vx": zeros,
-        "vy": zeros,
-        "heading": zeros,
-        "length": zeros + 4.5,
-        "width": zeros + 1.8,
-        "agent_type": np.zeros(n, dtype=int),
-    }
     lanes = tuple(np.array([[0.0, y], [300.0, y]]) for y in (-3.0, 0.0, 3.0))
-    return Tracks.from_rows(
-        rows,
+    return car_tracks(
+        cols,
         scenario="script",
         source="script",
         recording=recording,
