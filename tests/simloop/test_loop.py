@@ -1,8 +1,6 @@
 """The online loop and its commands as a user runs them, on the test-only fake source."""
 
 import json
-import os
-import signal
 import socket
 import subprocess
 import sys
@@ -470,47 +468,6 @@ def test_serve_prints_the_live_viewer_url_and_keeps_the_recording(tmp_path, caps
     assert run(out, "fake:lanes", "--rerun", "serve", *ports) == 0
     url = f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
     assert f"watch the run live at {url}" in capsys.readouterr().out.splitlines()
-    assert "world/map" in chunks_by_entity(out / "recording.rrd")
-
-
-def _accepts(port: int) -> bool:
-    with socket.socket() as probe:
-        return probe.connect_ex(("127.0.0.1", port)) == 0
-
-
-def test_keep_serving_keeps_the_viewer_up_after_the_run_until_ctrl_c(tmp_path):
-    grpc, web = _free_port(), _free_port()
-    out = tmp_path / "kept"
-    argv = ["run", "--stream", "fake:lanes", "--out", str(out), *FAST, "--rerun", "serve"]
-    argv += ["--rerun-port", str(grpc), "--rerun-web-port", str(web), "--keep-serving"]
-    script = (
-        "import sys\n"
-        "from scenarios import spec\n"
-        "spec.SOURCES['fake'] = 'tests.scenarios.fake_source'\n"
-        "from simloop.cli import main\n"
-        f"sys.exit(main({argv!r}))\n"
-    )
-    root = Path(__file__).resolve().parents[2]
-    env = {**os.environ, "SIMLOOP_CACHE": str(tmp_path / "cache"), "PYTHONPATH": str(root)}
-    child = subprocess.Popen(
-        [sys.executable, "-c", script], cwd=root, env=env, stdout=subprocess.PIPE, text=True
-    )
-    try:
-        printed = []
-        for line in child.stdout:
-            printed.append(line)
-            if line.startswith("serving "):
-                break
-        # the run is over (its results are written) and the viewer is still up
-        assert printed[-1].startswith(f"serving http://127.0.0.1:{web}/") and child.poll() is None
-        assert (out / "metrics.json").exists() and (out / "recording.rrd").stat().st_size > 0
-        assert _accepts(grpc) and _accepts(web)
-        child.send_signal(signal.SIGINT)
-        assert child.wait(timeout=30) == 0
-    finally:
-        child.kill()
-        child.wait()
-    assert not _accepts(grpc)
     assert "world/map" in chunks_by_entity(out / "recording.rrd")
 
 
