@@ -148,6 +148,18 @@ def _driver_params(accel: float, decel: float, jam_m: float) -> tuple[Param, ...
     )
 
 
+def _road_params(
+    lanes: tuple[int, int, tuple[int, int]],
+    vehicles: tuple[int, int, tuple[int, int]],
+    vehicles_help: str,
+) -> tuple[Param, ...]:
+    """The lane and vehicle counts of a straight road, each (default, most, vary range)."""
+    return (
+        Param("lanes_count", lanes[0], "highway lanes", 1, lanes[1], vary=lanes[2]),
+        Param("vehicles_count", vehicles[0], vehicles_help, 0, vehicles[1], vary=vehicles[2]),
+    )
+
+
 def _run_params(ego_speed: float, episode_s: float) -> tuple[Param, ...]:
     """Speeds, episode length and simulation rate, with per-scenario defaults."""
     return (
@@ -184,8 +196,7 @@ _SCENARIOS: dict[str, _HighwayScenario] = {
             "merge",
             "highway with an on-ramp merging from the right (merge-generic-v1)",
             (
-                Param("lanes_count", 2, "highway lanes", 1, 5, vary=(2, 3)),
-                Param("vehicles_count", 6, "vehicles spawned on the highway", 0, 30, vary=(3, 10)),
+                *_road_params((2, 5, (2, 3)), (6, 30, (3, 10)), "vehicles spawned on the highway"),
                 Param(
                     "before_merge_length",
                     150.0,
@@ -289,8 +300,7 @@ _SCENARIOS: dict[str, _HighwayScenario] = {
             "highway",
             "straight multi-lane highway (highway-v0)",
             (
-                Param("lanes_count", 3, "lanes", 1, 6, vary=(2, 4)),
-                Param("vehicles_count", 20, "vehicles besides the ego", 0, 60, vary=(10, 30)),
+                *_road_params((3, 6, (2, 4)), (20, 60, (10, 30)), "vehicles besides the ego"),
                 Param(
                     "vehicles_density",
                     1.0,

@@ -101,6 +101,11 @@ def _default(config, name: str):
     return getattr(config, name)
 
 
+def _config_option(parser, flag: str, config, name: str, help: str, **kwargs) -> None:
+    """Add ``flag`` whose default is field ``name`` of ``config`` (see ``_default``)."""
+    parser.add_argument(flag, default=_default(config, name), help=help, **kwargs)
+
+
 def _version() -> str:
     """The installed package's version, else the one in the source tree's pyproject.toml."""
     try:
@@ -140,9 +145,7 @@ def _add_data_options(parser: argparse.ArgumentParser) -> None:
         metavar="DIR",
         help="INTERACTION data set folder (default: $INTERACTION_ROOT)",
     )
-    parser.add_argument(
-        "--seed", type=int, default=_default(TrainConfig, "seed"), help="stream seed"
-    )
+    _config_option(parser, "--seed", TrainConfig, "seed", "stream seed", type=int)
     for option, help_text in (
         ("obs_frames", "observed frames"),
         ("fut_frames", "future frames"),
@@ -213,72 +216,60 @@ def _add_learner_options(
             default=_default(learner, "strategy"),
             help=f"one of {', '.join(STRATEGIES)}",
         )
-    parser.add_argument(
+    _config_option(
+        parser,
         "--model",
-        choices=MODEL_VARIANTS,
-        default=_default(learner, "model"),
-        help="base model: paper (the paper's Social-STGCNN) or cv-residual (a residual over "
+        learner,
+        "model",
+        "base model: paper (the paper's Social-STGCNN) or cv-residual (a residual over "
         "constant velocity that starts at it)",
+        choices=MODEL_VARIANTS,
     )
-    parser.add_argument(
+    _config_option(
+        parser,
         "--init-from",
-        type=_checkpoint,
-        default=_default(learner, "init_from"),
-        metavar="CHECKPOINT",
-        help="start from the model weights of a `simloop train` or `simloop run` checkpoint.pt "
+        learner,
+        "init_from",
+        "start from the model weights of a `simloop train` or `simloop run` checkpoint.pt "
         "(none: a fresh model)",
+        type=_checkpoint,
+        metavar="CHECKPOINT",
     )
-    parser.add_argument(
-        "--lr", type=float, default=_default(learner, "learning_rate"), help="learning rate"
-    )
-    parser.add_argument(
-        "--clip-norm",
-        type=float,
-        default=_default(learner, "clip_norm"),
-        help="gradient norm limit",
-    )
-    parser.add_argument(
+    _config_option(parser, "--lr", learner, "learning_rate", "learning rate", type=float)
+    _config_option(parser, "--clip-norm", learner, "clip_norm", "gradient norm limit", type=float)
+    _config_option(
+        parser,
         "--optimizer",
+        learner,
+        "optimizer",
+        "sgd (the paper) or adam",
         choices=sorted(OPTIMIZERS),
-        default=_default(learner, "optimizer"),
-        help="sgd (the paper) or adam",
     )
-    parser.add_argument(
-        "--memory",
-        type=_positive_int,
-        default=_default(learner, "memory"),
-        help="repository limit M, samples",
+    _config_option(
+        parser, "--memory", learner, "memory", "repository limit M, samples", type=_positive_int
     )
-    parser.add_argument(
+    _config_option(
+        parser,
         "--memory-cl",
+        learner,
+        "memory_cl",
+        "memory M_cl for the projection",
         type=_positive_int,
-        default=_default(learner, "memory_cl"),
-        help="memory M_cl for the projection",
     )
     divergence = learner.divergence if isinstance(learner, TrainConfig) else DivergenceConfig
     _add_divergence_options(parser, _default(divergence, "min_cases"))
-    parser.add_argument(
-        "--solver", default=_default(learner, "solver"), help="QP solver: daqp or quadprog"
-    )
-    parser.add_argument(
-        "--device", default=_default(learner, "device"), help="torch device: cpu or cuda"
-    )
+    _config_option(parser, "--solver", learner, "solver", "QP solver: daqp or quadprog")
+    _config_option(parser, "--device", learner, "device", "torch device: cpu or cuda")
 
 
 def _add_train_options(parser: argparse.ArgumentParser, strategy: bool = True) -> None:
     """Options of the offline learner (the paper's defaults, ``TrainConfig``)."""
     _add_learner_options(parser, TrainConfig, strategy)
-    parser.add_argument(
-        "--epochs",
-        type=_positive_int,
-        default=_default(TrainConfig, "epochs"),
-        help="epochs per scenario",
+    _config_option(
+        parser, "--epochs", TrainConfig, "epochs", "epochs per scenario", type=_positive_int
     )
-    parser.add_argument(
-        "--batch-size",
-        type=_positive_int,
-        default=_default(TrainConfig, "batch_size"),
-        help="scenes per step",
+    _config_option(
+        parser, "--batch-size", TrainConfig, "batch_size", "scenes per step", type=_positive_int
     )
     parser.add_argument("--out", required=True, type=Path, help="output folder")
     parser.add_argument("--resume", action="store_true", help="continue a killed run in --out")
@@ -317,27 +308,29 @@ def _add_run_options(parser: argparse.ArgumentParser, out_required: bool = True)
     """Options of the online loop (``run``, ``demo``, ``stress``): defaults from
     ``LoopConfig``, ``OnlineConfig``, ``ONLINE_TRAINING`` and ``VizConfig``."""
     parser.add_argument("--interaction-root", metavar="DIR", help="INTERACTION data set folder")
-    parser.add_argument(
-        "--seed", type=int, default=_default(ONLINE_TRAINING, "seed"), help="stream seed"
-    )
+    _config_option(parser, "--seed", ONLINE_TRAINING, "seed", "stream seed", type=int)
     parser.add_argument(
         "--endless", choices=ENDLESS_MODES, help="draw new variants of the stream forever"
     )
-    parser.add_argument(
+    _config_option(
+        parser,
         "--duration",
+        LoopConfig,
+        "duration",
+        "stop after this many simulated seconds",
         type=float,
-        default=_default(LoopConfig, "duration"),
-        help="stop after this many simulated seconds",
     )
-    parser.add_argument(
+    _config_option(
+        parser,
         "--seconds-per-scenario",
+        LoopConfig,
+        "seconds_per_scenario",
+        "simulated seconds in each scenario",
         type=float,
-        default=_default(LoopConfig, "seconds_per_scenario"),
-        help="simulated seconds in each scenario",
     )
     _add_learner_options(parser, ONLINE_TRAINING, strategy=True)
     for flag, kind, config, name, text in _LOOP_OPTIONS:
-        parser.add_argument(flag, type=kind, default=_default(config, name), help=text)
+        _config_option(parser, flag, config, name, text, type=kind)
     parser.add_argument(
         "--threads",
         type=_positive_int,
@@ -351,27 +344,35 @@ def _add_run_options(parser: argparse.ArgumentParser, out_required: bool = True)
         default="save",
         help="off, save (DIR/recording.rrd), spawn a viewer, connect, serve the web viewer",
     )
-    parser.add_argument(
+    _config_option(
+        parser,
         "--connect-url",
-        default=_default(VizConfig, "connect_url"),
-        help="with --rerun connect: the viewer's gRPC URL",
+        VizConfig,
+        "connect_url",
+        "with --rerun connect: the viewer's gRPC URL",
     )
-    parser.add_argument(
+    _config_option(
+        parser,
         "--rerun-port",
+        VizConfig,
+        "grpc_port",
+        "with --rerun serve: the gRPC server's port (spawn: the viewer's)",
         type=_port,
-        default=_default(VizConfig, "grpc_port"),
-        help="with --rerun serve: the gRPC server's port (spawn: the viewer's)",
     )
-    parser.add_argument(
+    _config_option(
+        parser,
         "--rerun-web-port",
+        VizConfig,
+        "web_port",
+        "with --rerun serve: the web viewer's port",
         type=_port,
-        default=_default(VizConfig, "web_port"),
-        help="with --rerun serve: the web viewer's port",
     )
-    parser.add_argument(
+    _config_option(
+        parser,
         "--rerun-bind",
-        default=_default(VizConfig, "bind"),
-        help="with --rerun serve: the IPv4 address the gRPC server listens on (0.0.0.0: all)",
+        VizConfig,
+        "bind",
+        "with --rerun serve: the IPv4 address the gRPC server listens on (0.0.0.0: all)",
     )
     parser.add_argument(
         "--keep-serving",
@@ -682,8 +683,6 @@ def _train_config(
     """The learner's config from the command line."""
     if not args.lr > 0:
         raise CliError(f"--lr {args.lr}: must be positive")
-    if args.min_cases < 0:
-        raise CliError(f"--min-cases {args.min_cases}: must be at least 0")
     return TrainConfig(
         strategy=strategy,
         model=args.model,
@@ -697,9 +696,16 @@ def _train_config(
         solver=args.solver,
         optimizer=args.optimizer,
         clip_norm=args.clip_norm,
-        divergence=DivergenceConfig(min_cases=args.min_cases, epochs=args.mdn_epochs),
+        divergence=_divergence_config(args),
         init_from=str(args.init_from) if args.init_from else None,
     )
+
+
+def _divergence_config(args: argparse.Namespace) -> DivergenceConfig:
+    """The divergence measure of ``--min-cases`` and ``--mdn-epochs``."""
+    if args.min_cases < 0:
+        raise CliError(f"--min-cases {args.min_cases}: must be at least 0")
+    return DivergenceConfig(min_cases=args.min_cases, epochs=args.mdn_epochs)
 
 
 def _check_init_from(cfg: TrainConfig, obs_frames: int, fut_frames: int) -> None:
@@ -765,13 +771,9 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_divergence(args: argparse.Namespace) -> int:
     """Print the CKLD matrix and weighted CKLD between the stream's scenarios."""
-    if args.min_cases < 0:
-        raise CliError(f"--min-cases {args.min_cases}: must be at least 0")
     scenarios = learner_stream(_stream_parts(args))
     first = scenarios[0].train
-    cfg = DivergenceConfig(min_cases=args.min_cases, epochs=args.mdn_epochs).for_windows(
-        first.obs_frames, first.fut_frames
-    )
+    cfg = _divergence_config(args).for_windows(first.obs_frames, first.fut_frames)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", DivergenceWarning)
         measured = divergence_between(scenarios, cfg, args.seed, _log(args))

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import matplotlib
 import numpy as np
+from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
 from simloop.errors import SimloopError
@@ -187,7 +188,7 @@ def _fitted(rows: Sequence[PairForgetting], key: str) -> LineFit:
 
 
 def _forgetting_panel(
-    ax, rows: Sequence[PairForgetting], key: str, label: str, style: ReportStyle
+    ax: Axes, rows: Sequence[PairForgetting], key: str, style: ReportStyle
 ) -> None:
     """One panel (``key`` = forgetting_ade or forgetting_fde): points and a line per strategy."""
     colours = matplotlib.colormaps[style.palette]
@@ -215,22 +216,49 @@ def _forgetting_panel(
             xs = np.array([min(fitted_x), max(fitted_x)])
             ax.plot(xs, fit.slope * xs + fit.intercept, color=colour, linewidth=1.2)
     ax.axhline(0.0, color="grey", linewidth=0.8)
-    label_axes(
-        ax,
-        "weighted CKLD between d1 and d_j (nats)",
-        f"forgetting of d1: {label} after d_j - after d1 (m)",
-        f"{label} forgetting vs traffic divergence",
-    )
+
+
+@dataclass(frozen=True)
+class _AdeFdeAxes:
+    """What a two-panel ADE/FDE figure shows: the metric keys of its two panels, the x label,
+    the y label and panel title (formats of the metric's ``{label}``) and the figure title."""
+
+    keys: tuple[str, str]
+    xlabel: str
+    ylabel: str
+    panel_title: str
+    title: str
+
+
+def _ade_fde_figure(
+    style: ReportStyle, axes: _AdeFdeAxes, draw: Callable[[Axes, str], None]
+) -> Figure:
+    """Two panels, ADE (``axes.keys[0]``) and FDE (``axes.keys[1]``), each filled by
+    ``draw(ax, key)`` and labelled by ``axes``."""
+
+    def panel(ax: Axes, key: str, label: str) -> None:
+        draw(ax, key)
+        label_axes(
+            ax, axes.xlabel, axes.ylabel.format(label=label), axes.panel_title.format(label=label)
+        )
+
+    panels = tuple(zip(axes.keys, ("ADE", "FDE"), strict=True))
+    return two_panel_figure(style, 2 * style.figure_width, panels, panel, axes.title)
+
+
+_FORGETTING_AXES = _AdeFdeAxes(
+    ("forgetting_ade", "forgetting_fde"),
+    "weighted CKLD between d1 and d_j (nats)",
+    "forgetting of d1: {label} after d_j - after d1 (m)",
+    "{label} forgetting vs traffic divergence",
+    "Experiment I: forgetting of d1 after learning d_j",
+)
 
 
 def _forgetting_figure(rows: Sequence[PairForgetting], style: ReportStyle) -> Figure:
     """Two panels (ADE, FDE): d1's forgetting vs weighted CKLD, a fitted line per strategy."""
-    return two_panel_figure(
-        style,
-        2 * style.figure_width,
-        (("forgetting_ade", "ADE"), ("forgetting_fde", "FDE")),
-        lambda ax, key, label: _forgetting_panel(ax, rows, key, label, style),
-        "Experiment I: forgetting of d1 after learning d_j",
+    return _ade_fde_figure(
+        style, _FORGETTING_AXES, lambda ax, key: _forgetting_panel(ax, rows, key, style)
     )
 
 
@@ -393,7 +421,7 @@ def memory_per_past_task(metrics: Mapping) -> int:
     return int(max(metrics["allocation"][last], default=0))
 
 
-def _memory_panel(ax, runs: Sequence[dict], key: str, label: str, style: ReportStyle) -> None:
+def _memory_panel(ax: Axes, runs: Sequence[dict], key: str, style: ReportStyle) -> None:
     """One panel: average ``key`` (avg_ade or avg_fde) against memory, one line per stream."""
     for stream in _streams(runs):
         mine = sorted(
@@ -406,23 +434,20 @@ def _memory_panel(ax, runs: Sequence[dict], key: str, label: str, style: ReportS
             label=f"{len(stream)} scenarios: {style.short(stream_label(stream))}",
         )
     ax.set_ylim(bottom=0.0)
-    label_axes(
-        ax,
-        "memory per past scenario (samples)",
-        f"average {label} over the scenarios seen (m)",
-        f"Average {label} vs memory",
-    )
+
+
+_MEMORY_AXES = _AdeFdeAxes(
+    ("avg_ade", "avg_fde"),
+    "memory per past scenario (samples)",
+    "average {label} over the scenarios seen (m)",
+    "Average {label} vs memory",
+    "Experiment II: memory per past scenario",
+)
 
 
 def _memory_figure(runs: Sequence[dict], style: ReportStyle) -> Figure:
     """Two panels (avg ADE, avg FDE) against memory per past task, one line per stream."""
-    return two_panel_figure(
-        style,
-        2 * style.figure_width,
-        (("avg_ade", "ADE"), ("avg_fde", "FDE")),
-        lambda ax, key, label: _memory_panel(ax, runs, key, label, style),
-        "Experiment II: memory per past scenario",
-    )
+    return _ade_fde_figure(style, _MEMORY_AXES, lambda ax, key: _memory_panel(ax, runs, key, style))
 
 
 def _memory_table(runs: Sequence[dict], style: ReportStyle) -> str:
