@@ -2,8 +2,9 @@
 
 Run ``python bench/rerun_log.py`` (prints JSON); ``measure()`` returns the figures as a dict.
 A frame is 30 agents (boxes, labels, 2 s of history) and 30 predictions (4 s mean paths with
-1-sigma ellipses), the ground truth of the prediction made 4 s earlier and three scalars.
-The baseline logs the same frame the naive way, one log call per agent and entity.
+1-sigma ellipses and constant-velocity paths), the ground truth of the prediction made 4 s
+earlier and three scalars. The baseline logs the same per-agent entities the naive way, one
+``log`` call per agent and entity each tick.
 """
 
 from __future__ import annotations
@@ -69,7 +70,8 @@ def synthetic_tick(
     mean = futures + rng.normal(0.0, 0.3, futures.shape).cumsum(axis=1) * shape.dt
     sigma = np.broadcast_to((0.2 + 0.5 * future)[None, :, None], mean.shape)
     rho = rng.uniform(-0.5, 0.5, (m, shape.fut_frames))
-    return agents, history, PredictionsFrame(ids[:m], mean, sigma, rho), futures
+    cv = positions[:m, None] + future[None, :, None] * velocity[:m, None]
+    return agents, history, PredictionsFrame(ids[:m], mean, sigma, rho, cv), futures
 
 
 def _log_per_agent(
@@ -93,16 +95,19 @@ def _log_per_agent(
             rr.LineStrips2D(outlines[i : i + 1]),
         )
         path = history[i][np.isfinite(history[i]).all(axis=1)]
-        stream.log(f"world/history/{track_id}", rr.LineStrips2D([path]))
+        stream.log(f"world/agents/{track_id}/history", rr.LineStrips2D([path]))
     for j, track_id in enumerate(predictions.track_ids):
-        stream.log(f"world/predictions/{track_id}", rr.LineStrips2D([predictions.mean[j]]))
+        agent = f"world/agents/{track_id}"
+        stream.log(f"{agent}/prediction", rr.LineStrips2D([predictions.mean[j]]))
         ellipses = sigma_ellipses(
             predictions.mean[j, horizon_index],
             predictions.sigma[j, horizon_index],
             predictions.rho[j, horizon_index],
             config.ellipse_vertices,
         )
-        stream.log(f"world/predictions/uncertainty/{track_id}", rr.LineStrips2D(ellipses))
+        stream.log(f"{agent}/prediction/uncertainty", rr.LineStrips2D(ellipses))
+        stream.log(f"world/cv/{track_id}", rr.LineStrips2D([predictions.cv[j]]))
+        stream.log(f"{agent}/ground_truth", rr.LineStrips2D([]))
     for name, value in _scalars().items():
         stream.log(["metrics", *name.split("/")], rr.Scalars(value))
     made = tick - shape.fut_frames
@@ -110,7 +115,7 @@ def _log_per_agent(
         stream.set_time("tick", sequence=made)
         stream.set_time("sim_time", duration=made * shape.dt)
         for j, track_id in enumerate(predictions.track_ids):
-            stream.log(f"world/ground_truth/{track_id}", rr.LineStrips2D([futures[j]]))
+            stream.log(f"world/agents/{track_id}/ground_truth", rr.LineStrips2D([futures[j]]))
 
 
 def _scalars() -> dict[str, float]:

@@ -440,7 +440,6 @@ class OnlineLoop:
         predictable = within & np.isfinite(observed).all(axis=(1, 2))
         candidates = np.flatnonzero(predictable)
         prediction_frame = None
-        obs = None
         if len(candidates):
             order = candidates[np.argsort(np.hypot(*(xy[candidates] - xy[ego]).T))]
             order = order[: self.learner.online.max_agents]
@@ -451,7 +450,11 @@ class OnlineLoop:
             pending.append((tick, _Pending(ids[order], slots[order], mean, cv)))
             score.predictions += 1
             prediction_frame = PredictionsFrame(
-                ids[order], mean, predicted.sigma[0].cpu().numpy(), predicted.rho[0].cpu().numpy()
+                ids[order],
+                mean,
+                predicted.sigma[0].cpu().numpy(),
+                predicted.rho[0].cpu().numpy(),
+                cv,
             )
         agents = AgentsFrame(
             ids,
@@ -461,9 +464,7 @@ class OnlineLoop:
             chunk.width[rows],
             np.arange(len(ids)) == ego,
         )
-        self.sink.log_tick(
-            tick, sim_time, agents, observed[order] if obs is not None else None, prediction_frame
-        )
+        self.sink.log_tick(tick, sim_time, agents, observed, prediction_frame)
         self._resolve(pending, history, score)
         if tick % cfg.train_every == 0:
             if self.learner.train_step() is not None:

@@ -5,16 +5,25 @@ Entity contract (the blueprint and the tests rely on it; units are metres and se
 - ``world/map``: LineStrips2D, the road and lane polylines of the scenario in force, logged
   on the tick its first frame arrives (empty for a scenario without a map), so scrubbing to
   any tick shows that tick's roads; the scenario name rides along.
-- ``world/agents``: Points2D at the centres (labels = track ids, the ego in its own colour)
-  and, in the same log call, LineStrips2D footprints: length x width rectangles turned by
-  the heading. Rerun 0.41's Boxes2D has no rotation, so oriented outlines stand in for boxes.
-- ``world/history``: LineStrips2D, the observed path of each agent.
-- ``world/predictions``: LineStrips2D, the mean predicted path of each predicted agent.
-- ``world/predictions/uncertainty``: LineStrips2D, closed 1-sigma ellipses of the predicted
-  Gaussian at a few horizons (1, 2, 3, 4 s by default). Drawn as polylines rather than
-  Ellipses2D because those cannot turn, and the predicted Gaussian is correlated (rho).
-- ``world/ground_truth``: LineStrips2D, the actual future, logged on the tick the prediction
-  was made (so it lines up with that tick's prediction) once it is known.
+- ``world/agents/<track_id>``: the agent's footprint (LineStrips2D, a length x width
+  rectangle turned by the heading: Rerun 0.41's Boxes2D cannot turn) and a Points2D anchor
+  just above it that carries the label (the track id), so the label does not cover the car.
+- ``world/agents/<track_id>/history``: the observed path (the frames the predictor saw).
+- ``world/agents/<track_id>/prediction``: the mean predicted path.
+- ``world/agents/<track_id>/prediction/uncertainty``: closed 1-sigma ellipses of the predicted
+  Gaussian at a few horizons (1, 2, 3, 4 s by default), drawn as polylines because
+  Ellipses2D cannot turn and the predicted Gaussian is correlated (rho).
+- ``world/agents/<track_id>/ground_truth``: the actual future, on the tick the prediction was
+  made, once it is known (an empty placeholder until then).
+- ``world/cv/<track_id>``: the constant-velocity path of the same prediction. Hidden in the
+  default blueprint (one click on ``world/cv`` shows them all): Rerun 0.41's view queries
+  have no wildcard inside a path, so a ``cv`` child of every agent could not be hidden.
+- An agent that leaves is cleared (recursive ``Clear`` of both its entities) on the first
+  tick it is missing; an agent without a prediction at a tick gets empty paths there, so no
+  stale path stays on screen.
+- ``legend``: one short line per class, labelled, in its own view. Every entity above has a
+  class id (ego, agent, history, prediction, uncertainty, truth, CV, map) whose colour and
+  name come from the annotation context at ``/``.
 - ``metrics/<name>``: Scalars, e.g. ``metrics/online_ade/<scenario>``, ``metrics/loss``.
 - ``events``: TextLog: scenario changes and memory allocations (a WARN when the divergence
   fell back to an equal split, with the reason).
@@ -24,8 +33,9 @@ coordinates; so every position is logged with y negated (``screen_xy``), which s
 up and keeps a counter-clockwise roundabout counter-clockwise. A selected point's y reads
 negated.
 
-Timelines: ``tick`` (sequence) and ``sim_time`` (duration, seconds). Each method makes one
-log call per entity (batched arrays), never one per agent. Inputs that are paths take
+Timelines: ``tick`` (sequence) and ``sim_time`` (duration, seconds). The per-agent entities
+of ``batch_ticks`` ticks go out in one ``send_record_batch`` (``simloop.agent_columns``), never
+one log call per agent, so a live viewer lags by that many ticks. Inputs that are paths take
 NaN-padded arrays ``[n, T, 2]``: the non-finite points of a path are left out.
 """
 
@@ -54,6 +64,7 @@ import rerun.blueprint as rrb
 from rerun.error_utils import catch_and_log_exceptions
 
 from scenarios.tracks import FRAME_SECONDS
+from simloop import agent_columns as columns
 from simloop.errors import SimloopError
 
 MODES = ("off", "save", "spawn", "connect", "serve")
@@ -61,10 +72,10 @@ MODES = ("off", "save", "spawn", "connect", "serve")
 display); connect: a running viewer at a gRPC URL; serve: a gRPC server plus the web viewer."""
 
 RECORDING_FILE = "recording.rrd"
+LEGEND_LINE = (4.0, 10.0)
+"""Legend: each class's line length and the spacing of the lines, side by side (world units
+of the legend view, which fits them all)."""
 RGB = tuple[int, int, int]
-
-_VEC2 = pa.list_(pa.field("item", pa.float32(), nullable=False), 2)
-_STRIPS = pa.list_(pa.field("item", _VEC2, nullable=False))
 
 
 @dataclass(frozen=True)
@@ -78,10 +89,26 @@ class VizStyle:
     prediction_color: RGB = (244, 162, 97)
     uncertainty_color: RGB = (244, 200, 140)
     ground_truth_color: RGB = (42, 157, 143)
+    cv_color: RGB = (155, 89, 182)
     map_radius: float = 0.1
     path_radius: float = 0.12
     outline_radius: float = 0.08
-    centre_radius: float = 0.4
+    anchor_radius: float = 0.05
+    label_gap: float = 0.8
+    """Label anchor: this far beyond the agent's bounding circle, straight up on screen."""
+
+    def classes(self) -> tuple[tuple[int, str, RGB], ...]:
+        """(class id, name, colour) of each kind of thing drawn: the annotation context."""
+        return (
+            (columns.EGO, "ego", self.ego_color),
+            (columns.AGENT, "agent", self.agent_color),
+            (columns.HISTORY, "history", self.history_color),
+            (columns.PREDICTION, "prediction", self.prediction_color),
+            (columns.UNCERTAINTY, "1-sigma", self.uncertainty_color),
+            (columns.GROUND_TRUTH, "truth", self.ground_truth_color),
+            (columns.CV, "CV", self.cv_color),
+            (columns.MAP, "map", self.map_color),
+        )
 
 
 @dataclass(frozen=True)
@@ -118,6 +145,10 @@ class VizConfig:
     horizons_s: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0)
     """Horizons of the 1-sigma ellipses, seconds after the last observed frame."""
     ellipse_vertices: int = 24
+    ego_view_half_width: float = 60.0
+    """Metres either side of the ego in the view that follows it (half that above and below)."""
+    batch_ticks: int = 20
+    """Ticks of per-agent entities sent together; a live viewer lags by this many ticks."""
     flush_every_ticks: int = 100
     """Flush the stream every this many ``log_tick`` calls; a stalled sink shows up here."""
     flush_timeout_s: float = 3.0
@@ -158,8 +189,12 @@ class VizConfig:
                 raise SimloopError(f"viz {name} {port}: want a port in 1..65535")
         if not self.horizons_s or min(self.horizons_s) <= 0:
             raise SimloopError(f"viz horizons_s {self.horizons_s}: want positive seconds")
+        if not self.ego_view_half_width > 0:
+            raise SimloopError(f"viz ego_view_half_width {self.ego_view_half_width}: want > 0")
         if self.ellipse_vertices < 3:
             raise SimloopError(f"viz ellipse_vertices {self.ellipse_vertices}: want at least 3")
+        if self.batch_ticks < 1:
+            raise SimloopError(f"viz batch_ticks {self.batch_ticks}: want >= 1")
         if self.flush_every_ticks < 1:
             raise SimloopError(f"viz flush_every_ticks {self.flush_every_ticks}: want >= 1")
         if not self.flush_timeout_s > 0:
@@ -208,13 +243,16 @@ class AgentsFrame:
 
 @dataclass(eq=False)
 class PredictionsFrame:
-    """Predicted Gaussians: means [m, Tf, 2] m, std devs [m, Tf, 2] m, correlation [m, Tf]."""
+    """Predicted Gaussians: means [m, Tf, 2] m, std devs [m, Tf, 2] m, correlation [m, Tf];
+    the constant-velocity paths [m, Tf, 2] m of the same agents."""
 
     track_ids: np.ndarray
     mean: np.ndarray
     sigma: np.ndarray
     rho: np.ndarray | None = None
     """None means uncorrelated (axis-aligned ellipses)."""
+    cv: np.ndarray | None = None
+    """None: no constant-velocity paths."""
 
     def __post_init__(self) -> None:
         self.track_ids = np.asarray(self.track_ids, dtype=np.int64)
@@ -228,6 +266,8 @@ class PredictionsFrame:
             if self.rho is None
             else _float_array("PredictionsFrame.rho", self.rho, (m, frames))
         )
+        if self.cv is not None:
+            self.cv = _float_array("PredictionsFrame.cv", self.cv, (m, frames, 2))
 
 
 def recording_id_for(application_id: str, seed: int) -> str:
@@ -278,7 +318,10 @@ def has_display(environ: Mapping[str, str] | None = None) -> bool:
 
 
 def default_blueprint(config: VizConfig) -> rrb.Blueprint:
-    """The default layout: the 2-D map of ``world`` beside a column of ``metrics`` time series."""
+    """The default layout: two 2-D tabs, the view that follows the ego (``world`` translated by
+    minus the ego's position, ``ego_view_half_width`` either side) and the whole ``map``, both
+    with ``world/cv`` hidden, above the legend; beside them a column of ``metrics`` time series
+    and the events."""
     baselines = dict(config.baselines)
     series = [
         rrb.TimeSeriesView(
@@ -289,9 +332,26 @@ def default_blueprint(config: VizConfig) -> rrb.Blueprint:
         )
         for group in config.metric_groups
     ]
+    hide_cv = {"world/cv": rrb.EntityBehavior(visible=False)}
+    half = config.ego_view_half_width
+    ego = rrb.Spatial2DView(
+        origin="/",
+        contents=["+ /world/**"],
+        name="around the ego",
+        overrides=hide_cv,
+        visual_bounds=rrb.VisualBounds2D(x_range=[-half, half], y_range=[-half / 2, half / 2]),
+    )
+    world = rrb.Spatial2DView(origin="world", name="map", overrides=hide_cv)
+    legend = rrb.Spatial2DView(
+        origin="legend",
+        name="legend",
+        visual_bounds=rrb.VisualBounds2D(
+            x_range=[-3.0, LEGEND_LINE[1] * len(config.style.classes())], y_range=[-2.0, 2.0]
+        ),
+    )
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial2DView(origin="world", name="map"),
+            rrb.Vertical(rrb.Tabs(ego, world, active_tab=0), legend, row_shares=[9, 1]),
             rrb.Vertical(*series, rrb.TextLogView(origin="events", name="events")),
             column_shares=[3, 2],
         ),
@@ -335,33 +395,14 @@ def screen_xy(points: np.ndarray) -> np.ndarray:
     return screen
 
 
-def _strips_array(points: np.ndarray, counts: np.ndarray) -> pa.ListArray:
-    """An arrow batch of line strips from concatenated world points [N, 2] and points per
-    strip, in screen axes (``screen_xy``)."""
-    offsets = np.zeros(len(counts) + 1, dtype=np.int32)
-    np.cumsum(counts, out=offsets[1:])
-    flat = pa.array(np.ascontiguousarray(screen_xy(points)).reshape(-1))
-    values = pa.FixedSizeListArray.from_arrays(flat, type=_VEC2)
-    return pa.ListArray.from_arrays(pa.array(offsets), values, type=_STRIPS)
-
-
-def padded_strips(paths: np.ndarray) -> pa.ListArray:
-    """Line strips from NaN-padded paths [n, T, 2] (metres), the non-finite points left out."""
-    points = np.asarray(paths, dtype=np.float32)
-    n, frames = points.shape[:2]
-    if np.isfinite(points).all():
-        return _strips_array(points.reshape(-1, 2), np.full(n, frames))
-    valid = np.isfinite(points).all(axis=-1)
-    return _strips_array(points[valid], valid.sum(axis=1))
-
-
 def polyline_strips(lines: Sequence[np.ndarray]) -> pa.ListArray:
-    """Line strips from a sequence of polylines, each (k, 2) metres."""
-    if not lines:
-        return _strips_array(np.zeros((0, 2)), np.zeros(0, dtype=np.int64))
-    counts = np.array([len(line) for line in lines])
-    return _strips_array(
-        np.concatenate([np.asarray(line).reshape(-1, 2) for line in lines]), counts
+    """Line strips (screen axes, ``screen_xy``) from polylines, each (k, 2) metres."""
+    counts = np.array([len(line) for line in lines], dtype=np.int64)
+    points = [np.asarray(line, dtype=np.float64).reshape(-1, 2) for line in lines]
+    flat = screen_xy(np.concatenate([np.zeros((0, 2)), *points])).reshape(-1)
+    values = pa.FixedSizeListArray.from_arrays(pa.array(flat), type=columns.VEC2)
+    return pa.ListArray.from_arrays(
+        pa.array(columns.list_offsets(counts)), values, type=columns.STRIP
     )
 
 
@@ -410,8 +451,10 @@ class RerunSink:
         self._held: rr.RecordingStream | None = None
         self._time: tuple[int, float] | None = None
         self._ticks_since_flush = 0
-        self._looks = _entity_looks(config.style)
-        self._agent_colors = _packed_colors([config.style.agent_color, config.style.ego_color])
+        style = config.style
+        self._agents = columns.AgentColumns(
+            columns.AgentLooks(style.path_radius, style.outline_radius, style.anchor_radius)
+        )
         if config.mode == "off":
             return
         started = time.perf_counter()
@@ -426,6 +469,7 @@ class RerunSink:
                 if config.recording_name is not None:
                     stream.send_recording_name(config.recording_name)
                 self._open(stream, default_blueprint(config))
+                _log_classes(stream, config.style)
             self._stream = stream
         except Exception as exc:
             self._disable("open", exc, stream)
@@ -504,11 +548,6 @@ class RerunSink:
             self._time = (tick, sim_time)
         return stream
 
-    def _strips(self, entity: str, strips: pa.ListArray) -> rr.LineStrips2D:
-        """The entity's line strips in its colour and line radius."""
-        colors, radii = self._looks[entity]
-        return rr.LineStrips2D(strips, colors=colors, radii=radii)
-
     @_guarded
     def log_map(
         self, tick: int, sim_time: float, scenario: str, lines: Sequence[np.ndarray]
@@ -521,7 +560,12 @@ class RerunSink:
         stream = self._at(tick, sim_time)
         stream.log(
             "world/map",
-            self._strips("world/map", polyline_strips(lines)),
+            rr.LineStrips2D(
+                polyline_strips(lines),
+                class_ids=columns.MAP,
+                radii=self.config.style.map_radius,
+                show_labels=False,
+            ),
             rr.AnyValues(scenario=scenario),
         )
 
@@ -534,51 +578,64 @@ class RerunSink:
         history: np.ndarray | None = None,
         predictions: PredictionsFrame | None = None,
     ) -> None:
-        """Log one tick: agents, their observed paths [n, Th, 2] (NaN-padded) and predictions.
+        """Log one tick: the agents, their observed paths [n, Th, 2] (NaN-padded, in the order
+        of ``agents``) and the predictions of some of them.
 
-        Every tick logs every ``world`` entity (empty where there is nothing), so the viewer
-        never shows a stale prediction.
+        Every live agent gets every path entity at every tick (empty where there is nothing),
+        so the viewer never shows a stale prediction. The tick is held and sent with the next
+        ``batch_ticks - 1`` ticks (or at ``close``).
         """
-        stream = self._at(tick, sim_time)
-        colors = pa.array(self._agent_colors[agents.is_ego.astype(np.intp)], type=pa.uint32())
+        style = self.config.style
+        n = len(agents.track_ids)
         outlines = footprint_outlines(
             agents.positions, agents.headings, agents.lengths, agents.widths
         )
-        centre_radius, outline_radius = self._looks["world/agents"]
-        stream.log(
-            "world/agents",
-            rr.Points2D(
-                screen_xy(agents.positions),
-                colors=colors,
-                radii=centre_radius,
-                labels=pa.array(agents.track_ids.astype(str)),
-            ),
-            rr.LineStrips2D(padded_strips(outlines), colors=colors, radii=outline_radius),
+        lift = np.hypot(agents.lengths, agents.widths) / 2 + style.label_gap
+        anchors = agents.positions + np.stack([np.zeros(n), lift], axis=1)
+        paths: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        if history is not None:
+            observed = _float_array("history", history, (n, None, 2))
+            paths["history"] = (agents.track_ids, screen_xy(observed[:, None]))
+        if predictions is not None:
+            ids = predictions.track_ids
+            if not np.isin(ids, agents.track_ids).all():
+                strangers = sorted(set(ids.tolist()) - set(agents.track_ids.tolist()))
+                raise SimloopError(f"viz predictions: track ids {strangers} are not agents")
+            mean, ellipses = self._prediction_geometry(predictions)
+            paths["prediction"] = (ids, screen_xy(mean[:, None]))
+            paths["prediction/uncertainty"] = (ids, screen_xy(ellipses))
+            if predictions.cv is not None:
+                paths["cv"] = (ids, screen_xy(predictions.cv[:, None]))
+        self._agents.add_tick(
+            tick,
+            sim_time,
+            agents.track_ids,
+            agents.is_ego,
+            screen_xy(agents.positions),
+            screen_xy(outlines),
+            screen_xy(anchors),
+            paths,
         )
-        paths = (
-            np.zeros((0, 0, 2))
-            if history is None
-            else _float_array("history", history, (None, None, 2))
-        )
-        stream.log("world/history", self._strips("world/history", padded_strips(paths)))
-        mean, ellipses = self._prediction_geometry(predictions)
-        stream.log("world/predictions", self._strips("world/predictions", padded_strips(mean)))
-        stream.log(
-            "world/predictions/uncertainty",
-            self._strips("world/predictions/uncertainty", padded_strips(ellipses)),
-        )
+        if len(self._agents) >= self.config.batch_ticks:
+            self._send_agents()
         self._ticks_since_flush += 1
         if self._ticks_since_flush >= self.config.flush_every_ticks:
             self._ticks_since_flush = 0
-            stream.flush(timeout_sec=self.config.flush_timeout_s)
+            self._stream.flush(timeout_sec=self.config.flush_timeout_s)
 
-    def _prediction_geometry(
-        self, predictions: PredictionsFrame | None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Mean paths [m, Tf, 2] and 1-sigma ellipses [m * horizons, vertices + 1, 2], metres."""
+    def _send_agents(self) -> None:
+        """Send the held per-agent rows: the new entities' static columns, the transform that
+        follows the ego, and the ticks."""
+        static, ticks, follow = self._agents.take()
+        if static is not None:
+            rr.send_record_batch(static, recording=self._stream, index=None)
+        for batch in (follow, ticks):  # the ego's transform first: a live view never lags it
+            if batch is not None:
+                rr.send_record_batch(batch, recording=self._stream, index=["tick", "sim_time"])
+
+    def _prediction_geometry(self, predictions: PredictionsFrame) -> tuple[np.ndarray, np.ndarray]:
+        """Mean paths [m, Tf, 2] and 1-sigma ellipses [m, horizons, vertices + 1, 2], metres."""
         vertices = self.config.ellipse_vertices
-        if predictions is None:
-            return np.zeros((0, 0, 2)), np.zeros((0, vertices + 1, 2))
         frames = predictions.mean.shape[1]
         steps = np.rint(np.asarray(self.config.horizons_s) / FRAME_SECONDS).astype(int)
         index = np.unique(steps[(steps >= 1) & (steps <= frames)]) - 1
@@ -588,7 +645,7 @@ class RerunSink:
             predictions.rho[:, index],
             vertices,
         )
-        return predictions.mean, ellipses.reshape(-1, vertices + 1, 2)
+        return predictions.mean, ellipses
 
     @_guarded
     def log_ground_truth(
@@ -602,8 +659,7 @@ class RerunSink:
         ids = np.asarray(track_ids, dtype=np.int64)
         _check_shape("track_ids", ids, (None,))
         futures = _float_array("paths", paths, (len(ids), None, 2))
-        stream = self._at(tick_made, sim_time_made)
-        stream.log("world/ground_truth", self._strips("world/ground_truth", padded_strips(futures)))
+        self._agents.add_truth(tick_made, sim_time_made, ids, screen_xy(futures))
 
     @_guarded
     def log_scalars(self, tick: int, sim_time: float, values: Mapping[str, float]) -> None:
@@ -625,6 +681,7 @@ class RerunSink:
         """Flush and close the sink (the .rrd is complete afterwards); later calls are no-ops."""
         stream = self._stream
         assert stream is not None
+        self._send_agents()
         stream.flush(timeout_sec=self.config.flush_timeout_s)
         self._stream = None
         if self.config.keep_serving and self.mode == "serve":
@@ -652,34 +709,30 @@ class RerunSink:
         self.close()
 
 
-def _packed_colors(colors: Sequence[RGB]) -> np.ndarray:
-    """RGB colours as rerun's packed RGBA, uint32 [n]."""
-    return np.asarray(rr.components.ColorBatch(colors).as_arrow_array(), dtype=np.uint32)
-
-
-def _entity_looks(style: VizStyle) -> dict[str, tuple[pa.Array, pa.Array]]:
-    """Arrow colour and radius batches per entity, built once (world/agents: the two radii)."""
-    looks = {
-        "world/map": (style.map_color, style.map_radius),
-        "world/history": (style.history_color, style.path_radius),
-        "world/predictions": (style.prediction_color, style.path_radius),
-        "world/predictions/uncertainty": (style.uncertainty_color, style.outline_radius),
-        "world/ground_truth": (style.ground_truth_color, style.path_radius),
-    }
-    arrays = {
-        entity: (pa.array(_packed_colors([color]), type=pa.uint32()), _radius_array(radius))
-        for entity, (color, radius) in looks.items()
-    }
-    arrays["world/agents"] = (
-        _radius_array(style.centre_radius),
-        _radius_array(style.outline_radius),
+def _log_classes(stream: rr.RecordingStream, style: VizStyle) -> None:
+    """The annotation context at ``/`` (one name and colour per class id) and the legend: a
+    short labelled line per class, side by side."""
+    classes = style.classes()
+    stream.log(
+        "/",
+        rr.AnnotationContext(
+            [rr.AnnotationInfo(id=i, label=name, color=color) for i, name, color in classes]
+        ),
+        static=True,
     )
-    return arrays
-
-
-def _radius_array(radius: float) -> pa.Array:
-    """One radius (metres) as an arrow batch."""
-    return pa.array([radius], type=pa.float32())
+    stream.log(
+        "legend",
+        rr.LineStrips2D(
+            [
+                [(LEGEND_LINE[1] * item, 0.0), (LEGEND_LINE[1] * item + LEGEND_LINE[0], 0.0)]
+                for item in range(len(classes))
+            ],
+            class_ids=[i for i, _, _ in classes],
+            labels=[name for _, name, _ in classes],
+            radii=0.25,
+        ),
+        static=True,
+    )
 
 
 def _disconnect_quietly(stream: rr.RecordingStream) -> None:

@@ -71,18 +71,41 @@ def test_run_writes_metrics_report_and_a_valid_recording(tmp_path, capsys):
     assert "open the recording with" in printed and "recording.rrd" in printed
 
 
+AGENT_KINDS = ("history", "prediction", "prediction/uncertainty", "ground_truth")
+
+
+def _drawn(chunks) -> bool:
+    """Whether any temporal row of the chunks draws at least one line strip."""
+    return any(
+        strips
+        for chunk in chunks
+        if not chunk.is_static
+        for strips in chunk.to_record_batch()["LineStrips2D:strips"].to_pylist()
+    )
+
+
 def test_recording_holds_the_entity_contract(tmp_path):
     out = tmp_path / "run"
     assert run(out, "fake:lanes") == 0
-    paths = set(chunks_by_entity(str(out / "recording.rrd")))
-    for entity in (
-        "world/map",
-        "world/agents",
-        "world/history",
-        "world/predictions",
-        "world/ground_truth",
-    ):
+    chunks = chunks_by_entity(str(out / "recording.rrd"))
+    paths = set(chunks)
+    for entity in ("", "legend", "world/map"):  # "": the annotation context at /
         assert entity in paths
+    # one subtree per track id, with every path entity, and its constant-velocity path
+    ids = {p.split("/")[2] for p in paths if p.startswith("world/agents/")}
+    assert len(ids) > 3 and all(i.isdigit() for i in ids)
+    for i in ids:
+        for entity in (f"world/agents/{i}", f"world/cv/{i}"):
+            assert entity in paths
+        for kind in AGENT_KINDS:
+            assert f"world/agents/{i}/{kind}" in paths
+    # the one-entity layout is gone
+    for old in ("world/agents", "world/history", "world/predictions", "world/ground_truth"):
+        assert old not in paths
+    # and the entities hold data, not only empty placeholders
+    for kind in AGENT_KINDS:
+        assert any(_drawn(chunks[f"world/agents/{i}/{kind}"]) for i in ids), kind
+    assert any(_drawn(chunks[f"world/cv/{i}"]) for i in ids)
     for group in ("online_ade", "online_cv_ade", "holdout_ade", "holdout_cv_ade"):
         assert f"metrics/{group}/fake:lanes" in paths
 
@@ -180,13 +203,18 @@ def test_training_windows_never_hold_a_held_out_frame(tmp_path, monkeypatch, sec
     assert metrics["online"]["fake:lanes"]["windows"] == len(train_end)
 
 
-def _cv_errors(observed: np.ndarray, future: np.ndarray) -> np.ndarray:
-    """Independent constant velocity: per-step distances [..., Tf] of the extrapolated last
-    observed displacement of paths [..., To, 2] from the true future [..., Tf, 2]."""
+def _cv_guess(observed: np.ndarray, frames: int) -> np.ndarray:
+    """Independent constant velocity: the last observed displacement of paths [..., To, 2]
+    extrapolated over ``frames`` steps, [..., frames, 2]."""
     velocity = observed[..., -1, :] - observed[..., -2, :]
-    steps = np.arange(1, future.shape[-2] + 1)[:, None]
-    guess = observed[..., -1, None, :] + steps * velocity[..., None, :]
-    return np.linalg.norm(guess - future, axis=-1)
+    steps = np.arange(1, frames + 1)[:, None]
+    return observed[..., -1, None, :] + steps * velocity[..., None, :]
+
+
+def _cv_errors(observed: np.ndarray, future: np.ndarray) -> np.ndarray:
+    """Per-step distances [..., Tf] of the independent constant velocity of paths [..., To, 2]
+    from the true future [..., Tf, 2]."""
+    return np.linalg.norm(_cv_guess(observed, future.shape[-2]) - future, axis=-1)
 
 
 def test_cv_is_scored_on_the_same_agents_and_windows_as_the_model(tmp_path, monkeypatch):
@@ -195,7 +223,14 @@ def test_cv_is_scored_on_the_same_agents_and_windows_as_the_model(tmp_path, monk
     class RecordingSink(viz.RerunSink):
         def log_tick(self, tick, sim_time, agents, history=None, predictions=None):
             if predictions is not None:
-                made[tick] = (predictions.track_ids.copy(), history.copy(), predictions.mean)
+                # history: every agent's, in the order of agents; the predicted ones' picked
+                where = {int(t): i for i, t in enumerate(agents.track_ids)}
+                observed = history[[where[int(t)] for t in predictions.track_ids]]
+                # the CV paths the sink draws are the CV of the same observed windows
+                np.testing.assert_allclose(
+                    predictions.cv, _cv_guess(observed, predictions.cv.shape[1]), atol=1e-3
+                )
+                made[tick] = (predictions.track_ids.copy(), observed, predictions.mean)
             return super().log_tick(tick, sim_time, agents, history, predictions)
 
         def log_ground_truth(self, tick_made, sim_time_made, track_ids, paths):
@@ -261,17 +296,25 @@ def test_every_logged_agent_and_prediction_carries_its_own_track_id(tmp_path, mo
         np.testing.assert_allclose(agents.positions[:, 1], lane, atol=1e-6)
         assert agents.is_ego.sum() == 1
         assert agents.track_ids[agents.is_ego][0] == agents.track_ids.min()
+        # every agent's observed path, in the order of agents: it ends where the agent is and
+        # every frame it was seen lies on its lane
+        assert history.shape[0] == len(agents.track_ids)
+        np.testing.assert_allclose(history[:, -1], agents.positions, atol=1e-4)
+        seen = np.isfinite(history[:, :, 1])
+        np.testing.assert_allclose(
+            history[:, :, 1][seen], np.broadcast_to(lane[:, None], seen.shape)[seen]
+        )
         if predictions is None:
             continue
         predicted += len(predictions.track_ids)
         assert set(predictions.track_ids) <= set(agents.track_ids)
         where = {int(t): i for i, t in enumerate(agents.track_ids)}
         rows = [where[int(t)] for t in predictions.track_ids]
-        np.testing.assert_allclose(history[:, -1], agents.positions[rows], atol=1e-4)
+        assert np.isfinite(history[rows]).all()  # a predicted agent was seen throughout
         lanes = 3.5 * (predictions.track_ids % 3)
-        expected = np.broadcast_to(lanes[:, None], history.shape[:2])
-        np.testing.assert_allclose(history[:, :, 1], expected)
         np.testing.assert_allclose(predictions.mean[:, 0, 1], lanes, atol=0.5)
+        expected = np.broadcast_to(lanes[:, None], predictions.cv.shape[:2])
+        np.testing.assert_allclose(predictions.cv[:, :, 1], expected, atol=1e-4)
     assert predicted > 100
 
 
@@ -283,26 +326,41 @@ def test_a_crashing_simulator_is_restarted_and_counted(tmp_path):
     assert metrics["online"]["fake:lanes"]["sim_seconds"] == pytest.approx(15.0)
 
 
-def test_a_failing_sink_warns_once_and_the_run_goes_on(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(viz.rr.RecordingStream, "log", _raise_after(viz.rr.RecordingStream.log))
+@pytest.mark.parametrize(
+    ("owner", "name", "after"),
+    [
+        # the per-agent ticks go out in batches (15 sends in this run): the 8th fails
+        (viz.rr, "send_record_batch", 8),
+        # the map, scalars and events are logged at once (90 calls in this run): the 45th fails
+        (viz.rr.RecordingStream, "log", 45),
+    ],
+    ids=["batch", "log"],
+)
+def test_a_failing_sink_warns_once_and_the_run_goes_on(
+    tmp_path, monkeypatch, capsys, owner, name, after
+):
+    failing, calls = _raise_after(getattr(owner, name), after)
+    monkeypatch.setattr(owner, name, failing)
     out = tmp_path / "sink"
     assert run(out, "fake:lanes") == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["faults"]["sink_failures"] == 1
     assert metrics["online"]["fake:lanes"]["predictions"] > 50
     assert capsys.readouterr().err.count("warning") == 1
+    assert calls["n"] == after  # the sink went quiet after the fault
 
 
-def _raise_after(log, after: int = 200):
+def _raise_after(call, after: int):
+    """``call`` that raises a full disk on its ``after``-th call, and its call count."""
     state = {"n": 0}
 
-    def log_or_fail(self, *args, **kwargs):
+    def call_or_fail(*args, **kwargs):
         state["n"] += 1
         if state["n"] == after:
             raise OSError(28, "No space left on device")
-        return log(self, *args, **kwargs)
+        return call(*args, **kwargs)
 
-    return log_or_fail
+    return call_or_fail, state
 
 
 def test_ctrl_c_stops_cleanly_with_everything_written(tmp_path, monkeypatch):

@@ -447,17 +447,32 @@ def test_one_run_of_two_scenarios_by_value():
         assert agents.track_ids.tolist() == alive
         assert agents.is_ego.tolist() == [t == 0 for t in alive]
         np.testing.assert_allclose(agents.positions, [position(t, f) for t in alive])
+        # the sink sees the last 20 frames of every agent, in the order of the agents (track 3
+        # beyond perception too): NaN before the recording starts and before track 4's life
+        frames = np.arange(f - 19, f + 1)
+        seen = [
+            [position(t, g) if g >= 0 and present(t, g) else (math.nan, math.nan) for g in frames]
+            for t in alive
+        ]
+        np.testing.assert_allclose(history, seen, atol=1e-4)
         if f < 19:
-            assert predictions is None and history is None
+            assert predictions is None
             continue
         expected = [t for t in (0, 1, 2, 4) if t != 4 or LIFE_4[0] + 19 <= f < LIFE_4[1]]
         expected.sort(key=lambda t: math.dist(position(t, f), position(0, f)))
         assert predictions.track_ids.tolist() == expected, tick
-        frames = np.arange(f - 19, f + 1)
-        truth = [[position(t, g) for g in frames] for t in expected]
-        np.testing.assert_allclose(history, truth, atol=1e-4)
         np.testing.assert_allclose(predictions.sigma, 0.5)
         np.testing.assert_allclose(predictions.rho, 0.3)
+        # constant velocity from the last two observed frames: exact for tracks 0, 1 and 4, short
+        # of track 2 by ACCEL k (k + 1) along x; the model's mean is it moved OFFSET k sideways
+        future = np.array([[position(t, f + k) for k in K] for t in expected])
+        miss = np.array(
+            [[(ACCEL * k * (k + 1) if t == 2 else 0.0, 0.0) for k in K] for t in expected]
+        )
+        np.testing.assert_allclose(predictions.cv, future - miss, atol=1e-3)  # float32 obs
+        np.testing.assert_allclose(
+            predictions.mean, predictions.cv + np.stack([0 * K, OFFSET * K], -1), atol=1e-4
+        )
     assert result.online["script:a"].predictions == result.online["script:b"].predictions == 131
 
     # scoring: a prediction made at f is scored at f + 40 if that is still in the scenario
@@ -642,12 +657,16 @@ def test_loop_metrics_reports_what_the_run_measured():
 
 def test_at_most_max_agents_nearest_the_ego_are_predicted():
     engine, sink = run_loop(("script:a",), online={"max_agents": 2})
-    for tick, _, _, history, predictions in sink.ticks:
+    for tick, _, agents, history, predictions in sink.ticks:
+        # every agent's observed path goes to the sink, the unpredicted ones' too
+        assert history.shape == (len(agents.track_ids), 20, 2)
         if predictions is None:
             continue
         others = [t for t in (1, 2, 4) if t != 4 or LIFE_4[0] + 19 <= tick < LIFE_4[1]]
         nearest = min(others, key=lambda t: math.dist(position(t, tick), position(0, tick)))
-        assert predictions.track_ids.tolist() == [0, nearest] and history.shape == (2, 20, 2)
+        assert predictions.track_ids.tolist() == [0, nearest]
+        assert predictions.mean.shape == predictions.cv.shape == (2, 40, 2)
+        assert predictions.sigma.shape == (2, 40, 2) and predictions.rho.shape == (2, 40)
     assert all(len(obs) == 2 for obs in engine.learner.predicted)
     # two agents are enough for a window (min_agents)
     assert engine.learner.windows and all(len(p) == 2 for _, p, _ in engine.learner.windows)

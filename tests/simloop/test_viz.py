@@ -5,7 +5,6 @@ import subprocess
 import sys
 import textwrap
 import uuid
-from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -25,18 +24,16 @@ from simloop.viz import (
 )
 
 RERUN_CLI = Path(sys.executable).with_name("rerun")
-WORLD_PER_TICK = {
-    "world/agents",
-    "world/history",
-    "world/predictions",
-    "world/predictions/uncertainty",
-}
-CONTRACT = WORLD_PER_TICK | {
+AGENT_KINDS = ("", "/history", "/prediction", "/prediction/uncertainty", "/ground_truth")
+"""The entities of each agent below ``world/agents/<id>``; its CV path is ``world/cv/<id>``."""
+CONTRACT = {
     "world/map",
-    "world/ground_truth",
+    "legend",
     "events",
     "metrics/online_ade/sumo:merge",
     "metrics/loss",
+    *(f"world/agents/{track_id}{kind}" for track_id in (1, 2, 30) for kind in AGENT_KINDS),
+    *(f"world/cv/{track_id}" for track_id in (1, 2, 30)),
 }
 
 
@@ -59,7 +56,7 @@ def run_loop(sink, ticks=6, gt_tick=1, seed=0):
         agents, history, predictions = make_frames(rng)
         sink.log_tick(tick, tick * 0.1, agents, history, predictions)
         sink.log_scalars(tick, tick * 0.1, {"online_ade/sumo:merge": 1.0 + tick, "loss": 0.5})
-    sink.log_ground_truth(gt_tick, gt_tick * 0.1, np.arange(3), rng.normal(size=(3, 40, 2)))
+    sink.log_ground_truth(gt_tick, gt_tick * 0.1, np.arange(1, 4), rng.normal(size=(3, 40, 2)))
     sink.close()
 
 
@@ -103,52 +100,104 @@ def test_save_writes_a_verified_rrd_with_the_contract_entities_and_timelines(tmp
     assert not map_chunk.is_static
     assert map_chunk.to_record_batch()["scenario"].to_pylist() == [["sumo:merge"]]
     assert map_chunk.to_record_batch()["tick"].to_pylist() == [0]
-    for name in CONTRACT:
-        for chunk in chunks[name]:
+    for name in CONTRACT - {"legend"}:
+        temporal = [chunk for chunk in chunks[name] if not chunk.is_static]
+        assert temporal, name
+        for chunk in temporal:
             assert {"tick", "sim_time"} <= set(chunk.timeline_names), name
-    ticks = [t for c in chunks["world/agents"] for t in c.to_record_batch()["tick"].to_pylist()]
-    assert sorted(ticks) == list(range(6))
+    for track_id in (1, 30):  # every agent is on every tick
+        ticks = [
+            t
+            for c in chunks[f"world/agents/{track_id}"]
+            if not c.is_static
+            for t in c.to_record_batch()["tick"].to_pylist()
+        ]
+        assert sorted(ticks) == list(range(6))
 
 
 def test_ground_truth_is_logged_on_the_tick_its_prediction_was_made(tmp_path):
     sink = RerunSink(VizConfig(mode="save", out_dir=tmp_path))
     run_loop(sink, ticks=6, gt_tick=2)
-    (chunk,) = chunks_by_entity(sink.path)["world/ground_truth"]
-    batch = chunk.to_record_batch()
-    assert batch["tick"].to_pylist() == [2]
-    assert batch["sim_time"].cast("int64").to_pylist() == [200_000_000]
+    rows = [
+        row
+        for row in rows_by_entity(sink.path)["world/agents/2/ground_truth"]
+        if "tick" in row and row["LineStrips2D:strips"] is not None
+    ]
+    # an empty placeholder on every tick, and the truth (40 frames) on the tick made, 2
+    assert {row["tick"]: [len(s) for s in row["LineStrips2D:strips"]] for row in rows} == {
+        0: [],
+        1: [],
+        2: [40],
+        3: [],
+        4: [],
+        5: [],
+    }
+    (made,) = [row for row in rows if row["LineStrips2D:strips"]]
+    assert made["sim_time"].value == 200_000_000  # ns
 
 
-def test_one_log_call_per_entity_per_tick(tmp_path, log_calls):
-    sink = RerunSink(VizConfig(mode="save", out_dir=tmp_path))
+@pytest.fixture
+def sends(monkeypatch):
+    """Every rerun.send_record_batch call's (number of rows, entities, static?), in order."""
+    calls = []
+    original = rr.send_record_batch
+
+    def counting(batch, *args, **kwargs):
+        entities = {
+            f.metadata[b"rerun:entity_path"].decode()
+            for f in batch.schema
+            if f.metadata and b"rerun:entity_path" in f.metadata
+        }
+        calls.append((batch.num_rows, entities, kwargs.get("index", "auto") is None))
+        return original(batch, *args, **kwargs)
+
+    monkeypatch.setattr(rr, "send_record_batch", counting)
+    return calls
+
+
+def test_per_agent_entities_of_batch_ticks_ticks_go_out_in_one_send(tmp_path, log_calls, sends):
+    sink = RerunSink(VizConfig(mode="save", out_dir=tmp_path, batch_ticks=4))
     rng = np.random.default_rng(1)
+    frames = [make_frames(rng, n_agents=30) for _ in range(8)]
     for tick in range(3):
-        del log_calls[:]
-        sink.log_tick(tick, tick * 0.1, *make_frames(rng, n_agents=30))
-        assert Counter(log_calls) == Counter(WORLD_PER_TICK)
-    del log_calls[:]
-    sink.log_ground_truth(0, 0.0, np.arange(30), rng.normal(size=(30, 40, 2)))
-    assert log_calls == ["world/ground_truth"]
+        sink.log_tick(tick, tick * 0.1, *frames[tick])
+    assert sends == [] and not [c for c in log_calls if c.startswith("world")]
+    sink.log_tick(3, 0.3, *frames[3])  # the fourth tick sends the four
+    agents = {f"/world/agents/{i}" for i in range(1, 31)}
+    ((static_rows, static, is_static), follow, (rows, temporal, is_temporal_static)) = sends
+    assert (static_rows, is_static, rows, is_temporal_static) == (1, True, 4, False)
+    assert agents <= static and agents <= temporal and len(temporal) == 30 * 6
+    assert follow == (4, {"/world"}, False)  # the ego's transform goes out before the ticks
+    for tick in range(4, 8):
+        sink.log_tick(tick, tick * 0.1, *frames[tick])
+    assert [(n, is_static) for n, _, is_static in sends[3:]] == [(4, False)] * 2  # no new agents
+    sink.log_ground_truth(0, 0.0, np.arange(1, 31), rng.normal(size=(30, 40, 2)))
+    assert len(sends) == 5  # held until the next send
     sink.close()
+    assert [(n, is_static) for n, _, is_static in sends[5:]] == [(1, False)]  # tick 0's truth
+    assert not [c for c in log_calls if c.startswith("world")]
 
 
-def test_a_sink_that_fails_mid_run_warns_once_and_the_run_goes_on(tmp_path, monkeypatch, log_calls):
+def test_a_sink_that_fails_mid_run_warns_once_and_the_run_goes_on(
+    tmp_path, monkeypatch, log_calls, sends
+):
     warnings = []
-    sink = RerunSink(VizConfig(mode="save", out_dir=tmp_path), warn=warnings.append)
-    original = rr.RecordingStream.log
+    sink = RerunSink(VizConfig(mode="save", out_dir=tmp_path, batch_ticks=2), warn=warnings.append)
+    counting = rr.send_record_batch
 
-    def failing(self, *args, **kwargs):
-        if len(log_calls) > 10:
+    def failing(batch, *args, **kwargs):
+        counting(batch, *args, **kwargs)
+        if len(sends) > 3:
             raise OSError(28, "No space left on device")
-        return original(self, *args, **kwargs)
 
-    monkeypatch.setattr(rr.RecordingStream, "log", failing)
+    monkeypatch.setattr(rr, "send_record_batch", failing)
     run_loop(sink, ticks=8)
-    calls_when_failed = len(log_calls)
+    calls_when_failed = (len(log_calls), len(sends))
+    assert calls_when_failed[1] == 4
     run_loop(sink, ticks=3)
     assert sink.failures == 1 and not sink.enabled
-    assert len(warnings) == 1 and "No space left" in warnings[0]
-    assert len(log_calls) == calls_when_failed
+    assert len(warnings) == 1 and "No space left" in warnings[0] and "log_tick" in warnings[0]
+    assert (len(log_calls), len(sends)) == calls_when_failed
 
 
 DISK_FULL_SCRIPT = textwrap.dedent("""
@@ -194,7 +243,7 @@ def test_spawn_without_a_display_saves_instead_with_one_warning(tmp_path, monkey
     sink = RerunSink(VizConfig(mode="spawn", out_dir=tmp_path), warn=warnings.append)
     assert sink.mode == "save" and len(warnings) == 1
     run_loop(sink)
-    assert "world/agents" in chunks_by_entity(tmp_path / "recording.rrd")
+    assert "world/agents/1" in chunks_by_entity(tmp_path / "recording.rrd")
 
 
 def test_spawn_whose_viewer_fails_saves_instead_with_one_warning(tmp_path, monkeypatch):
@@ -259,6 +308,9 @@ def test_bad_input_raises_simloop_error_and_leaves_the_sink_on(tmp_path):
         sink.log_tick(0, 0.0, agents, np.zeros((3, 20, 3)))
     with pytest.raises(SimloopError, match="scalar name"):
         sink.log_scalars(0, 0.0, {"online_ade//merge": 1.0})
+    stranger = PredictionsFrame([2, 99], np.zeros((2, 40, 2)), np.ones((2, 40, 2)))
+    with pytest.raises(SimloopError, match=r"predictions: track ids \[99\] are not agents"):
+        sink.log_tick(0, 0.0, agents, None, stranger)
     assert sink.enabled and sink.failures == 0
     sink.close()
 
@@ -266,10 +318,6 @@ def test_bad_input_raises_simloop_error_and_leaves_the_sink_on(tmp_path):
 # --- Recording content: a hand-made two-tick run, saved and read back from the .rrd ----------
 
 NAN = np.nan
-# VizStyle's documented colours as rerun's packed RGBA (0xRRGGBBAA, alpha 255):
-# agent_color (69, 123, 157) = 0x45 0x7B 0x9D; ego_color (230, 57, 70) = 0xE6 0x39 0x46.
-AGENT_RGBA = 0x457B9DFF
-EGO_RGBA = 0xE63946FF
 
 # Tick 0: three agents, the ego (42) in the middle; 7 and 42 are predicted, 105 is not.
 TICK0_AGENTS = AgentsFrame(
@@ -301,6 +349,13 @@ TICK0_PREDICTIONS = PredictionsFrame(
         ]
     ),
     sigma=np.broadcast_to(np.stack([FRAME_K / 10, FRAME_K / 20], axis=-1), (2, 40, 2)),
+    # constant velocity: 7 at (k, k / 4), 42 at (10 + k / 10, 0)
+    cv=np.stack(
+        [
+            np.stack([FRAME_K, FRAME_K / 4], axis=-1),
+            np.stack([10.0 + FRAME_K / 10, np.zeros(40)], axis=-1),
+        ]
+    ),
 )
 # The actual futures of tick 0's predictions, learnt later; 42's third frame is not known.
 TICK0_GROUND_TRUTH = np.array(
@@ -373,6 +428,12 @@ def at_tick(recording, entity, tick):
     return row
 
 
+def static_of(recording, entity):
+    """The one static row (no timeline) of ``entity``."""
+    (row,) = [row for row in recording[entity] if "tick" not in row]
+    return row
+
+
 def world_xy(logged) -> np.ndarray:
     """Logged positions (y negated for Rerun's y-down view) back in world axes, float [k, 2]."""
     return np.array(logged, dtype=np.float64).reshape(-1, 2) * [1.0, -1.0] + 0.0
@@ -384,113 +445,181 @@ def strips_at(recording, entity, tick):
     return [world_xy(strip) for strip in strips]
 
 
-def test_each_agent_point_is_labelled_with_its_track_id(recording):
-    for tick, ids, positions in (
-        (0, ["7", "42", "105"], [[0.0, 0.0], [10.0, 0.0], [20.0, 5.0]]),
-        (1, ["105", "300", "42", "8"], [[20.0, 6.0], [30.0, -2.0], [11.0, 0.0], [-5.0, 3.5]]),
-    ):
-        row = at_tick(recording, "world/agents", tick)
-        assert row["Points2D:labels"] == ids
-        assert world_xy(row["Points2D:positions"]).tolist() == positions
+def test_each_agent_is_labelled_with_its_track_id_just_above_its_footprint(recording):
+    # the anchor is straight up (world +y) from the centre by half the diagonal + label_gap
+    # (0.8 m): 4 x 2 m agents by sqrt(20) / 2 + 0.8, the 4.5 x 1.8 m ego by sqrt(23.49) / 2 + 0.8
+    lift = {4.0: np.sqrt(20.0) / 2 + 0.8, 4.5: np.sqrt(23.49) / 2 + 0.8}
+    for tick, agents in ((0, TICK0_AGENTS), (1, TICK1_AGENTS)):
+        for track_id, (x, y), length in zip(
+            agents.track_ids, agents.positions, agents.lengths, strict=True
+        ):
+            entity = f"world/agents/{track_id}"
+            assert static_of(recording, entity)["Points2D:labels"] == [str(track_id)]
+            anchor = world_xy(at_tick(recording, entity, tick)["Points2D:positions"])
+            np.testing.assert_allclose(anchor, [[x, y + lift[length]]], atol=1e-5)
 
 
-def test_the_ego_has_its_own_colour_and_the_other_agents_share_the_agent_colour(recording):
-    for tick, ego_index, n in ((0, 1, 3), (1, 2, 4)):
-        row = at_tick(recording, "world/agents", tick)
-        for column in ("Points2D:colors", "LineStrips2D:colors"):  # centres and footprints
-            colors = row[column]
-            assert len(colors) == n, column
-            others = colors[:ego_index] + colors[ego_index + 1 :]
-            assert colors[ego_index] == EGO_RGBA and colors[ego_index] not in others, column
-            assert others == [AGENT_RGBA] * (n - 1), column
+def test_the_ego_is_of_the_ego_class_and_every_other_agent_of_the_agent_class(recording):
+    for tick, agents in ((0, TICK0_AGENTS), (1, TICK1_AGENTS)):
+        for track_id, is_ego in zip(agents.track_ids, agents.is_ego, strict=True):
+            row = at_tick(recording, f"world/agents/{track_id}", tick)
+            wanted = [1] if is_ego else [2]  # EGO, AGENT
+            assert row["Points2D:class_ids"] == wanted and row["LineStrips2D:class_ids"] == wanted
 
 
-# VizStyle's documented colour (packed 0xRRGGBBAA) and line radius (m) of each line entity:
-# map (150, 150, 150) 0.1; history (120, 160, 190) and predictions (244, 162, 97) 0.12;
-# uncertainty (244, 200, 140) 0.08; ground truth (42, 157, 143) 0.12.
-LINE_LOOKS = {
-    "world/map": (0x969696FF, 0.1),
-    "world/history": (0x78A0BEFF, 0.12),
-    "world/predictions": (0xF4A261FF, 0.12),
-    "world/predictions/uncertainty": (0xF4C88CFF, 0.08),
-    "world/ground_truth": (0x2A9D8FFF, 0.12),
+# VizStyle's documented colours as rerun's packed RGBA (0xRRGGBBAA, alpha 255), by class id.
+CLASS_LOOKS = {
+    1: ("ego", 0xE63946FF),  # (230, 57, 70)
+    2: ("agent", 0x457B9DFF),  # (69, 123, 157)
+    3: ("history", 0x78A0BEFF),  # (120, 160, 190)
+    4: ("prediction", 0xF4A261FF),  # (244, 162, 97)
+    5: ("1-sigma", 0xF4C88CFF),  # (244, 200, 140)
+    6: ("truth", 0x2A9D8FFF),  # (42, 157, 143)
+    7: ("CV", 0x9B59B6FF),  # (155, 89, 182)
+    8: ("map", 0x969696FF),  # (150, 150, 150)
+}
+# Class id and line radius (m) of each path entity: paths 0.12 m, ellipses 0.08 m.
+PATH_LOOKS = {
+    "history": (3, 0.12),
+    "prediction": (4, 0.12),
+    "prediction/uncertainty": (5, 0.08),
+    "ground_truth": (6, 0.12),
 }
 
 
-def test_each_line_entity_has_its_style_colour_and_radius(recording):
-    for entity, (rgba, radius) in LINE_LOOKS.items():
-        row = at_tick(recording, entity, 0)
-        assert row["LineStrips2D:colors"] == [rgba], entity
-        assert row["LineStrips2D:radii"] == [pytest.approx(radius)], entity
-    agents = at_tick(recording, "world/agents", 0)  # centres 0.4 m, footprint lines 0.08 m
-    assert agents["Points2D:radii"] == [pytest.approx(0.4)]
-    assert agents["LineStrips2D:radii"] == [pytest.approx(0.08)]
+def test_the_annotation_context_gives_each_class_its_style_colour_and_name(recording):
+    (context,) = static_of(recording, "")["AnnotationContext:context"]
+    found = {
+        c["class_id"]: (
+            c["class_description"]["info"]["label"],
+            c["class_description"]["info"]["color"],
+        )
+        for c in context
+    }
+    assert found == CLASS_LOOKS
+
+
+def test_each_path_entity_has_its_class_and_radius_and_no_class_label(recording):
+    for track_id in (7, 42, 105, 300, 8):
+        for kind, (class_id, radius) in PATH_LOOKS.items():
+            row = static_of(recording, f"world/agents/{track_id}/{kind}")
+            assert row["LineStrips2D:class_ids"] == [class_id], kind
+            assert row["LineStrips2D:radii"] == [pytest.approx(radius)], kind
+            assert row["LineStrips2D:show_labels"] == [False], kind
+        cv = static_of(recording, f"world/cv/{track_id}")
+        assert cv["LineStrips2D:class_ids"] == [7] and cv["LineStrips2D:show_labels"] == [False]
+        agent = static_of(recording, f"world/agents/{track_id}")
+        assert agent["LineStrips2D:radii"] == [pytest.approx(0.08)]
+        assert agent["LineStrips2D:show_labels"] == [False]  # the anchor carries the label
+    (legend,) = recording["legend"]
+    assert legend["LineStrips2D:class_ids"] == list(CLASS_LOOKS)
+    assert legend["LineStrips2D:labels"] == [name for name, _ in CLASS_LOOKS.values()]
+    assert at_tick(recording, "world/map", 0)["LineStrips2D:class_ids"] == [8]
 
 
 def test_agent_footprints_are_length_by_width_boxes_turned_by_the_heading(recording):
-    outlines = strips_at(recording, "world/agents", 0)
     # 7: 4 x 2 m, heading 0, at (0, 0); 42: 4.5 x 1.8 m, heading 0, at (10, 0);
     # 105: 4 x 2 m turned a quarter turn at (20, 5), so 2 m wide in x and 4 m long in y.
-    boxes = [([-2.0, -1.0], [2.0, 1.0]), ([7.75, -0.9], [12.25, 0.9]), ([19.0, 3.0], [21.0, 7.0])]
-    assert len(outlines) == 3
-    for outline, (low, high) in zip(outlines, boxes, strict=True):
+    boxes = {
+        7: ([-2.0, -1.0], [2.0, 1.0]),
+        42: ([7.75, -0.9], [12.25, 0.9]),
+        105: ([19.0, 3.0], [21.0, 7.0]),
+    }
+    for track_id, (low, high) in boxes.items():
+        (outline,) = strips_at(recording, f"world/agents/{track_id}", 0)
         assert len(outline) == 5  # a closed rectangle
         np.testing.assert_allclose(outline[0], outline[-1])
         np.testing.assert_allclose(outline.min(axis=0), low, atol=1e-5)
         np.testing.assert_allclose(outline.max(axis=0), high, atol=1e-5)
 
 
-def test_each_history_strip_holds_every_observed_frame_of_its_agent(recording):
-    # Observed (finite) frames per agent, from TICK0_HISTORY and TICK1_HISTORY.
-    assert [len(s) for s in strips_at(recording, "world/history", 0)] == [4, 3, 2]
-    assert [len(s) for s in strips_at(recording, "world/history", 1)] == [3, 1, 4, 2]
-    assert [s.tolist() for s in strips_at(recording, "world/history", 0)] == [
-        [[-3.0, 0.0], [-2.0, 0.0], [-1.0, 0.0], [0.0, 0.0]],
-        [[7.0, 0.0], [8.5, 0.0], [10.0, 0.0]],
-        [[20.0, 4.0], [20.0, 5.0]],
+def test_each_agent_history_holds_every_observed_frame_of_that_agent(recording):
+    # Observed (finite) frames, from TICK0_HISTORY and TICK1_HISTORY.
+    expected = {
+        0: {
+            7: [[-3.0, 0.0], [-2.0, 0.0], [-1.0, 0.0], [0.0, 0.0]],
+            42: [[7.0, 0.0], [8.5, 0.0], [10.0, 0.0]],
+            105: [[20.0, 4.0], [20.0, 5.0]],
+        },
+        1: {
+            105: [[20.0, 4.0], [20.0, 5.0], [20.0, 6.0]],
+            300: [[30.0, -2.0]],
+            42: [[7.0, 0.0], [8.5, 0.0], [10.0, 0.0], [11.0, 0.0]],
+            8: [[-5.0, 3.0], [-5.0, 3.5]],
+        },
+    }
+    for tick, paths in expected.items():
+        for track_id, path in paths.items():
+            strips = strips_at(recording, f"world/agents/{track_id}/history", tick)
+            assert [s.tolist() for s in strips] == [path], (tick, track_id)
+
+
+def test_each_predicted_agent_has_its_mean_path_and_the_others_an_empty_one(recording):
+    # Frame k of 1..40: track 7 at (k, 0), track 42 at (10, -k / 2); 105 is not predicted.
+    (seven,) = strips_at(recording, "world/agents/7/prediction", 0)
+    (ego,) = strips_at(recording, "world/agents/42/prediction", 0)
+    assert seven.tolist() == [[float(k), 0.0] for k in range(1, 41)]
+    assert ego.tolist() == [[10.0, -k / 2] for k in range(1, 41)]
+    assert strips_at(recording, "world/agents/105/prediction", 0) == []
+
+
+def test_each_predicted_agent_has_its_constant_velocity_path_beside_the_prediction(recording):
+    (seven,) = strips_at(recording, "world/cv/7", 0)
+    (ego,) = strips_at(recording, "world/cv/42", 0)
+    assert seven.tolist() == [[float(k), k / 4] for k in range(1, 41)]
+    np.testing.assert_allclose(ego, [[10.0 + k / 10, 0.0] for k in range(1, 41)], atol=1e-5)
+    assert strips_at(recording, "world/cv/105", 0) == []
+
+
+def test_ground_truth_is_the_known_actual_future_on_the_tick_made_and_empty_elsewhere(recording):
+    assert [s.tolist() for s in strips_at(recording, "world/agents/7/ground_truth", 0)] == [
+        [[1.0, 0.5], [2.0, 1.0], [3.0, 1.5]]
     ]
-
-
-def test_one_mean_path_per_predicted_agent_with_the_predicted_points(recording):
-    strips = strips_at(recording, "world/predictions", 0)
-    assert len(strips) == 2  # 7 and 42 are predicted; 105, also on the tick, is not
-    # Frame k of 1..40: track 7 at (k, 0), track 42 at (10, -k / 2).
-    assert strips[0].tolist() == [[float(k), 0.0] for k in range(1, 41)]
-    assert strips[1].tolist() == [[10.0, -k / 2] for k in range(1, 41)]
-
-
-def test_ground_truth_strips_are_the_known_actual_futures(recording):
-    strips = strips_at(recording, "world/ground_truth", 0)
-    assert [s.tolist() for s in strips] == [
-        [[1.0, 0.5], [2.0, 1.0], [3.0, 1.5]],
-        [[10.0, -0.5], [10.0, -1.0]],  # the unknown (NaN) third frame is left out
+    assert [s.tolist() for s in strips_at(recording, "world/agents/42/ground_truth", 0)] == [
+        [[10.0, -0.5], [10.0, -1.0]]  # the unknown (NaN) third frame is left out
     ]
+    assert strips_at(recording, "world/agents/105/ground_truth", 0) == []
+    assert strips_at(recording, "world/agents/42/ground_truth", 1) == []
 
 
 def test_uncertainty_ellipses_at_1_2_3_and_4_s_centred_on_the_mean_path(recording):
-    ellipses = strips_at(recording, "world/predictions/uncertainty", 0)
-    assert len(ellipses) == 4 * 2  # four horizons x two predicted agents
     # 1, 2, 3, 4 s are frames 10, 20, 30, 40: centres (10, 0) .. (40, 0) for track 7 and
     # (10, -5) .. (10, -20) for track 42; 1-sigma half axes (k / 10, k / 20) = (1, 0.5) .. (4, 2).
-    expected = sorted(
-        [((10.0 * h, 0.0), (1.0 * h, 0.5 * h)) for h in (1, 2, 3, 4)]
-        + [((10.0, -5.0 * h), (1.0 * h, 0.5 * h)) for h in (1, 2, 3, 4)]
-    )
-    found = sorted(
-        (
-            tuple(np.round((e.min(axis=0) + e.max(axis=0)) / 2, 4).tolist()),
-            tuple(np.round((e.max(axis=0) - e.min(axis=0)) / 2, 4).tolist()),
-        )
-        for e in ellipses
-    )
-    assert found == expected
-    for ellipse in ellipses:
-        np.testing.assert_allclose(ellipse[0], ellipse[-1], atol=1e-5)  # closed
+    for track_id, centre in ((7, lambda h: (10.0 * h, 0.0)), (42, lambda h: (10.0, -5.0 * h))):
+        ellipses = strips_at(recording, f"world/agents/{track_id}/prediction/uncertainty", 0)
+        found = [
+            (
+                tuple(np.round((e.min(axis=0) + e.max(axis=0)) / 2, 4).tolist()),
+                tuple(np.round((e.max(axis=0) - e.min(axis=0)) / 2, 4).tolist()),
+            )
+            for e in ellipses
+        ]
+        assert found == [(centre(h), (1.0 * h, 0.5 * h)) for h in (1, 2, 3, 4)]
+        for ellipse in ellipses:
+            np.testing.assert_allclose(ellipse[0], ellipse[-1], atol=1e-5)  # closed
 
 
-def test_a_tick_without_predictions_clears_the_previous_ones(recording):
-    assert strips_at(recording, "world/predictions", 1) == []
-    assert strips_at(recording, "world/predictions/uncertainty", 1) == []
+def test_a_tick_without_predictions_empties_the_previous_ones(recording):
+    for entity in ("world/agents/42/prediction", "world/agents/42/prediction/uncertainty"):
+        assert strips_at(recording, entity, 1) == []
+    assert strips_at(recording, "world/cv/42", 1) == []
+
+
+def test_world_moves_by_minus_the_ego_position_so_the_ego_view_follows_the_ego(recording):
+    # the ego, 42, is at (10, 0) on tick 0 and (11, 0) on tick 1: world y as logged is negated
+    shifts = {row["tick"]: row["Transform3D:translation"] for row in recording["world"]}
+    assert shifts == {0: [[-10.0, 0.0, 0.0]], 1: [[-11.0, 0.0, 0.0]]}
+
+
+def test_an_agent_that_leaves_is_cleared_and_one_that_comes_is_absent_before(recording):
+    # 7 is on tick 0 and not on tick 1: a recursive clear of its entity and of its CV path
+    for entity in ("world/agents/7", "world/cv/7"):
+        assert at_tick(recording, entity, 1)["Clear:is_recursive"] == [True]
+        assert at_tick(recording, entity, 1)["LineStrips2D:strips"] is None
+    assert "Clear:is_recursive" not in at_tick(recording, "world/agents/42", 1)  # 42 stays
+    # 300 comes on tick 1: nothing at all on tick 0 (null, not an empty list)
+    for kind in AGENT_KINDS:
+        assert at_tick(recording, f"world/agents/300{kind}", 0)["LineStrips2D:strips"] is None
 
 
 def test_metric_series_hold_the_logged_values_per_tick(recording):
@@ -520,14 +649,28 @@ def test_the_saved_blueprint_puts_the_world_map_beside_the_metric_series_with_cv
             one(f"{entity}/ViewContents", "ViewContents:query"),
         )
         for entity in blueprint
-        if entity.startswith("view/") and not entity.endswith("/ViewContents")
+        if entity.startswith("view/") and entity.count("/") == 1
     }
     (root_id,) = one("viewport", "ViewportBlueprint:root_container")
     root = f"container/{uuid.UUID(bytes=bytes(root_id))}"
     assert one(root, "ContainerBlueprint:container_kind") == [2]  # ContainerKind.Horizontal
     assert one(root, "ContainerBlueprint:col_shares") == [3.0, 2.0]  # the map gets 3/5
-    map_view, column = one(root, "ContainerBlueprint:contents")
+    left, column = one(root, "ContainerBlueprint:contents")
+    assert one(left, "ContainerBlueprint:container_kind") == [3]  # ContainerKind.Vertical
+    tabs, legend = one(left, "ContainerBlueprint:contents")
+    assert views[legend] == ("legend", "2D", "legend", ["$origin/**"])
+    assert one(tabs, "ContainerBlueprint:container_kind") == [1]  # ContainerKind.Tabs
+    assert (
+        one(tabs, "ContainerBlueprint:active_tab") == one(tabs, "ContainerBlueprint:contents")[:1]
+    )
+    ego_view, map_view = one(tabs, "ContainerBlueprint:contents")
+    assert views[ego_view] == ("around the ego", "2D", "/", ["+ /world/**"])
     assert views[map_view] == ("map", "2D", "world", ["$origin/**"])
+    for view in (ego_view, map_view):
+        (cv_hidden,) = blueprint[f"{view}/ViewContents/overrides/world/cv/visualizers"]
+        assert cv_hidden["EntityBehavior:visible"] == [False]  # CV paths off until clicked on
+    (bounds,) = blueprint[f"{ego_view}/VisualBounds2D"]
+    assert bounds["VisualBounds2D:range"] == [{"x_range": [-60.0, 60.0], "y_range": [-30.0, 30.0]}]
     assert one(column, "ContainerBlueprint:container_kind") == [3]  # ContainerKind.Vertical
     assert [views[v] for v in one(column, "ContainerBlueprint:contents")] == [
         (
@@ -583,7 +726,11 @@ def test_a_counter_clockwise_turn_stays_counter_clockwise_on_screen(tmp_path):
     sink = RerunSink(VizConfig(mode="save", out_dir=tmp_path))
     sink.log_tick(0, 0.0, agents, np.stack([path, path + 50.0]))
     sink.close()
-    (row,) = rows_by_entity(sink.path)["world/history"]
+    (row,) = [
+        row
+        for row in rows_by_entity(sink.path)[f"world/agents/{agents.track_ids[0]}/history"]
+        if "tick" in row
+    ]
     logged = np.array(row["LineStrips2D:strips"][0], dtype=np.float64).reshape(-1, 2)
     on_screen = logged * [1.0, -1.0]  # Rerun's 2-D view draws y down: what a person sees, y up
     assert _signed_area(path) > 0

@@ -40,14 +40,27 @@ ONE_AGENT = AgentsFrame(
 )
 
 
-def rows_of(path, entity):
-    """Every row of ``entity`` in the file's recording, as {column: value} dicts."""
+# Its footprint as logged: corners (+-2, +-1) m, y negated on screen.
+ONE_AGENT_OUTLINE = [[2.0, -1.0], [-2.0, -1.0], [-2.0, 1.0], [2.0, 1.0], [2.0, -1.0]]
+
+
+def rows_of(path, entity, static=None):
+    """Every row of ``entity`` in the file's recording, as {column: value} dicts; only the
+    static or only the temporal ones when ``static`` is True or False."""
     rows = []
     for chunk in RrdReader(path).stream():
+        if static is not None and chunk.is_static != static:
+            continue
         if chunk.entity_path.lstrip("/").replace("\\", "") == entity:
             columns = chunk.to_record_batch().to_pydict()
             rows += [{c: v[i] for c, v in columns.items()} for i in range(chunk.num_rows)]
     return rows
+
+
+def assert_holds_one_agent_tick(path):
+    """The file holds ONE_AGENT's footprint, logged at tick 0, as its one timed row."""
+    (row,) = rows_of(path, "world/agents/1", static=False)
+    assert row["tick"] == 0 and row["LineStrips2D:strips"] == [ONE_AGENT_OUTLINE]
 
 
 def has_manifest(path) -> bool:
@@ -120,7 +133,7 @@ def log_one_tick_and_close(sink):
 def assert_beside_file_holds_the_run(sink, directory):
     """The stream's .rrd twin: at ``directory``/recording.rrd, with the agents and a blueprint."""
     assert sink.path == directory / "recording.rrd"
-    assert len(rows_of(sink.path, "world/agents")) == 1
+    assert_holds_one_agent_tick(sink.path)
     assert len(RrdReader(sink.path).blueprints()) == 1
 
 
@@ -340,7 +353,7 @@ def test_an_unnamed_recording_carries_no_name(tmp_path):
 def test_save_without_footer_writes_no_manifest(tmp_path):
     sink = RerunSink(VizConfig(mode="save", out_dir=tmp_path, write_footer=False))
     log_one_tick_and_close(sink)
-    assert len(rows_of(sink.path, "world/agents")) == 1
+    assert_holds_one_agent_tick(sink.path)
     assert not has_manifest(sink.path)
 
 
@@ -411,65 +424,116 @@ def test_a_stream_that_cannot_be_made_leaves_rerun_exit_hook_alone(tmp_path, mon
     assert release_threads(before) == []
 
 
+def full_disk_in(monkeypatch, where, streams):
+    """Make the call that ``where`` (a sink method) ends in raise a full disk, recording the
+    stream it was made on: ``rr.send_record_batch`` for log_tick (whose ticks go out in
+    batches), ``RecordingStream.log`` for log_event (logged at once)."""
+
+    def full_disk(stream):
+        streams.append(stream)
+        raise OSError(28, "No space left on device")
+
+    def failing_send(batch, recording=None, **kwargs):
+        full_disk(recording)
+
+    def failing_log(self, *args, **kwargs):
+        full_disk(self)
+
+    if where == "log_tick":
+        monkeypatch.setattr(rr, "send_record_batch", failing_send)
+        monkeypatch.setattr(rr.RecordingStream, "log", lambda self, *a, **k: streams.append(self))
+    else:
+        monkeypatch.setattr(rr.RecordingStream, "log", failing_log)
+        monkeypatch.setattr(rr, "send_record_batch", lambda *a, **k: streams.append(a))
+
+
+@pytest.mark.parametrize("where", ["log_tick", "log_event"])
 def test_a_fault_mid_run_lets_the_stream_go_on_a_daemon_thread_without_blocking(
-    tmp_path, monkeypatch, release_thread
+    tmp_path, monkeypatch, release_thread, where
 ):
     go, released = release_thread
     warnings = []
-    sink = RerunSink(VizConfig(mode="save", out_dir=tmp_path), warn=warnings.append)
+    # batch_ticks 1: each log_tick sends its tick at once
+    config = VizConfig(mode="save", out_dir=tmp_path, batch_ticks=1)
+    sink = RerunSink(config, warn=warnings.append)
     streams = []
-
-    def full_disk(self, *args, **kwargs):
-        streams.append(self)
-        raise OSError(28, "No space left on device")
-
-    monkeypatch.setattr(rr.RecordingStream, "log", full_disk)
+    full_disk_in(monkeypatch, where, streams)
     before = threading.enumerate()
-    sink.log_tick(3, 0.3, ONE_AGENT)  # returns while the disconnect still hangs
+    if where == "log_tick":  # returns while the disconnect still hangs
+        sink.log_tick(3, 0.3, ONE_AGENT)
+    else:
+        sink.log_event(3, 0.3, "scenario merge")
     assert warnings == [
-        "rerun sink (save) off after OSError in log_tick: [Errno 28] No space left on device; "
+        f"rerun sink (save) off after OSError in {where}: [Errno 28] No space left on device; "
         "the run goes on without visualisation"
     ]
     (thread,) = release_threads(before)
     assert thread.daemon and thread.is_alive() and released == ["exit hook off"]
     go.set()
     thread.join(10)
+    assert isinstance(streams[0], rr.RecordingStream)
     assert released == ["exit hook off", streams[0]]
+    # quiet from then on: nothing is logged or sent
     sink.log_tick(4, 0.4, ONE_AGENT)
     sink.log_event(4, 0.4, "scenario merge")
+    sink.log_scalars(4, 0.4, {"loss": 1.0})
     sink.close()
     assert len(streams) == 1 and sink.failures == 1 and len(warnings) == 1
+
+
+def test_a_fault_in_the_batch_sent_at_close_is_counted_and_warned_once(tmp_path, monkeypatch):
+    monkeypatch.setattr(rr, "unregister_shutdown", lambda: None)
+    warnings = []
+    sink = RerunSink(VizConfig(mode="save", out_dir=tmp_path), warn=warnings.append)
+    streams = []
+    full_disk_in(monkeypatch, "log_tick", streams)
+    sink.log_tick(0, 0.0, ONE_AGENT)  # held: fewer than batch_ticks (20) ticks
+    assert streams == [] and sink.enabled
+    sink.close()
+    assert len(streams) == 1 and sink.failures == 1 and not sink.enabled
+    assert warnings == [
+        "rerun sink (save) off after OSError in close: [Errno 28] No space left on device; "
+        "the run goes on without visualisation"
+    ]
 
 
 def test_a_second_fault_while_letting_the_stream_go_is_swallowed(tmp_path, monkeypatch):
     hooked = []
     monkeypatch.setattr(threading, "excepthook", hooked.append)
     monkeypatch.setattr(rr, "unregister_shutdown", lambda: None)
-    sink = RerunSink(VizConfig(mode="save", out_dir=tmp_path), warn=lambda message: None)
+    config = VizConfig(mode="save", out_dir=tmp_path, batch_ticks=1)
+    sink = RerunSink(config, warn=lambda message: None)
 
-    def hung_writer(self, *args, **kwargs):
+    def hung_writer(*args, **kwargs):
         raise OSError(5, "Input/output error")
 
-    monkeypatch.setattr(rr.RecordingStream, "log", hung_writer)
+    monkeypatch.setattr(rr, "send_record_batch", hung_writer)
     monkeypatch.setattr(rr.RecordingStream, "disconnect", hung_writer)
     before = threading.enumerate()
-    sink.log_tick(0, 0.0, ONE_AGENT)
-    for thread in release_threads(before):  # it may be done already
+    sink.log_tick(0, 0.0, ONE_AGENT)  # batch_ticks 1: sent, and failing, at once
+    threads = release_threads(before)
+    for thread in threads:  # it may be done already
         thread.join(10)
-    assert hooked == [] and sink.failures == 1
+    assert hooked == [] and sink.failures == 1 and not sink.enabled
 
 
 @pytest.fixture
 def log_calls(monkeypatch):
-    """Every RecordingStream.log call's entity path."""
+    """Every RecordingStream.log call's entity path, and "send_record_batch" for each batch
+    sent (the per-agent ticks)."""
     calls = []
-    original = rr.RecordingStream.log
+    original, send = rr.RecordingStream.log, rr.send_record_batch
 
     def counting(self, entity_path, *args, **kwargs):
         calls.append(entity_path)
         return original(self, entity_path, *args, **kwargs)
 
+    def counting_send(*args, **kwargs):
+        calls.append("send_record_batch")
+        return send(*args, **kwargs)
+
     monkeypatch.setattr(rr.RecordingStream, "log", counting)
+    monkeypatch.setattr(rr, "send_record_batch", counting_send)
     return calls
 
 
@@ -491,6 +555,7 @@ def test_out_dir_given_as_text_becomes_a_path():
         ({"horizons_s": (1.0, 0.0)}, "viz horizons_s (1.0, 0.0): want positive seconds"),
         ({"horizons_s": (-1.0, 2.0)}, "viz horizons_s (-1.0, 2.0): want positive seconds"),
         ({"ellipse_vertices": 2}, "viz ellipse_vertices 2: want at least 3"),
+        ({"batch_ticks": 0}, "viz batch_ticks 0: want >= 1"),
         ({"flush_every_ticks": 0}, "viz flush_every_ticks 0: want >= 1"),
         ({"flush_timeout_s": 0.0}, "viz flush_timeout_s 0.0: want positive"),
         ({"flush_timeout_s": float("nan")}, "viz flush_timeout_s nan: want positive"),
@@ -508,6 +573,7 @@ def test_the_limits_of_the_config_are_accepted():
         web_port=65535,
         horizons_s=(0.1,),
         ellipse_vertices=3,
+        batch_ticks=1,
         flush_every_ticks=1,
         flush_timeout_s=0.5,
     )
@@ -577,6 +643,7 @@ def predictions(**changes):
         ({"mean": np.zeros((3, 5, 2))}, "PredictionsFrame.mean: shape (3, 5, 2), want [2, *, 2]"),
         ({"sigma": np.ones((2, 4, 2))}, "PredictionsFrame.sigma: shape (2, 4, 2), want [2, 5, 2]"),
         ({"rho": np.zeros((2, 4))}, "PredictionsFrame.rho: shape (2, 4), want [2, 5]"),
+        ({"cv": np.zeros((2, 4, 2))}, "PredictionsFrame.cv: shape (2, 4, 2), want [2, 5, 2]"),
     ],
 )
 def test_a_bad_predictions_frame_names_the_field_its_shape_and_the_wanted_one(changes, message):
@@ -655,7 +722,7 @@ def test_uncertainty_ellipses_sit_at_the_horizons_that_the_prediction_reaches(tm
     )
     sink.close()
     assert sink.failures == 0
-    (row,) = rows_of(sink.path, "world/predictions/uncertainty")
+    (row,) = rows_of(sink.path, "world/agents/1/prediction/uncertainty", static=False)
     logged = [np.array(s, dtype=np.float64) * [1.0, -1.0] for s in row["LineStrips2D:strips"]]
     # Around centre (c, 0): (c + 2, 0), (c, 1), (c - 2, 0), (c, -1), back to (c + 2, 0).
     for ellipse, c in zip(logged, (1.0, 10.0, 25.0), strict=True):
