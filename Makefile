@@ -1,10 +1,11 @@
 # make demo: set up .venv and run the main job.  make test: set up .venv and run the tests.
+# make screenshot: docs/demo.png, the demo's recording in Rerun's web viewer (needs Chromium).
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export SDL_VIDEODRIVER := dummy
 
-.PHONY: demo test bench mutants pretrained lint clean
+.PHONY: demo test screenshot bench mutants pretrained lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -18,6 +19,13 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest tests
+
+runs/demo/recording.rrd: | $(STAMP)
+	@echo "no runs/demo/recording.rrd yet: running the demo first"
+	$(VENV)/bin/simloop demo --out runs/demo
+
+screenshot: $(STAMP) runs/demo/recording.rrd
+	$(PY) -m tests.simloop.browser runs/demo/recording.rrd docs/demo.png
 
 bench: $(STAMP)
 	for name in generate train gem divergence loop rerun accuracy; do $(PY) -m bench $$name --json; done

@@ -195,8 +195,8 @@ class AgentColumns:
 
     def _temporal_batch(self) -> pa.RecordBatch | None:
         """One row per held tick (and per earlier tick whose truth came late)."""
-        if not self._ticks and not self._late_truth:
-            return None
+        if not any(len(t.ids) or len(t.departed) for t in self._ticks) and not self._late_truth:
+            return None  # no entity has a row: nothing to send (Rerun refuses index-only batches)
         times = {tick: sim_time for tick, sim_time, _, _ in self._late_truth} | {
             t.tick: t.sim_time for t in self._ticks
         }

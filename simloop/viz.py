@@ -94,7 +94,7 @@ class VizStyle:
     path_radius: float = 0.12
     outline_radius: float = 0.08
     anchor_radius: float = 0.05
-    label_gap: float = 0.8
+    label_gap: float = 2.0
     """Label anchor: this far beyond the agent's bounding circle, straight up on screen."""
 
     def classes(self) -> tuple[tuple[int, str, RGB], ...]:

@@ -447,8 +447,8 @@ def strips_at(recording, entity, tick):
 
 def test_each_agent_is_labelled_with_its_track_id_just_above_its_footprint(recording):
     # the anchor is straight up (world +y) from the centre by half the diagonal + label_gap
-    # (0.8 m): 4 x 2 m agents by sqrt(20) / 2 + 0.8, the 4.5 x 1.8 m ego by sqrt(23.49) / 2 + 0.8
-    lift = {4.0: np.sqrt(20.0) / 2 + 0.8, 4.5: np.sqrt(23.49) / 2 + 0.8}
+    # (2 m): 4 x 2 m agents by sqrt(20) / 2 + 2, the 4.5 x 1.8 m ego by sqrt(23.49) / 2 + 2
+    lift = {4.0: np.sqrt(20.0) / 2 + 2.0, 4.5: np.sqrt(23.49) / 2 + 2.0}
     for tick, agents in ((0, TICK0_AGENTS), (1, TICK1_AGENTS)):
         for track_id, (x, y), length in zip(
             agents.track_ids, agents.positions, agents.lengths, strict=True
@@ -735,3 +735,21 @@ def test_a_counter_clockwise_turn_stays_counter_clockwise_on_screen(tmp_path):
     on_screen = logged * [1.0, -1.0]  # Rerun's 2-D view draws y down: what a person sees, y up
     assert _signed_area(path) > 0
     assert _signed_area(on_screen) == pytest.approx(_signed_area(path), rel=1e-5)
+
+
+def test_ticks_without_agents_send_nothing_and_leave_the_sink_on(tmp_path, sends):
+    nobody = AgentsFrame([], np.zeros((0, 2)), [], [], [], [])
+    sink = RerunSink(VizConfig(mode="save", out_dir=tmp_path, batch_ticks=2))
+    sink.log_tick(0, 0.0, nobody)
+    sink.log_tick(1, 0.1, nobody)
+    assert sends == [] and sink.enabled
+    agents, history, _ = make_frames(np.random.default_rng(0), n_agents=2)
+    sink.log_tick(2, 0.2, agents, history)
+    sink.log_tick(3, 0.3, nobody)  # both leave: cleared on tick 3
+    sink.close()
+    assert sink.enabled is False and sink.failures == 0
+    rows = rows_by_entity(sink.path)["world/agents/1"]
+    assert {row["tick"]: row.get("Clear:is_recursive") for row in rows if "tick" in row} == {
+        2: None,
+        3: [True],
+    }
