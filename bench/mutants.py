@@ -45,6 +45,7 @@ MODULES: dict[str, tuple[str, ...]] = {
     # loop's score is a lower bound
     "simloop/loop.py": ("tests/simloop/test_loop_core.py",),
     "simloop/viz.py": ("tests/simloop/test_viz.py", "tests/simloop/test_viz_sink.py"),
+    "simloop/agent_columns.py": ("tests/simloop/test_viz.py", "tests/simloop/test_viz_sink.py"),
 }
 """Each mutated module and the test files that cover it."""
 KILLED = ("killed", "timeout", "caught by type check", "segfault")

@@ -393,7 +393,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("recording", type=Path, help="the .rrd to show")
     parser.add_argument("out", type=Path, help="where the PNG goes")
-    parser.add_argument("--timeout", type=float, default=300.0, help="seconds to wait (300)")
+    parser.add_argument(
+        "--timeout",
+        type=float,
+        default=900.0,
+        help="seconds to wait (900: the demo's 1,500 ticks take about 6 minutes to load)",
+    )
     parser.add_argument(
         "--min-pixels",
         type=int,
@@ -403,22 +408,30 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     if not args.recording.is_file():
-        print(f"no recording at {args.recording} (make demo writes runs/demo/recording.rrd)")
+        print(
+            f"no recording at {args.recording} (make demo writes runs/demo/recording.rrd)",
+            file=sys.stderr,
+        )
         return 2
     if find_chromium() is None:
-        print(INSTALL_HINT)
+        print(INSTALL_HINT, file=sys.stderr)
         return 2
     started_at = time.monotonic()
     png, shown = capture(
         args.recording, lambda png: entities_shown(png, args.min_pixels), args.timeout
     )
+    seconds = time.monotonic() - started_at
+    if not shown:
+        print(
+            f"{args.recording}: the viewer did not show the ego and its predictions steadily "
+            f"within --timeout {args.timeout:.0f} s (map view pixels {entity_pixels(png)}); "
+            f"{args.out} left as it was",
+            file=sys.stderr,
+        )
+        return 1
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_bytes(png)
-    seconds = time.monotonic() - started_at
     print(f"wrote {args.out} after {seconds:.0f} s; map view pixels {entity_pixels(png)}")
-    if not shown:
-        print(f"the viewer did not show the recording's entities within {args.timeout:.0f} s")
-        return 1
     return 0
 
 
