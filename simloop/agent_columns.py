@@ -83,10 +83,6 @@ def _field(entity: str, archetype: str, component: str, type_name: str, arrow: p
     )
 
 
-def _strips_field(entity: str, component: str = "strips") -> pa.Field:
-    return _field(entity, "LineStrips2D", component, "LineStrip2D", _STRIPS)
-
-
 @dataclass(eq=False)
 class _Tick:
     """What one tick draws: ``ids`` live agents; per kind the ids it has data for and their
@@ -306,9 +302,8 @@ class _Batch:
         self.add("sim_time", pa.array(nanos, type=pa.duration("ns")))
 
     def add(self, timeline: str, array: pa.Array) -> None:
-        """An index column: the rows' times on ``timeline``."""
-        metadata = {"rerun:kind": "index", "rerun:index_name": timeline}
-        self.fields.append(pa.field(timeline, array.type, metadata=metadata))
+        """An index column: the rows' times on ``timeline`` (the sender names it an index)."""
+        self.fields.append(pa.field(timeline, array.type))
         self.arrays.append(array)
 
     def component(
