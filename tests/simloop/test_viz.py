@@ -633,7 +633,7 @@ def test_metric_series_hold_the_logged_values_per_tick(recording):
 
 
 def test_the_saved_blueprint_puts_the_world_map_beside_the_metric_series_with_cv_baselines(
-    recorded,
+    recorded, tmp_path
 ):
     _, blueprint = recorded
 
@@ -659,6 +659,20 @@ def test_the_saved_blueprint_puts_the_world_map_beside_the_metric_series_with_cv
     assert one(left, "ContainerBlueprint:container_kind") == [3]  # ContainerKind.Vertical
     tabs, legend = one(left, "ContainerBlueprint:contents")
     assert views[legend] == ("legend", "2D", "legend", ["$origin/**"])
+    assert one(left, "ContainerBlueprint:row_shares") == [9.0, 1.0]  # the legend a thin strip
+    (legend_bounds,) = blueprint[f"{legend}/VisualBounds2D"]
+    (frame,) = legend_bounds["VisualBounds2D:range"]
+    (drawn,) = recorded[0]["legend"]
+    (legend_chunk,) = chunks_by_entity(tmp_path / "recording.rrd")["legend"]
+    assert legend_chunk.is_static  # shown at every tick
+    lines = [np.array(strip) for strip in drawn["LineStrips2D:strips"]]
+    assert drawn["LineStrips2D:radii"] == [pytest.approx(0.25)]
+    for line in lines:  # every line horizontal, 4 m long, inside the legend view's bounds
+        assert line[0][1] == line[1][1] == 0.0 and line[1][0] - line[0][0] == 4.0
+        assert frame["x_range"][0] < line[0][0] and line[1][0] < frame["x_range"][1]
+        assert frame["y_range"][0] < line[0][1] - 0.25 and line[0][1] + 0.25 < frame["y_range"][1]
+    starts = [line[0][0] for line in lines]
+    assert starts == sorted(starts) and np.diff(starts).min() == 10.0  # side by side, apart
     assert one(tabs, "ContainerBlueprint:container_kind") == [1]  # ContainerKind.Tabs
     assert (
         one(tabs, "ContainerBlueprint:active_tab") == one(tabs, "ContainerBlueprint:contents")[:1]
