@@ -329,10 +329,8 @@ class _Batch:
 
 def _singles(values: pa.Array, present: np.ndarray, list_type: pa.DataType) -> pa.Array:
     """A list array over the grid: one value (in order) where ``present``, null elsewhere."""
-    offsets = np.zeros(len(present) + 1, dtype=np.int32)
-    np.cumsum(present, out=offsets[1:])
     return pa.ListArray.from_arrays(
-        pa.array(offsets), values, type=list_type, mask=pa.array(~present)
+        pa.array(list_offsets(present)), values, type=list_type, mask=pa.array(~present)
     )
 
 
