@@ -128,28 +128,6 @@ def over(value: float | None, baseline: float | None) -> float | None:
     return round(value / baseline, 4)
 
 
-def spearman(x: Sequence[float], y: Sequence[float]) -> float | None:
-    """Spearman's rank correlation (ties share their mean rank); None below 2 values or when
-    either side is constant."""
-    if len(x) != len(y) or len(x) < 2:
-        return None
-    rx, ry = _ranks(x), _ranks(y)
-    if rx.std() == 0 or ry.std() == 0:
-        return None
-    return round(float(np.corrcoef(rx, ry)[0, 1]), 4)
-
-
-def _ranks(values: Sequence[float]) -> np.ndarray:
-    """0-based ranks of ``values``, tied values sharing their mean rank."""
-    data = np.asarray(values, dtype=float)
-    ranks = np.empty(len(data))
-    ranks[np.argsort(data, kind="stable")] = np.arange(len(data))
-    for value in np.unique(data):
-        tied = data == value
-        ranks[tied] = ranks[tied].mean()
-    return ranks
-
-
 def online_figures(metrics: Mapping) -> dict:
     """Per scenario online and final held-out ADE against CV, per segment memory, weighted
     CKLD and fallback, and the wall time of one online run's metrics."""
@@ -217,7 +195,7 @@ def offline_figures(metrics: Mapping) -> dict:
                 "weighted_ckld": weighted,
                 "allocation": allocation,
                 "divergence_fallback": metrics["divergence_fallback"][c],
-                "spearman": spearman(allocation, weighted) if ranked else None,
+                "spearman": report.spearman(allocation, weighted) if ranked else None,
                 "largest_weighted_ckld_gets_most_memory": (
                     allocation[int(np.argmax(weighted))] == max(allocation) if ranked else None
                 ),

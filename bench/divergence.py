@@ -1,33 +1,68 @@
-"""Benchmark: weighted CKLD between two synthetic scenarios of 6,000 windows each, MDNs included.
+"""Benchmark: is the weighted CKLD calibrated, and how fast is it? (``python -m bench divergence``)
 
-Every complete agent of a window is a divergence case (up to 8 here, 4.5 on average), so each
-scenario holds about 27,000 cases and is subsampled to ``DivergenceConfig.max_cases``: the
-figure is the cost of one weighted CKLD at the default cap.
+Each figure is measured in the same run, on scenarios the real sources generate (through the
+sample cache, so a second run skips the simulators), at the default DivergenceConfig (3 repeats,
+early stopping) unless it says otherwise; every CKLD is the mean over the repeats:
 
-Run ``python -m bench divergence`` (or ``python bench/divergence.py`` for JSON); ``measure()``
-returns the figures as a dict.
-The two scenarios are kinematic traffic of different character: a fast, nearly straight
-multi-lane road and a slow, curving one (roundabout-like), each vehicle driving at constant
-acceleration and yaw rate with a little noise, neighbours in adjacent lanes.
+- ``noise_floor``: the shift family's first variant from two stream seeds: their weighted CKLD
+  and interval, whether that interval overlaps the one of the last variant's two seeds (another
+  pair without a shift), and whether it lies below every pair with a real shift;
+- ``shift_spearman``: ``sumo:merge`` at 5 speed limits (``SHIFT_VALUES``): Spearman's rank
+  correlation of each variant's weighted CKLD to the first (as the current scenario) with the
+  speed shift (target >= 0.9);
+- ``source_vs_source_ok``: highway-env's merge against SUMO's roundabout is more divergent than
+  two highway-env merges of different seeds (their intervals apart);
+- ``mc_convergence``: the largest relative change of a weighted CKLD of the 4-scenario matrix
+  when the Monte-Carlo draws are doubled (target <= 5 %);
+- ``forgetting_spearman``: the paper's Experiment I on the shift family: vanilla training on the
+  first variant then variant j; Spearman's correlation of the first variant's ADE increase with
+  the weighted CKLD of the pair, over the 4 pairs (target >= 0.8);
+- ``matrix4_seconds``: the CKLD matrix of 4 scenarios (highway-env merge and roundabout, SUMO
+  roundabout and intersection) at 7,000 cases each, all repeats (target <= 120 s), and
+  ``pair6k_seconds``: one weighted CKLD of two synthetic kinematic scenarios of 6,000 windows
+  at 6,000 cases each, MDNs included (66 s before the batched fit; target <= 30 s).
+
+``measure()`` returns the figures as a dict; ``--part`` runs one of them.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
+import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from dgsm.divergence import (
-    DivergenceConfig,
-    build_cases,
-    fit_scenario,
-    weighted_ckld,
-)
+from dgsm import divergence as div
+from dgsm.trainer import ScenarioData, TrainConfig
+from simloop import cli, report
+from simloop.learn import divergence_between, learner_stream, train_stream
+
+SAMPLES = 2000
+"""Windows per generated scenario: about 1,400 for training, well over 7,000 cases."""
+STRIDE = 5
+"""Frames between windows (0.5 s): 2,000 windows span 17 simulated minutes, not 3.5."""
+MATRIX_SPECS = ("highway:merge", "highway:roundabout", "sumo:roundabout", "sumo:intersection")
+MATRIX_CASES = 7000
+PAIR_CASES = 6000
+SHIFT_SPEC = "sumo:merge"
+SHIFT_PARAMETER = "speed"
+SHIFT_VALUES = (22.0, 25.0, 28.0, 31.0, 34.0)
+"""Speed limits (m/s) of the shift family, the first one the reference."""
+FORGETTING_EPOCHS = 4
+"""Epochs per scenario of Experiment I's vanilla runs (the paper's 250 would take hours here)."""
+TARGETS = {
+    "shift_spearman": 0.9,
+    "mc_convergence": 0.05,
+    "forgetting_spearman": 0.8,
+    "matrix4_seconds": 120.0,
+    "pair6k_seconds": 30.0,
+}
+PARTS = ("pair", "matrix", "shift", "sources")
 
 
 @dataclass(frozen=True)
@@ -54,7 +89,9 @@ ROUNDABOUT = SyntheticTraffic(
 def synthetic_windows(
     traffic: SyntheticTraffic, n_scenes: int, frames: int, seed: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Positions [S, A, frames, 2] float32 (metres) and agent mask [S, A], agent 0 in the middle."""
+    """Positions [S, A, frames, 2] float32 (metres) and agent mask [S, A], agent 0 in the middle:
+    each vehicle at constant acceleration and yaw rate with a little noise, neighbours in
+    adjacent lanes."""
     rng = np.random.default_rng(seed)
     shape = (n_scenes, traffic.n_agents)
     lane = rng.choice(np.asarray(traffic.headings), (n_scenes, 1))
@@ -80,47 +117,182 @@ def synthetic_windows(
     return positions.astype(np.float32), mask
 
 
-def measure(n_windows: int = 6000, seed: int = 0, config: DivergenceConfig | None = None) -> dict:
-    """Wall seconds for one weighted CKLD (both MDNs trained), its parts, settings and value.
+def scenarios(specs: list[str], seed: int, samples: int = SAMPLES) -> list[ScenarioData]:
+    """The learner's scenarios of a stream of ``specs`` at stream seed ``seed`` (cached)."""
+    args = cli.build_parser().parse_args(
+        ["divergence", "--stream", ",".join(specs), "--seed", str(seed)]
+        + ["--samples", str(samples), "--stride", str(STRIDE), "--quiet"]
+    )
+    return learner_stream(cli._stream_parts(args))
 
-    ``n_cases`` are the cases each scenario's MDN is fitted on (after the ``max_cases`` cap).
 
-    The machine is shared: ``load_average`` (1 min, at the start) and ``torch_threads`` say
-    under what conditions the seconds were measured.
-    """
-    config = config or DivergenceConfig()
+def _named(data: ScenarioData, name: str) -> ScenarioData:
+    return replace(data, name=name)
+
+
+def pair_seconds(config: div.DivergenceConfig, n_windows: int = 6000, seed: int = 0) -> dict:
+    """One weighted CKLD of two synthetic scenarios of ``n_windows`` windows at 6,000 cases each
+    (the figure was 66 s before the batched fit), MDNs included."""
+    config = replace(config, max_cases=PAIR_CASES)
     frames = config.obs_frames + config.fut_frames
     cases = [
-        build_cases(*synthetic_windows(traffic, n_windows, frames, seed + i), config, seed + i)
+        div.build_cases(*synthetic_windows(traffic, n_windows, frames, seed + i), config, seed + i)
         for i, traffic in enumerate((HIGHWAY, ROUNDABOUT))
     ]
-    load_average = os.getloadavg()[0]
     started = time.perf_counter()
-    current = fit_scenario(cases[0], config, seed, "highway")
-    past = fit_scenario(cases[1], config, seed + 1, "roundabout")
+    estimates = div.fit_scenarios(cases, config, [seed, seed + 1], ["highway", "roundabout"])
     fitted = time.perf_counter()
-    value = weighted_ckld(current, past, config, seed)
+    measured = div.measure_divergence(estimates[0], estimates[1:], config, seed)
     finished = time.perf_counter()
     return {
-        "seconds": finished - started,
-        "fit_seconds": fitted - started,
-        "monte_carlo_seconds": finished - fitted,
-        "weighted_ckld_nats": value,
-        "n_windows": n_windows,
-        "n_cases": [len(c) for c in cases],
-        "max_cases": config.max_cases,
-        "epochs": config.epochs,
-        "batch_size": config.batch_size,
-        "n_mc": config.n_mc,
-        "torch_threads": torch.get_num_threads(),
-        "load_average": load_average,
+        "pair6k_best_epoch": [list(e.best_epoch) for e in estimates],
+        "pair6k_seconds": round(finished - started, 2),
+        "pair6k_fit_seconds": round(fitted - started, 2),
+        "pair6k_monte_carlo_seconds": round(finished - fitted, 2),
+        "pair6k_weighted_ckld": _spread(measured.weighted, 0),
+        "pair6k_cases": [len(c) for c in cases],
     }
 
 
+def _spread(spread: div.Spread, *index: int) -> dict:
+    """``{"mean", "low", "high"}`` of one entry of a Spread, nats."""
+    return {key: round(float(getattr(spread, key)[index]), 3) for key in ("mean", "low", "high")}
+
+
+def matrix_figures(config: div.DivergenceConfig, seed: int = 0) -> dict:
+    """The 4-scenario matrix at 7,000 cases each, timed from the cases to the matrix (every
+    repeat's MDN and Monte-Carlo pass), and its Monte-Carlo convergence: the same MDNs with
+    twice the draws."""
+    data = scenarios(list(MATRIX_SPECS), seed)
+    capped = replace(config, max_cases=MATRIX_CASES)
+    cases = [
+        div.build_cases(
+            np.concatenate([d.train.obs.numpy(), d.train.fut.numpy()], axis=2),
+            d.train.mask.numpy(),
+            capped,
+            seed + i,
+        )
+        for i, d in enumerate(data)
+    ]
+    started = time.perf_counter()
+    estimates = div.fit_scenarios(
+        cases, capped, [seed + i for i in range(len(data))], [d.name for d in data]
+    )
+    matrix = div.ckld_matrix(estimates, capped, seed)
+    seconds = time.perf_counter() - started
+    twice = div.ckld_matrix(estimates, replace(capped, n_mc=2 * capped.n_mc), seed)
+    off = ~np.eye(len(data), dtype=bool)
+    once, doubled = matrix.weighted.mean[off], twice.weighted.mean[off]
+    return {
+        "matrix4_seconds": round(seconds, 2),
+        "matrix4_scenarios": [d.name for d in data],
+        "matrix4_cases": [len(c) for c in cases],
+        "matrix4_weighted_ckld": matrix.weighted.mean.round(3).tolist(),
+        "matrix4_weighted_ckld_interval": matrix.weighted.intervals(3),
+        "matrix4_heldout_nll": [round(float(np.mean(e.heldout_nll)), 3) for e in estimates],
+        "matrix4_converged": [all(e.converged) for e in estimates],
+        "matrix4_best_epoch": [list(e.best_epoch) for e in estimates],
+        "mc_convergence": round(float((np.abs(once - doubled) / np.abs(doubled)).max()), 5),
+    }
+
+
+def shift_figures(config: div.DivergenceConfig, seed: int = 0) -> dict:
+    """The shift family's weighted CKLDs to its first variant, the noise floor between two seeds
+    of one variant, and Experiment I's forgetting on the family."""
+    specs = [f"{SHIFT_SPEC}?{SHIFT_PARAMETER}={value}" for value in SHIFT_VALUES]
+    family = scenarios(specs, seed)
+    twins = [
+        _named(data, f"{spec} (seed {seed + 1})")
+        for spec, data in zip(
+            (specs[0], specs[-1]), scenarios([specs[0], specs[-1]], seed + 1), strict=True
+        )
+    ]
+    n = len(family)
+    measured = divergence_between([*family, *twins], config, seed)
+    weighted = np.asarray(measured["weighted_ckld"])
+    interval = np.asarray(measured["weighted_ckld_interval"])
+    to_first = weighted[1:n, 0]
+    shifts = [abs(v - SHIFT_VALUES[0]) for v in SHIFT_VALUES[1:]]
+    floor, other_floor = interval[n, 0], interval[n + 1, n - 1]
+    shifted_lows = interval[1:n, 0, 0]
+    forgetting = _forgetting(family, seed)
+    return {
+        "shift_family": specs,
+        "shift_weighted_ckld_to_first": to_first.round(3).tolist(),
+        "shift_weighted_ckld_interval": interval[1 : len(family), 0].round(3).tolist(),
+        "shift_spearman": report.spearman(shifts, to_first.tolist()),
+        "noise_floor": {
+            "weighted_ckld": round(float(weighted[n, 0]), 3),
+            "interval": floor.round(3).tolist(),
+            "zero_shift_pair": specs[-1],
+            "zero_shift_pair_weighted_ckld": round(float(weighted[n + 1, n - 1]), 3),
+            "zero_shift_pair_interval": other_floor.round(3).tolist(),
+            "overlaps_zero_shift_pair": bool(
+                floor[0] <= other_floor[1] and other_floor[0] <= floor[1]
+            ),
+            "below_every_shift": bool(floor[1] < shifted_lows.min()),
+        },
+        "shift_converged": measured["converged"],
+        "forgetting_ade_increase": forgetting,
+        "forgetting_spearman": report.spearman(to_first.tolist(), forgetting),
+    }
+
+
+def _forgetting(family: list[ScenarioData], seed: int) -> list[float]:
+    """Experiment I: the first variant's test ADE increase (m) after vanilla training on it and
+    then on each other variant."""
+    cfg = TrainConfig(strategy="vanilla", epochs=FORGETTING_EPOCHS, seed=seed)
+    increases = []
+    with tempfile.TemporaryDirectory() as scratch:
+        for j, other in enumerate(family[1:], start=2):
+            metrics = train_stream([family[0], other], cfg, Path(scratch) / f"d1_d{j}")
+            increases.append(round(metrics["ade"][1][0] - metrics["ade"][0][0], 5))
+    return increases
+
+
+def source_figures(config: div.DivergenceConfig, seed: int = 0) -> dict:
+    """highway-env merge vs SUMO roundabout against two highway-env merges."""
+    merge, roundabout = scenarios(["highway:merge", "sumo:roundabout"], seed)
+    other_merge = _named(scenarios(["highway:merge"], seed + 1)[0], "highway:merge (seed 1)")
+    measured = divergence_between([merge, other_merge, roundabout], config, seed)
+    merges, across = measured["weighted_ckld_interval"][0][1:]
+    return {
+        "merge_vs_merge": {"weighted_ckld": measured["weighted_ckld"][0][1], "interval": merges},
+        "merge_vs_roundabout": {
+            "weighted_ckld": measured["weighted_ckld"][0][2],
+            "interval": across,
+        },
+        "source_vs_source_ok": bool(across[0] > merges[1]),
+    }
+
+
+def measure(parts: tuple[str, ...] = PARTS, seed: int = 0) -> dict:
+    """The figures of ``parts``, each target beside its figure; ``load_average`` (1 min, at the
+    start) and ``torch_threads`` say under what conditions the seconds were measured."""
+    config = div.DivergenceConfig()
+    figures: dict = {
+        "load_average": os.getloadavg()[0],
+        "torch_threads": torch.get_num_threads(),
+        "repeats": config.repeats,
+        "n_mc": config.n_mc,
+    }
+    if "pair" in parts:
+        figures |= pair_seconds(config, seed=seed)
+    if "matrix" in parts:
+        figures |= matrix_figures(config, seed)
+    if "shift" in parts:
+        figures |= shift_figures(config, seed)
+    if "sources" in parts:
+        figures |= source_figures(config, seed)
+    figures["targets"] = TARGETS
+    return figures
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--part`` (repeatable): measure only those parts."""
+    parser.add_argument("--part", action="append", choices=PARTS, help="measure only this part")
+
+
 def run(args: argparse.Namespace) -> dict:
-    """``python -m bench divergence``: the figures of ``measure()`` with its defaults."""
-    return measure()
-
-
-if __name__ == "__main__":
-    print(json.dumps(measure(), indent=2))
+    """``python -m bench divergence``: the figures of ``measure()``."""
+    return measure(tuple(args.part or PARTS))

@@ -69,9 +69,11 @@ class MemoryPlan:
     """Memory for the past scenarios (repository slots ``past``) and the divergence behind it.
 
     ``to_past[r]`` = CKLD(p_c || p_r), ``from_past[r]`` = CKLD(p_r || p_c) and
-    ``weighted_ckld[r]`` in nats, empty when the strategy measures no divergence; ``fallback``
-    is True when the divergence was not measured or unreliable and memory was split equally
-    instead, and ``reason`` says which.
+    ``weighted_ckld[r]`` in nats (means over the divergence repeats), empty when the strategy
+    measures no divergence; ``weighted_interval[r]`` = [low, high] over the repeats;
+    ``heldout_nll`` the current scenario's MDN held-out NLL (nats); ``fallback`` is True when the
+    divergence was not measured or unreliable and memory was split equally instead, and
+    ``reason`` says which.
     """
 
     past: list[int]
@@ -79,6 +81,8 @@ class MemoryPlan:
     weighted_ckld: list[float] = field(default_factory=list)
     to_past: list[float] = field(default_factory=list)
     from_past: list[float] = field(default_factory=list)
+    weighted_interval: list[list[float]] = field(default_factory=list)
+    heldout_nll: float | None = None
     fallback: bool = False
     reason: str = ""
 
@@ -97,8 +101,8 @@ def plan_memory(
     """Measure divergence (D-GSM) and allocate memory to every stored scenario but ``current``.
 
     Without ``current_cases`` nothing is measured and D-GSM takes its equal-split fallback.
-    Past scenarios' MDNs come from ``estimates`` (a fresh cache when None: the same result,
-    since an estimate's seed derives from its cases), so only changed cases are refitted.
+    The MDNs come from ``estimates`` (a fresh cache when None: the same result, since an
+    estimate's seed derives from its cases), so only changed cases are refitted, all together.
     """
     if estimates is None:
         estimates = div.EstimateCache(derived_seed(cfg.seed, seeds.ESTIMATES))
@@ -111,25 +115,22 @@ def plan_memory(
     if past and strategy.uses_divergence and current_cases is not None:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", div.DivergenceWarning)
-            report = div.measure_divergence(
-                current_cases,
-                [
-                    estimates.estimate(
-                        repository.names[r], div.DivergenceCases(**repository.cases(r)), div_cfg
-                    )
-                    for r in past
-                ],
+            fitted = estimates.estimates(
+                [current, *(repository.names[r] for r in past)],
+                [current_cases, *(div.DivergenceCases(**repository.cases(r)) for r in past)],
                 div_cfg,
-                seed,
             )
+            report = div.measure_divergence(fitted[0], fitted[1:], div_cfg, seed)
         for warning in caught:
             log(f"    warning: {warning.message}")
-        plan.weighted_ckld = [round(float(v), 5) for v in report.weighted]
-        plan.to_past = [round(float(v), 5) for v in report.to_past]
-        plan.from_past = [round(float(v), 5) for v in report.from_past]
+        plan.weighted_ckld = report.weighted.mean.round(5).tolist()
+        plan.weighted_interval = report.weighted.intervals()
+        plan.to_past = report.to_past.mean.round(5).tolist()
+        plan.from_past = report.from_past.mean.round(5).tolist()
+        plan.heldout_nll = report.heldout_nll[0]
         plan.fallback = not report.reliable
         if plan.fallback:
-            plan.reason = f"fewer than {div_cfg.min_cases} divergence cases"
+            plan.reason = report.reason
             log(f"    {plan.reason}: equal memory allocation")
         else:
             plan.reason = ""

@@ -411,10 +411,17 @@ class OnlineLearner:
         }
 
     def weighted_ckld_per_past(self) -> dict[str, float]:
-        """The last measured weighted CKLD (nats) to each past scenario, if any."""
+        """The last measured weighted CKLD (nats, mean over the repeats) to each past scenario."""
         return {
             self.repository.names[r]: w
             for r, w in zip(self.plan.past, self.plan.weighted_ckld, strict=False)
+        }
+
+    def weighted_ckld_interval_per_past(self) -> dict[str, list[float]]:
+        """[low, high] of the last measured weighted CKLD (nats) to each past scenario."""
+        return {
+            self.repository.names[r]: interval
+            for r, interval in zip(self.plan.past, self.plan.weighted_interval, strict=False)
         }
 
     def state_dict(self) -> dict:

@@ -57,3 +57,7 @@ MEASURE_FIT = 0
 """Within one divergence measurement: fitting scenario ``index`` (0 the current one)."""
 MEASURE_PAIR = 1
 """Within one divergence measurement: the CKLDs between the current and past scenario ``r``."""
+MDN_SPLIT = 3
+"""Within one MDN fit: the held-out cases and the bootstrap resample of the rest."""
+MDN_REPEAT = 4
+"""Within one scenario's estimate: repeat r (its MDN fit)."""

@@ -194,7 +194,12 @@ class RunResults(TypedDict):
     ckld: Matrix
     """CKLD(p_i || p_j) measured when scenario i arrived, nats (D-GSM; null elsewhere)."""
     weighted_ckld: PerScenario[list[float]]
-    """Weighted CKLD to each past scenario, nats; empty where not measured."""
+    """Weighted CKLD to each past scenario, nats (mean over the divergence repeats); empty where
+    not measured."""
+    weighted_ckld_interval: PerScenario[list[list[float]]]
+    """[low, high] of each weighted CKLD over the repeats (``DivergenceConfig.interval``), nats."""
+    mdn_heldout_nll: PerScenario[float | None]
+    """Held-out NLL of the scenario's MDNs when it was measured (mean over repeats), nats."""
     allocation: PerScenario[list[int]]
     """Memory samples given to each past scenario (in ``past_names`` order)."""
     divergence_fallback: PerScenario[bool]
@@ -256,6 +261,8 @@ def _empty_results(names: Sequence[str], cfg: TrainConfig) -> RunResults:
         "cv_fde": [None] * n,
         "ckld": copy.deepcopy(square),
         "weighted_ckld": [[] for _ in range(n)],
+        "weighted_ckld_interval": [[] for _ in range(n)],
+        "mdn_heldout_nll": [None] * n,
         "allocation": [[] for _ in range(n)],
         "divergence_fallback": [False] * n,
         "memory_samples_used": [0] * n,
@@ -454,6 +461,8 @@ class ContinualRunner:
                 results["ckld"][c][self._position(r, c)] = to_past
                 results["ckld"][self._position(r, c)][c] = from_past
         results["weighted_ckld"][c] = plan.weighted_ckld
+        results["weighted_ckld_interval"][c] = plan.weighted_interval
+        results["mdn_heldout_nll"][c] = plan.heldout_nll
         results["divergence_fallback"][c] = plan.fallback
         results["allocation"][c] = allocation
         memories = [

@@ -190,18 +190,37 @@ def _checkpoint(text: str) -> Path | None:
 
 
 def _add_divergence_options(parser: argparse.ArgumentParser, min_cases: int) -> None:
-    """``--min-cases`` (default ``min_cases``) and ``--mdn-epochs`` of the divergence measure."""
+    """``--min-cases`` (default ``min_cases``), ``--mdn-epochs``, ``--divergence-repeats`` and
+    ``--mc-draws`` of the divergence measure."""
     parser.add_argument(
         "--min-cases",
         type=int,
         default=min_cases,
         help="divergence cases for a reliable CKLD (Appendix B); equal memory until then",
     )
-    parser.add_argument(
+    _config_option(
+        parser,
         "--mdn-epochs",
+        DivergenceConfig,
+        "epochs",
+        "most MDN epochs (early stopping on held-out cases ends most fits sooner)",
         type=_positive_int,
-        default=_default(DivergenceConfig, "epochs"),
-        help="MDN epochs",
+    )
+    _config_option(
+        parser,
+        "--divergence-repeats",
+        DivergenceConfig,
+        "repeats",
+        "MDN fits per scenario on bootstrap resamples: every CKLD's mean and 90%% interval",
+        type=_positive_int,
+    )
+    _config_option(
+        parser,
+        "--mc-draws",
+        DivergenceConfig,
+        "n_mc",
+        "Monte-Carlo draws per condition of each CKLD",
+        type=_positive_int,
     )
 
 
@@ -390,7 +409,6 @@ DEMO_DEFAULTS = {
     "lr": demo_spec.LEARNING_RATE,
     "optimizer": demo_spec.OPTIMIZER,
     "memory_cl": demo_spec.MEMORY_CL,
-    "mdn_epochs": demo_spec.MDN_EPOCHS,
     "out": Path("runs/demo"),
 }
 """Where ``simloop demo`` departs from ``run`` (the reasons are in ``simloop.demo``)."""
@@ -702,10 +720,16 @@ def _train_config(
 
 
 def _divergence_config(args: argparse.Namespace) -> DivergenceConfig:
-    """The divergence measure of ``--min-cases`` and ``--mdn-epochs``."""
+    """The divergence measure of ``--min-cases``, ``--mdn-epochs``, ``--divergence-repeats`` and
+    ``--mc-draws``."""
     if args.min_cases < 0:
         raise CliError(f"--min-cases {args.min_cases}: must be at least 0")
-    return DivergenceConfig(min_cases=args.min_cases, epochs=args.mdn_epochs)
+    return DivergenceConfig(
+        min_cases=args.min_cases,
+        epochs=args.mdn_epochs,
+        repeats=args.divergence_repeats,
+        n_mc=args.mc_draws,
+    )
 
 
 def _check_init_from(cfg: TrainConfig, obs_frames: int, fut_frames: int) -> None:
@@ -782,17 +806,38 @@ def cmd_divergence(args: argparse.Namespace) -> int:
         print(json.dumps(measured))
         return 0
     names = measured["scenarios"]
+    share = f"{measured['interval']:.0%}"
     for title, key in (
         ("CKLD(p_row || p_col), nats", "ckld"),
         ("weighted CKLD (row current), nats", "weighted_ckld"),
     ):
         rows = [
-            [name, *(f"{v:.3f}" for v in row)]
-            for name, row in zip(names, measured[key], strict=True)
+            [
+                name,
+                *(
+                    "-" if i == j else report.DEFAULT_STYLE.nats_interval(value, span)
+                    for j, (value, span) in enumerate(zip(row, spans, strict=True))
+                ),
+            ]
+            for i, (name, row, spans) in enumerate(
+                zip(names, measured[key], measured[f"{key}_interval"], strict=True)
+            )
         ]
-        print(title)
+        print(f"{title}: mean ({share} interval) over {measured['repeats']} MDN repeats")
         print(report.format_table(["", *names], rows))
         print()
+    fits = [
+        [name, str(cases), f"{nll:.2f}", "yes" if ok else "NO"]
+        for name, cases, nll, ok in zip(
+            names, measured["cases"], measured["heldout_nll"], measured["converged"], strict=True
+        )
+    ]
+    print(report.format_table(["scenario", "cases", "MDN held-out NLL (nats)", "converged"], fits))
+    print(
+        f"Monte-Carlo: {args.mc_draws} draws per condition; the weighted CKLDs move by at most "
+        f"{measured['mc_change']:.1%} between half and all of them"
+        + ("" if measured["mc_converged"] else " (not converged: raise --mc-draws)")
+    )
     for message in measured["warnings"]:
         print(f"warning: {message}")
     return 0

@@ -55,11 +55,6 @@ MEMORY_CL = 300
 default 3,500 every past scenario's allocation exceeds what it holds, so D-GSM would keep all
 of each and allocate nothing; 300 gives the most divergent past scenario 150 windows and the
 others their share by weighted CKLD."""
-MDN_EPOCHS = 20
-"""A third of the default 60: the demo's four MDN fits of 10,000 cases each are most of its
-time. Measured (seed 0): 30 epochs took the demo to 3 min 0 s with the weighted CKLD of the
-intersection to merge 182 and to the roundabout 67 nats (memory 150 / 55), 20 epochs to
-2 min 21 s with 193 and 62 nats (150 / 48), the same prediction figures."""
 PRETRAINED = Path(__file__).parent / "assets" / "demo-pretrained.pt"
 PRETRAIN_SEED = 1000
 PRETRAIN_ARGS = [  # 45 min on 2 shared CPU cores, most of it training

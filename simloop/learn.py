@@ -65,10 +65,15 @@ def train_stream(
 def divergence_between(
     scenarios: list[ScenarioData], cfg: div.DivergenceConfig, seed: int, log: Log | None = None
 ) -> dict:
-    """CKLD matrix and weighted CKLD (nats) between the scenarios, from their training windows.
+    """CKLD matrix and weighted CKLD (nats) between the scenarios, from their training windows,
+    each entry the mean over ``cfg.repeats`` MDN fits with its interval.
 
     ``ckld[i][j]`` = CKLD(p_i || p_j); ``weighted_ckld[i][j]`` weighs scenario i as the
-    current one (w_c) against j (w_r). Each scenario's MDN is fitted once.
+    current one (w_c) against j (w_r); ``*_interval[i][j]`` = [low, high], the central
+    ``cfg.interval`` of the repeats. All MDNs are fitted together; ``heldout_nll``,
+    ``converged`` and ``best_epoch`` (per repeat) say how each scenario's fits went,
+    ``mc_change`` how far each weighted CKLD moves between half and all of its Monte-Carlo
+    draws.
     """
     cases = []
     for i, data in enumerate(scenarios):
@@ -76,37 +81,34 @@ def divergence_between(
         mask = data.train.mask.numpy()
         cases.append(div.build_cases(positions, mask, cfg, derived_seed(seed, seeds.CASES, i)))
     n = len(scenarios)
-    estimates = [
-        div.fit_scenario(c, cfg, derived_seed(seed, seeds.ESTIMATES, i), data.name)
-        for i, (c, data) in enumerate(zip(cases, scenarios, strict=True))
-        if n > 1
-    ]
-    ckld = [[0.0] * n for _ in range(n)]
-    weighted = [[0.0] * n for _ in range(n)]
-    reliable = True
-    for i in range(n):
-        others = [j for j in range(n) if j != i]
-        if not others:
-            break
-        measured = div.measure_divergence(
-            estimates[i],
-            [estimates[j] for j in others],
-            cfg,
-            derived_seed(seed, seeds.DIVERGENCE_MATRIX, i),
-        )
-        reliable &= measured.reliable
-        for j, to_j, w in zip(others, measured.to_past, measured.weighted, strict=True):
-            ckld[i][j] = round(float(to_j), 5)
-            weighted[i][j] = round(float(w), 5)
-        if log:
-            log(f"divergence of {scenarios[i].name} measured against {len(others)} scenarios")
+    if log:
+        log(f"fitting {n * cfg.repeats} MDNs ({n} scenarios x {cfg.repeats} repeats) together")
+    estimates = div.fit_scenarios(
+        cases,
+        cfg,
+        [derived_seed(seed, seeds.ESTIMATES, i) for i in range(n)],
+        [data.name for data in scenarios],
+    )
+    if log:
+        log(f"Monte-Carlo CKLD between {n} scenarios, {cfg.n_mc} draws per condition")
+    matrix = div.ckld_matrix(estimates, cfg, derived_seed(seed, seeds.DIVERGENCE_MATRIX))
+    ckld, weighted = matrix.ckld, matrix.weighted
     return {
         "scenarios": [s.name for s in scenarios],
         "cases": [len(c) for c in cases],
-        "ckld": ckld,
-        "weighted_ckld": weighted,
+        "ckld": ckld.mean.round(5).tolist(),
+        "ckld_interval": ckld.intervals(),
+        "weighted_ckld": weighted.mean.round(5).tolist(),
+        "weighted_ckld_interval": weighted.intervals(),
         "weights": {"current": cfg.weight_current, "past": cfg.weight_past},
-        "reliable": reliable,
+        "repeats": cfg.repeats,
+        "interval": cfg.interval,
+        "heldout_nll": [round(float(np.mean(e.heldout_nll)), 5) for e in estimates],
+        "converged": [all(e.converged) for e in estimates],
+        "best_epoch": [list(e.best_epoch) for e in estimates],
+        "mc_change": round(float(matrix.mc_change.max()), 5),
+        "mc_converged": bool(matrix.mc_change.max() <= cfg.mc_tolerance),
+        "reliable": all(e.reliable for e in estimates),
         "min_cases": cfg.min_cases,
     }
 
@@ -129,6 +131,7 @@ def experiment_forgetting(
         metrics = train_stream([first, other], replace(cfg, strategy="vanilla"), pair_dir, log=log)
         measured = divergence_between([first, other], div_cfg, cfg.seed, log)
         metrics["weighted_ckld"][1] = [measured["weighted_ckld"][1][0]]
+        metrics["weighted_ckld_interval"][1] = [measured["weighted_ckld_interval"][1][0]]
         metrics["divergence_fallback"][1] = not measured["reliable"]
         metrics["ckld"] = measured["ckld"]
         write_json(pair_dir / report.METRICS_FILE, metrics)

@@ -347,6 +347,7 @@ class OnlineLoop:
                 "ticks": done,
                 "memory": self.learner.memory_per_past(),
                 "weighted_ckld": self.learner.weighted_ckld_per_past(),
+                "weighted_ckld_interval": self.learner.weighted_ckld_interval_per_past(),
                 "divergence_fallback": self.learner.plan.fallback,
                 "divergence_cases": self.learner.traffic.seen,
             }
@@ -552,9 +553,15 @@ class OnlineLoop:
             return
         plan = self.learner.plan
         weighted = {} if plan.fallback else self.learner.weighted_ckld_per_past()
+        intervals = self.learner.weighted_ckld_interval_per_past()
         parts = [
             f"{past} {m}"
-            + (f" (weighted CKLD {weighted[past]:.1f} nats)" if past in weighted else "")
+            + (
+                f" (weighted CKLD {weighted[past]:.1f} nats, "
+                f"{intervals[past][0]:.1f}-{intervals[past][1]:.1f})"
+                if past in weighted
+                else ""
+            )
             for past, m in memory.items()
         ]
         text = "memory " + ", ".join(parts)

@@ -64,7 +64,9 @@ class Segment(TypedDict):
     memory: dict[str, int]
     """Memory samples allocated to each past scenario at its end, samples."""
     weighted_ckld: dict[str, float]
-    """Weighted CKLD to each past scenario at its end, nats."""
+    """Weighted CKLD to each past scenario at its end, nats (mean over the divergence repeats)."""
+    weighted_ckld_interval: dict[str, list[float]]
+    """[low, high] of each weighted CKLD over the repeats, nats."""
     divergence_fallback: bool
     """True where the CKLD was unreliable and memory was split equally."""
     divergence_cases: int

@@ -26,6 +26,7 @@ from simloop.report.common import (
     ReportStyle,
     fit_line,
     format_table,
+    spearman,
 )
 from simloop.report.experiments import (
     PairForgetting,
@@ -61,6 +62,7 @@ __all__ = [
     "memory_per_past_task",
     "online_summary",
     "past_names",
+    "spearman",
     "stress_summary",
     "summary_table",
     "write_compare_report",

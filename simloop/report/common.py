@@ -84,6 +84,13 @@ class ReportStyle:
         """A divergence in nats as text ("" for null)."""
         return _fixed(value, self.nats_digits)
 
+    def nats_interval(self, value: float | None, interval: Sequence[float] | None) -> str:
+        """A divergence and its interval over the repeats: ``61.2 (58.0-64.1)`` (the value
+        alone without an interval)."""
+        if value is None or not interval:
+            return self.nats(value)
+        return f"{self.nats(value)} ({self.nats(interval[0])}-{self.nats(interval[1])})"
+
     def seconds(self, value: float | None) -> str:
         """A duration in seconds as text ("" for null)."""
         return _fixed(value, self.seconds_digits)
@@ -143,6 +150,28 @@ def fit_line(x: Sequence[float], y: Sequence[float]) -> LineFit:
     slope = sxy / sxx
     r = sxy / math.sqrt(sxx * syy) if syy > 0 else None
     return LineFit(slope, float(ys.mean()) - slope * float(xs.mean()), r, len(xs))
+
+
+def spearman(x: Sequence[float], y: Sequence[float]) -> float | None:
+    """Spearman's rank correlation (ties share their mean rank); None below 2 values or when
+    either side is constant."""
+    if len(x) != len(y) or len(x) < 2:
+        return None
+    rx, ry = _ranks(x), _ranks(y)
+    if rx.std() == 0 or ry.std() == 0:
+        return None
+    return round(float(np.corrcoef(rx, ry)[0, 1]), 4)
+
+
+def _ranks(values: Sequence[float]) -> np.ndarray:
+    """0-based ranks of ``values``, tied values sharing their mean rank."""
+    data = np.asarray(values, dtype=float)
+    ranks = np.empty(len(data))
+    ranks[np.argsort(data, kind="stable")] = np.arange(len(data))
+    for value in np.unique(data):
+        tied = data == value
+        ranks[tied] = ranks[tied].mean()
+    return ranks
 
 
 def mean(values: Sequence[float]) -> float:
@@ -331,6 +360,19 @@ def pairs_text(names: Sequence[str], values: Sequence[float], fmt) -> str:
     if not values:
         return "-"
     return ", ".join(f"{name}: {fmt(value)}" for name, value in zip(names, values, strict=True))
+
+
+def ckld_pairs_text(
+    names: Sequence[str],
+    values: Sequence[float],
+    intervals: Sequence[Sequence[float]] | None,
+    style: ReportStyle,
+) -> str:
+    """``name: value (low-high), ...`` for weighted CKLDs with their intervals, if recorded."""
+    if not intervals:
+        return pairs_text(names, values, style.nats)
+    pairs = list(zip(values, intervals, strict=True))
+    return pairs_text(names, pairs, lambda pair: style.nats_interval(*pair))
 
 
 # Files: figures, PNGs and the markdown report.

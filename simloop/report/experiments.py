@@ -44,6 +44,7 @@ from simloop.report.common import (
     mean,
     new_figure,
     save_png,
+    spearman,
     stream_label,
     two_panel_figure,
     write_markdown,
@@ -101,6 +102,8 @@ class PairForgetting:
     cv_ade: float | None = None
     cv_fde: float | None = None
     """CV (constant-velocity) ADE and FDE of d1's test windows, metres."""
+    ckld_interval: tuple[float, float] | None = None
+    """[low, high] of the weighted CKLD over the divergence repeats, nats."""
 
     @property
     def forgetting_ade(self) -> float:
@@ -133,14 +136,27 @@ def _checked_pair_runs(runs: Sequence[dict], experiment: str) -> list[dict]:
     return runs
 
 
-def _measured_ckld(runs: Sequence[dict]) -> dict[tuple[str, str], tuple[float, bool]]:
-    """Per pair (d1, d_j): a weighted CKLD some run measured and whether it is reliable
-    (a reliable one preferred)."""
-    measured: dict[tuple[str, str], tuple[float, bool]] = {}
+def _ckld_of(run: dict) -> tuple[float, bool, tuple[float, float] | None] | None:
+    """A run's weighted CKLD of d_j to d1, whether it is reliable and its interval (None if it
+    measured none)."""
+    if not run["weighted_ckld"][1]:
+        return None
+    intervals = run["weighted_ckld_interval"][1]
+    return (
+        float(run["weighted_ckld"][1][0]),
+        not run["divergence_fallback"][1],
+        tuple(intervals[0]) if intervals else None,
+    )
+
+
+def _measured_ckld(runs: Sequence[dict]) -> dict[tuple[str, str], tuple]:
+    """Per pair (d1, d_j): a weighted CKLD some run measured, whether it is reliable and its
+    interval (a reliable one preferred)."""
+    measured: dict[tuple[str, str], tuple] = {}
     for run in runs:
-        if run["weighted_ckld"][1]:
+        entry = _ckld_of(run)
+        if entry is not None:
             pair = (run["scenarios"][0], run["scenarios"][1])
-            entry = (float(run["weighted_ckld"][1][0]), not run["divergence_fallback"][1])
             if pair not in measured or (entry[1] and not measured[pair][1]):
                 measured[pair] = entry
     return measured
@@ -157,12 +173,7 @@ def forgetting_pairs(runs: Sequence[dict]) -> list[PairForgetting]:
     rows = []
     for run in runs:
         pair = (run["scenarios"][0], run["scenarios"][1])
-        own = run["weighted_ckld"][1]
-        wckld, reliable = (
-            (float(own[0]), not run["divergence_fallback"][1])
-            if own
-            else measured.get(pair, (None, False))
-        )
+        wckld, reliable, interval = _ckld_of(run) or measured.get(pair, (None, False, None))
         rows.append(
             PairForgetting(
                 strategy=run["strategy"],
@@ -176,6 +187,7 @@ def forgetting_pairs(runs: Sequence[dict]) -> list[PairForgetting]:
                 reliable=reliable,
                 cv_ade=run["cv_ade"][0],
                 cv_fde=run["cv_fde"][0],
+                ckld_interval=interval,
             )
         )
     return rows
@@ -196,7 +208,10 @@ def _forgetting_panel(
         colour = colours(number % colours.N)
         mine = [r for r in rows if r.strategy == strategy and r.weighted_ckld is not None]
         fit = _fitted(mine, key)
+        usable = [r for r in mine if r.reliable]
+        rank = spearman([r.weighted_ckld for r in usable], [getattr(r, key) for r in usable])
         r_text = "n/a" if fit.r is None else f"{fit.r:.3f}"
+        rank_text = "n/a" if rank is None else f"{rank:.2f}"
         for reliable in (True, False):
             part = [r for r in mine if r.reliable == reliable]
             if part:
@@ -206,10 +221,26 @@ def _forgetting_panel(
                     s=40,
                     facecolors=colour if reliable else "none",
                     edgecolors=colour,
-                    label=f"{strategy}: r = {r_text}"
+                    label=f"{strategy}: r = {r_text}, Spearman {rank_text}"
                     if reliable
                     else f"{strategy}: unreliable CKLD, not fitted",
                 )
+        spread = [r for r in mine if r.ckld_interval is not None]
+        if spread:
+            ax.errorbar(
+                [r.weighted_ckld for r in spread],
+                [getattr(r, key) for r in spread],
+                xerr=np.array(
+                    [
+                        [r.weighted_ckld - r.ckld_interval[0], r.ckld_interval[1] - r.weighted_ckld]
+                        for r in spread
+                    ]
+                ).T.clip(min=0.0),
+                fmt="none",
+                ecolor=colour,
+                elinewidth=0.8,
+                capsize=2,
+            )
         label_points(ax, [(style.short(r.second), r.weighted_ckld, getattr(r, key)) for r in mine])
         if fit.slope is not None:
             fitted_x = [r.weighted_ckld for r in mine if r.reliable]
@@ -286,7 +317,7 @@ def _pairs_table(rows: Sequence[PairForgetting], style: ReportStyle) -> str:
                 r.strategy,
                 r.first,
                 r.second,
-                style.nats(r.weighted_ckld)
+                style.nats_interval(r.weighted_ckld, r.ckld_interval)
                 + ("" if r.reliable or r.weighted_ckld is None else " (unreliable)"),
                 style.metres(r.ade_before),
                 style.metres(r.ade_after),

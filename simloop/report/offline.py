@@ -32,6 +32,7 @@ from simloop.report.common import (
     ReportStyle,
     check_required_keys,
     check_typed,
+    ckld_pairs_text,
     format_table,
     is_number,
     label_points,
@@ -240,6 +241,21 @@ def _run_forgetting_figure(
     y = [p[2] for p in points]
     label = "unreliable weighted CKLD (too few cases)" if unreliable else "earlier scenario j"
     ax.scatter(x, y, s=40, facecolors="none" if unreliable else "C0", edgecolors="C0", label=label)
+    intervals = metrics["weighted_ckld_interval"][last]
+    if intervals:
+        past = past_names(names, last)
+        spans = np.array([intervals[past.index(names[j])] for j, _, _ in points])
+        below, above = np.array(x) - spans[:, 0], spans[:, 1] - np.array(x)
+        ax.errorbar(
+            x,
+            y,
+            xerr=np.stack([below, above]).clip(min=0.0),
+            fmt="none",
+            ecolor="C0",
+            elinewidth=0.8,
+            capsize=2,
+            label="interval over the divergence repeats",
+        )
     label_points(ax, [(f"d{j + 1} {style.short(names[j])}", x, y) for j, x, y in points])
     ax.axhline(0.0, color="grey", linewidth=0.8)
     ax.set_xlabel(f"weighted CKLD between d{last + 1} (current) and d_j (nats)")
@@ -354,7 +370,12 @@ def _allocation_rows(metrics: Mapping, style: ReportStyle) -> list[list[str]]:
                 f"d{c + 1} {name}",
                 pairs_text(past, allocation, str),
                 str(int(sum(allocation))),
-                pairs_text(past, metrics["weighted_ckld"][c], style.nats),
+                ckld_pairs_text(
+                    past,
+                    metrics["weighted_ckld"][c],
+                    metrics["weighted_ckld_interval"][c],
+                    style,
+                ),
                 "yes: equal allocation" if metrics["divergence_fallback"][c] else "no",
             ]
         )

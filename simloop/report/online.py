@@ -45,6 +45,7 @@ from simloop.report.common import (
     ReportStyle,
     check_required_keys,
     check_typed,
+    ckld_pairs_text,
     format_table,
     in_order,
     markdown_image,
@@ -624,10 +625,11 @@ def _segment_rows(metrics: Mapping, style: ReportStyle) -> list[list[str]]:
                 style.seconds(segment["ticks"] * FRAME_SECONDS),
                 pairs_text(list(memory), list(memory.values()), lambda m: str(int(m))),
                 str(int(sum(memory.values()))),
-                pairs_text(
+                ckld_pairs_text(
                     list(segment["weighted_ckld"]),
                     list(segment["weighted_ckld"].values()),
-                    style.nats,
+                    [segment["weighted_ckld_interval"].get(p) for p in segment["weighted_ckld"]],
+                    style,
                 ),
                 "yes: equal allocation" if segment["divergence_fallback"] else "no",
             ]

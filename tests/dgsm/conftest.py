@@ -8,15 +8,15 @@ from dgsm.strategies import Strategy
 
 @pytest.fixture
 def fit_counts(monkeypatch) -> list[int]:
-    """Every fit_mdn call (one per MDN trained), recorded by its number of cases."""
+    """Every MDN fit_mdns trains, recorded by its number of cases."""
     calls: list[int] = []
-    original = div.fit_mdn
+    original = div.fit_mdns
 
-    def counted(cases, config, seed):
-        calls.append(len(cases))
-        return original(cases, config, seed)
+    def counted(case_sets, config, fit_seeds, resample=False):
+        calls.extend(len(cases) for cases in case_sets)
+        return original(case_sets, config, fit_seeds, resample)
 
-    monkeypatch.setattr(div, "fit_mdn", counted)
+    monkeypatch.setattr(div, "fit_mdns", counted)
     return calls
 
 

@@ -1,38 +1,42 @@
 """Traffic divergence: condition features, MDN densities, Monte-Carlo KL and (weighted) CKLD."""
 
 import warnings
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 
+from dgsm import divergence as div
 from dgsm.divergence import (
     DivergenceCases,
     DivergenceConfig,
     DivergenceWarning,
     EstimateCache,
     GaussianMixture,
+    Spread,
     build_cases,
     ckld,
     ckld_matrix,
-    fit_mdn,
+    fit_mdns,
     fit_scenario,
+    log_ratios,
     measure_divergence,
-    monte_carlo_kld,
-    weighted_ckld,
 )
 from dgsm.errors import DgsmError
 
 SMALL = DivergenceConfig(
     n_components=2,
     hidden_sizes=(16,),
-    epochs=40,
+    epochs=60,
     batch_size=100,
     learning_rate=1e-2,
+    lr_decay=0.95,
     n_mc=64,
     min_cases=0,
+    repeats=1,
 )
-"""A tiny MDN so the tests stay fast."""
+"""A tiny MDN fitted once per scenario so the tests stay fast."""
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -311,9 +315,9 @@ def test_monte_carlo_kld_of_two_gaussians_matches_the_analytic_value():
             - 1
         ).sum()
     )
-    estimate = monte_carlo_kld(p, q, 200_000, torch.Generator().manual_seed(0))
-    assert float(estimate[0]) == pytest.approx(float(analytic), rel=0.02)
-    assert float(monte_carlo_kld(p, p, 100, torch.Generator().manual_seed(0))[0]) == 0.0
+    ratio_q, ratio_p = log_ratios(p, [q, p], 200_000, torch.Generator().manual_seed(0))
+    assert float(ratio_q.mean(-1)[0]) == pytest.approx(float(analytic), rel=0.02)
+    assert float(ratio_p.abs().max()) == 0.0
 
 
 def linear_cases(n: int, seed: int, shift: float = 0.0, scale: float = 1.0) -> DivergenceCases:
@@ -327,96 +331,190 @@ def linear_cases(n: int, seed: int, shift: float = 0.0, scale: float = 1.0) -> D
 
 def test_ckld_of_a_scenario_with_itself_is_zero_and_grows_with_a_shift_of_futures():
     base = fit_scenario(linear_cases(600, seed=0), SMALL, seed=0)
-    assert ckld(base, base, SMALL, seed=0) == 0.0
+    assert ckld(base, base, SMALL, seed=0).mean == 0.0
     resample = fit_scenario(linear_cases(600, seed=1), SMALL, seed=1)
     shifted = [fit_scenario(linear_cases(600, seed=1, shift=s), SMALL, seed=1) for s in (1.0, 3.0)]
     scaled = fit_scenario(linear_cases(600, seed=1, scale=2.0), SMALL, seed=1)
-    floor = ckld(base, resample, SMALL, seed=0)
-    near, far = (ckld(base, other, SMALL, seed=0) for other in shifted)
+    floor = ckld(base, resample, SMALL, seed=0).mean
+    near, far = (ckld(base, other, SMALL, seed=0).mean for other in shifted)
     assert 0 <= floor < 0.2 * near
     assert near < far
-    assert ckld(base, scaled, SMALL, seed=0) > 5 * floor
+    assert ckld(base, scaled, SMALL, seed=0).mean > 5 * floor
 
 
 def test_same_seed_gives_identical_results_and_another_seed_differs():
     cases = linear_cases(300, seed=0)
-    first, second, other = (fit_mdn(cases, SMALL, seed) for seed in (7, 7, 8))
+    first, second, other = (fit_mdns([cases], SMALL, [seed]).model for seed in (7, 7, 8))
     for name, value in first.state_dict().items():
         assert torch.equal(value, second.state_dict()[name]), name
-    assert not torch.equal(first.head.weight, other.head.weight)
+    assert not torch.equal(first.weights[-1], other.weights[-1])
     past = [linear_cases(300, seed=1, shift=1.0)]
     reports = [measure_divergence(cases, past, SMALL, seed) for seed in (3, 3, 4)]
-    assert reports[0].weighted.tobytes() == reports[1].weighted.tobytes()
-    assert reports[0].weighted.tobytes() != reports[2].weighted.tobytes()
+    assert reports[0].weighted.mean.tobytes() == reports[1].weighted.mean.tobytes()
+    assert reports[0].weighted.mean.tobytes() != reports[2].weighted.mean.tobytes()
+
+
+def test_an_mdn_fitted_beside_others_is_the_one_fitted_alone():
+    small, large = linear_cases(250, seed=0), linear_cases(700, seed=1, shift=2.0)
+    alone = fit_mdns([small], SMALL, [5])
+    together = fit_mdns([large, small, large], SMALL, [6, 5, 7])
+    for name, value in alone.model.state_dict().items():
+        assert torch.equal(value[0], together.model.state_dict()[name][1]), name
+    assert alone.heldout_nll[0] == together.heldout_nll[1]
+    assert alone.best_epoch[0] == together.best_epoch[1]
+
+
+def test_the_fused_mixture_loss_has_the_gradient_of_the_direct_formula():
+    generator = torch.Generator().manual_seed(0)
+    k, d = 3, 4
+    out = torch.randn(6, k * (1 + 2 * d), generator=generator, dtype=torch.float64)
+    out[:, k + k * d :] *= 0.3
+    out[0, -1] = -9.0  # under the floor log(1e-3): no gradient reaches it
+    y = torch.randn(6, d, generator=generator, dtype=torch.float64)
+    fused = out.clone().requires_grad_()
+    direct = out.clone().requires_grad_()
+    div._HeadLogProb.apply(fused, y, k, 1e-3).sum().backward()
+    div._mixture(direct, k, 1e-3).log_prob(y[:, None]).sum().backward()
+    torch.testing.assert_close(fused.grad, direct.grad)
+    assert fused.grad[0, -1] == 0.0
+    assert torch.autograd.gradcheck(lambda o: div._HeadLogProb.apply(o, y, k, 1e-3), [fused])
+
+
+def test_the_stacked_adam_follows_torch_adam_and_leaves_other_models_alone():
+    generator = torch.Generator().manual_seed(0)
+    params = [torch.randn(2, 3, 4, generator=generator)]
+    reference = params[0][1].clone().requires_grad_()
+    torch_adam = torch.optim.Adam([reference], lr=0.01)
+    ours = div._Adam([params[0].clone()], 0.01)
+    for _ in range(5):
+        grad = torch.randn(3, 4, generator=generator)
+        reference.grad = grad.clone()
+        torch_adam.step()
+        ours.step(torch.tensor([1]), [grad[None]])
+        torch.testing.assert_close(ours.params[0][1], reference.detach())
+    assert torch.equal(ours.params[0][0], params[0][0])
+
+
+def test_held_out_cases_are_never_trained_on_and_the_rest_is_resampled():
+    cases = linear_cases(400, seed=0)
+    for resample in (False, True):
+        train, held = div._split(cases, SMALL, seed=3, resample=resample)
+        assert len(held) == 40 and len(train) == 360
+        held_rows = {tuple(row) for row in held.condition.tolist()}
+        train_rows = [tuple(row) for row in train.condition.tolist()]
+        assert not held_rows & set(train_rows)
+        assert (len(set(train_rows)) < 360) == resample
+
+
+def test_the_reported_held_out_nll_is_the_kept_models_nll_of_its_held_out_cases():
+    cases = linear_cases(500, seed=2)
+    fit = fit_mdns([cases], SMALL, [4])
+    _, held = div._split(cases, SMALL, seed=4, resample=False)
+    nll = -fit.model(held.condition).log_prob(held.future[None, :, None])[0, :, 0].mean()
+    assert fit.heldout_nll[0] == pytest.approx(float(nll), abs=1e-4)
+    assert 1 <= fit.best_epoch[0] <= SMALL.epochs
+
+
+def test_early_stopping_marks_a_stalled_fit_converged_and_a_cut_short_one_not():
+    cases = linear_cases(600, seed=0)
+    stalled = fit_mdns([cases], SMALL, [1])
+    assert stalled.converged[0] and stalled.best_epoch[0] + SMALL.patience < SMALL.epochs
+    short = replace(SMALL, epochs=3, min_cases=500)
+    assert not fit_mdns([cases], short, [1]).converged[0]
+    with pytest.warns(DivergenceWarning, match="did not converge in 3 epochs"):
+        report = measure_divergence(cases, [linear_cases(600, 1)], short, seed=0)
+    assert not report.reliable and "did not converge" in report.reason
+
+
+def test_repeats_give_each_ckld_a_spread_and_one_repeat_a_point():
+    current, past = linear_cases(500, seed=0), linear_cases(500, seed=1, shift=1.0)
+    spread = measure_divergence(current, [past], replace(SMALL, repeats=4), seed=0)
+    for part in (spread.weighted, spread.to_past, spread.from_past):
+        assert part.low[0] < part.mean[0] < part.high[0]
+    single = measure_divergence(current, [past], SMALL, seed=0)
+    assert single.weighted.low[0] == single.weighted.mean[0] == single.weighted.high[0]
+    repeats = np.array([1.0, 2.0, 3.0, 10.0])
+    interval = Spread.of(repeats, 0.9)
+    assert (interval.low, interval.mean, interval.high) == pytest.approx((1.15, 4.0, 8.95))
+
+
+def test_the_monte_carlo_change_shrinks_with_more_draws():
+    current = fit_scenario(linear_cases(400, seed=0), SMALL, seed=0)
+    past = fit_scenario(linear_cases(400, seed=1, scale=1.5), SMALL, seed=1)
+    few, many = (
+        measure_divergence(current, [past], replace(SMALL, n_mc=n), seed=2).mc_change[0]
+        for n in (2, 2000)
+    )
+    assert 0 < many < few / 10 and many < SMALL.mc_tolerance
 
 
 def test_weighted_ckld_weighs_the_two_directions():
     current = fit_scenario(linear_cases(400, seed=0), SMALL, seed=0)
     past = fit_scenario(linear_cases(400, seed=1, scale=1.5), SMALL, seed=1)
-    precise = DivergenceConfig(**{**SMALL.__dict__, "n_mc": 2000})
-    forward = ckld(current, past, precise, seed=5)
-    backward = ckld(past, current, precise, seed=6)
+    precise = replace(SMALL, n_mc=2000)
+    forward = ckld(current, past, precise, seed=5).mean
+    backward = ckld(past, current, precise, seed=6).mean
     assert forward != pytest.approx(backward, rel=0.1)
     for weight in (1.0, 0.0, 0.6):
-        config = DivergenceConfig(**{**precise.__dict__, "weight_current": weight})
-        expected = weight * forward + (1 - weight) * backward
-        assert weighted_ckld(current, past, config, seed=9) == pytest.approx(expected, rel=0.02)
+        config = replace(precise, weight_current=weight)
+        measured = measure_divergence(current, [past], config, seed=9).weighted.mean[0]
+        assert measured == pytest.approx(weight * forward + (1 - weight) * backward, rel=0.02)
 
 
 def test_ckld_matrix_holds_both_directions_with_zero_diagonal():
     estimates = [fit_scenario(linear_cases(300, seed=s, shift=s), SMALL, seed=s) for s in range(3)]
     matrix = ckld_matrix(estimates, SMALL, seed=0)
-    assert matrix.shape == (3, 3)
-    np.testing.assert_array_equal(np.diag(matrix), 0.0)
-    assert (matrix[~np.eye(3, dtype=bool)] > 0).all()
-    assert matrix[0, 2] > matrix[0, 1]
+    values = matrix.ckld.mean
+    assert values.shape == (3, 3)
+    np.testing.assert_array_equal(np.diag(values), 0.0)
+    assert (values[~np.eye(3, dtype=bool)] > 0).all()
+    assert values[0, 2] > values[0, 1]
+    weighted = matrix.weighted.mean
+    assert weighted[0, 1] == pytest.approx(0.6 * values[0, 1] + 0.4 * values[1, 0])
 
 
 def test_too_few_cases_warn_and_flag_the_result_unreliable():
-    config = DivergenceConfig(**{**SMALL.__dict__, "min_cases": 500, "epochs": 2})
+    config = replace(SMALL, min_cases=500)
     with pytest.warns(DivergenceWarning, match="min_cases=500"):
         report = measure_divergence(linear_cases(200, 0), [linear_cases(600, 1)], config, seed=0)
-    assert not report.reliable
+    assert not report.reliable and "200 divergence cases < min_cases=500" in report.reason
     assert report.n_cases == (200, 600)
     with warnings.catch_warnings():
         warnings.simplefilter("error", DivergenceWarning)
         report = measure_divergence(linear_cases(600, 0), [linear_cases(600, 1)], config, seed=0)
-    assert report.reliable
-    assert report.weighted.shape == report.to_past.shape == report.from_past.shape == (1,)
+    assert report.reliable and report.reason == ""
+    assert report.weighted.mean.shape == report.to_past.mean.shape == (1,)
 
 
 def test_the_estimate_cache_refits_only_when_the_cases_change(fit_counts):
     calls = fit_counts
     cache = EstimateCache(seed=3)
     cases = linear_cases(200, seed=0)
-    first = cache.estimate("a", cases, SMALL)
+    (first,) = cache.estimates(["a"], [cases], SMALL)
     same = DivergenceCases(cases.condition.clone(), cases.future)
-    assert cache.estimate("a", same, SMALL) is first
+    assert cache.estimates(["a"], [same], SMALL)[0] is first
     assert calls == [200]
     changed = DivergenceCases(cases.condition.clone(), cases.future.clone())
     changed.future[17, 2] += 0.5
-    assert cache.estimate("a", changed, SMALL) is not first
-    assert cache.estimate("a", linear_cases(150, seed=0), SMALL) is not first
-    other_config = DivergenceConfig(**{**SMALL.__dict__, "epochs": 3})
-    cache.estimate("a", linear_cases(150, seed=0), other_config)
-    cache.estimate("b", linear_cases(150, seed=0), other_config)
+    assert cache.estimates(["a"], [changed], SMALL)[0] is not first
+    assert cache.estimates(["a"], [linear_cases(150, seed=0)], SMALL)[0] is not first
+    other_config = replace(SMALL, n_mc=32)
+    cache.estimates(["a", "b"], [linear_cases(150, seed=0)] * 2, other_config)
     assert calls == [200, 200, 150, 150, 150]
 
 
 def test_a_cached_estimate_is_the_fresh_fit_and_is_used_as_it_is(fit_counts):
     cases, past = linear_cases(200, seed=0), linear_cases(200, seed=1, shift=1.0)
-    cached = EstimateCache(seed=3).estimate("past", past, SMALL)
-    busy = EstimateCache(seed=3)
-    busy.estimate("other", cases, SMALL)
-    fresh = busy.estimate("past", past, SMALL)
+    (cached,) = EstimateCache(seed=3).estimates(["past"], [past], SMALL)
+    _, fresh = EstimateCache(seed=3).estimates(["other", "past"], [cases, past], SMALL)
     for name, value in cached.model.state_dict().items():
         assert torch.equal(value, fresh.model.state_dict()[name]), name
     calls = fit_counts
-    del calls[:]  # count from here: the three fits above are the set-up
+    del calls[:]  # count from here: the fits above are the set-up
     report = measure_divergence(cases, [cached], SMALL, seed=4)
     assert calls == [200]
     again = measure_divergence(cases, [fresh], SMALL, seed=4)
-    assert report.weighted.tobytes() == again.weighted.tobytes()
+    assert report.weighted.mean.tobytes() == again.weighted.mean.tobytes()
     current = fit_scenario(cases, SMALL, seed=9)
     del calls[:]
     both = measure_divergence(current, [cached], SMALL, seed=4)
@@ -430,6 +528,14 @@ def test_a_cached_estimate_is_the_fresh_fit_and_is_used_as_it_is(fit_counts):
         ("decay", 0.0),
         ("weight_current", 1.5),
         ("epochs", 0),
+        ("repeats", 0),
+        ("patience", 0),
+        ("holdout_fraction", 0.0),
+        ("holdout_fraction", 0.6),
+        ("interval", 1.0),
+        ("lr_decay", 1.5),
+        ("mc_tolerance", 0.0),
+        ("min_improvement", -1.0),
         ("hidden_sizes", (0,)),
         ("max_cases", 1),
         ("max_cases", 5999),

@@ -1,6 +1,7 @@
 """Dynamic memory allocation: m_max to the most divergent past scenario, the rest in proportion."""
 
 import warnings
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ from dgsm.memory import allocate_memory, equal_memory, plan_memory
 from dgsm.repository import ScenarioRepository
 from dgsm.strategies import make_strategy
 from dgsm.trainer import TrainConfig
+from tests.dgsm.scripted import divergence_report
 
 
 def test_most_divergent_scenario_gets_m_max_and_others_in_proportion():
@@ -84,17 +86,17 @@ class _Estimates:
     def __init__(self, config):
         self.asked, self.config = [], config
 
-    def estimate(self, name, cases, config):
+    def estimates(self, names, case_sets, config):
         assert config is self.config
-        self.asked.append((name, len(cases.condition)))
-        return name
+        self.asked.extend((n, len(c.condition)) for n, c in zip(names, case_sets, strict=True))
+        return list(names)
 
 
 def _plan(strategy: str, monkeypatch, report=None, current_cases=True, **train):
     calls = []
 
     def measure(current, past, config, seed):
-        assert current is cases and config is cfg.divergence and seed == 3
+        assert current == "c" and config is cfg.divergence and seed == 3
         calls.append(past)
         warnings.warn(div.DivergenceWarning("a scripted warning"), stacklevel=1)
         return report
@@ -119,8 +121,10 @@ def _plan(strategy: str, monkeypatch, report=None, current_cases=True, **train):
 
 
 def _report(weighted, reliable=True):
-    weighted = np.asarray(weighted, dtype=float)
-    return div.DivergenceReport(weighted, weighted / 2, weighted * 2, (50, 40, 40), reliable)
+    reason = "" if reliable else "a: 30 divergence cases < min_cases=6000"
+    report = divergence_report(weighted, (50, 40, 40), reliable, reason)
+    half, double = (div.Spread(report.weighted.mean * f, 0, 0) for f in (0.5, 2.0))
+    return replace(report, to_past=half, from_past=double, heldout_nll=(-3.0, -2.0, -1.0))
 
 
 def test_dgsm_allocates_by_the_measured_divergence_capped_by_what_each_scenario_kept(monkeypatch):
@@ -131,8 +135,10 @@ def test_dgsm_allocates_by_the_measured_divergence_capped_by_what_each_scenario_
     # divergences to 5 decimals: 1.2345678, its half 0.6172839 and double 2.4691356
     assert plan.weighted_ckld == [1.23457, 4.0] and plan.to_past == [0.61728, 2.0]
     assert plan.from_past == [2.46914, 8.0]
+    assert plan.weighted_interval == [[1.11111, 1.35802], [3.6, 4.4]]
+    assert plan.heldout_nll == -3.0
     assert not plan.fallback and plan.reason == ""
-    assert calls == [["a", "b"]] and estimates.asked == [("a", 40), ("b", 40)]
+    assert calls == [["a", "b"]] and estimates.asked == [("c", 50), ("a", 40), ("b", 40)]
     assert logged == ["    warning: a scripted warning"]
 
 
@@ -140,8 +146,8 @@ def test_dgsm_splits_equally_and_says_why_when_the_divergence_is_unreliable(monk
     plan, _, logged, _ = _plan("dgsm", monkeypatch, _report([1.0, 4.0], reliable=False))
     # equal: 40 // 2 = 20 each, b capped at the 10 it kept
     assert plan.allocation == [20, 10] and plan.weighted_ckld == [1.0, 4.0]
-    assert plan.fallback and plan.reason == "fewer than 6000 divergence cases"
-    assert logged[-1] == "    fewer than 6000 divergence cases: equal memory allocation"
+    assert plan.fallback and plan.reason == "a: 30 divergence cases < min_cases=6000"
+    assert logged[-1] == "    a: 30 divergence cases < min_cases=6000: equal memory allocation"
 
 
 def test_dgsm_without_cases_splits_equally_and_measures_nothing(monkeypatch):

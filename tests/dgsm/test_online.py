@@ -11,6 +11,7 @@ from dgsm import divergence as div
 from dgsm.errors import DgsmError
 from dgsm.online import OnlineConfig, OnlineLearner, _CaseReservoir, _scenes
 from dgsm.trainer import TrainConfig
+from tests.dgsm.scripted import divergence_report
 
 TINY_MDN = div.DivergenceConfig(epochs=1, n_mc=8, n_components=2, hidden_sizes=(8,))
 
@@ -60,10 +61,10 @@ def stub_divergence(monkeypatch, weighted: list[float], reliable: bool = True) -
     calls = []
 
     def fake_measure(current, past, config, seed):
-        calls.append(len(current))
-        w = np.array(weighted[: len(past)])
-        n_cases = (len(current), *[len(current)] * len(past))
-        return div.DivergenceReport(w, w, w, n_cases, reliable)
+        calls.append(current.n_cases)
+        n_cases = (current.n_cases, *[current.n_cases] * len(past))
+        reason = "" if reliable else "b: scripted, unreliable"
+        return divergence_report(weighted[: len(past)], n_cases, reliable, reason)
 
     monkeypatch.setattr(div, "measure_divergence", fake_measure)
     return calls
@@ -92,12 +93,14 @@ def test_an_unreliable_divergence_says_why_memory_was_split_equally(monkeypatch)
     feed(model, scene_windows(12, 3, 0.0, seed=0))
     model.begin_scenario("b")
     feed(model, scene_windows(12, 3, 0.0, seed=1))
-    assert model.plan.fallback and model.plan.reason == "fewer than 30 divergence cases"
+    assert model.plan.fallback and model.plan.reason == "b: scripted, unreliable"
 
 
 def test_a_re_measurement_refits_only_the_current_scenario_and_changed_past_ones(fit_counts):
     fits = fit_counts
     model = learner("dgsm", {})
+    repeats = model.div_cfg.repeats
+    assert repeats > 1
     for visit, name in enumerate("abab"):
         model.begin_scenario(name)
         start = len(fits)
@@ -107,12 +110,13 @@ def test_a_re_measurement_refits_only_the_current_scenario_and_changed_past_ones
         elif visit < 3:
             # first at 10 windows' traffic (30 cases), then every 5 training windows (after
             # 14 and 19 windows' traffic): the past scenario's 60 cases only at the first
-            # re-measurement, then only the current scenario's
-            assert fits[start:] == [60, 30, 42, 57]
+            # re-measurement (fitted beside the current one), then only the current scenario's;
+            # every scenario's MDN once per divergence repeat
+            assert fits[start:] == [n for n in (30, 60, 42, 57) for _ in range(repeats)]
         else:
             # a came back at visit 2: its 120 kept cases differ, so b's first re-measurement
             # fits a again, and only the current scenario after that
-            assert fits[start:] == [120, 30, 42, 57]
+            assert fits[start:] == [n for n in (30, 120, 42, 57) for _ in range(repeats)]
     assert model.repository.kept("a", "cases") == 120
 
 

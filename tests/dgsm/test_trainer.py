@@ -20,6 +20,7 @@ from dgsm.trainer import (
     TrainConfig,
     finish_results,
 )
+from tests.dgsm.scripted import divergence_report
 
 
 def straight_scenes(n: int, speed: float, heading: float, seed: int, agents: int = 3) -> Scenes:
@@ -167,19 +168,13 @@ def test_joint_trains_on_the_full_training_sets_of_every_visit_so_far(tmp_path, 
     assert metrics["memory_samples_used"] == [0, 0, 0]
 
 
-def test_dgsm_fits_a_past_scenario_again_only_when_its_kept_cases_change(tmp_path, monkeypatch):
-    fits = []
-    original = div.fit_mdn
-
-    def counted(cases, config, seed):
-        fits.append(len(cases))
-        return original(cases, config, seed)
-
-    monkeypatch.setattr(div, "fit_mdn", counted)
+def test_dgsm_fits_a_past_scenario_again_only_when_its_kept_cases_change(tmp_path, fit_counts):
+    fits = fit_counts
     scenarios = [*STREAM, scenario("c", 8.0, -1.0, 20)]
-    tiny = div.DivergenceConfig(min_cases=0, epochs=1, n_mc=8, n_components=2)
+    tiny = div.DivergenceConfig(min_cases=0, epochs=1, n_mc=8, n_components=2, repeats=1)
     run(tmp_path / "kept", "dgsm", scenarios, memory=400, divergence=tiny)
-    assert fits == [100, 100, 100, 100]  # b and a; then c and b (a's 100 cases unchanged)
+    # b and a; then only c: a's 100 cases and b's (fitted when b was current) are unchanged
+    assert fits == [100, 100, 100]
     del fits[:]
     run(tmp_path / "cut", "dgsm", scenarios, memory=240, divergence=tiny)
     assert fits == [100, 100, 80, 80, 80]  # at c every scenario keeps 240 // 3 cases
@@ -190,12 +185,14 @@ def test_dgsm_allocation_follows_the_measured_divergence(tmp_path, monkeypatch):
 
     def fake_measure(current, past, config, seed):
         weighted = np.array([2.0, 0.5])[: len(past)]
-        return div.DivergenceReport(weighted, weighted, weighted, (1,) * (len(past) + 1), True)
+        return divergence_report(weighted, (1,) * (len(past) + 1))
 
     monkeypatch.setattr(div, "measure_divergence", fake_measure)
     metrics = run(tmp_path, "dgsm", scenarios, memory_cl=40)
     assert metrics["allocation"][2] == [20, 5]
     assert metrics["weighted_ckld"][2] == [2.0, 0.5]
+    assert metrics["weighted_ckld_interval"][2] == [[1.8, 2.2], [0.45, 0.55]]
+    assert metrics["mdn_heldout_nll"][2] == -1.0
     assert metrics["divergence_fallback"] == [False, False, False]
 
 

@@ -8,16 +8,17 @@ import pytest
 from bench import accuracy
 from bench.__main__ import main
 from scenarios import spec as spec_module
+from simloop import report
 
 FAKE = "fake:lanes,fake:weave,fake:lanes?speed=25"
 
 
 def test_spearman_ranks_ties_and_refuses_constants():
-    assert accuracy.spearman([1, 2, 3], [10, 20, 30]) == 1.0
-    assert accuracy.spearman([3, 2, 1], [10, 20, 30]) == -1.0
-    assert accuracy.spearman([1, 1, 2], [5, 6, 7]) == pytest.approx(0.866, abs=1e-3)
-    assert accuracy.spearman([4, 4], [1, 2]) is None
-    assert accuracy.spearman([1], [1]) is None
+    assert report.spearman([1, 2, 3], [10, 20, 30]) == 1.0
+    assert report.spearman([3, 2, 1], [10, 20, 30]) == -1.0
+    assert report.spearman([1, 1, 2], [5, 6, 7]) == pytest.approx(0.866, abs=1e-3)
+    assert report.spearman([4, 4], [1, 2]) is None
+    assert report.spearman([1], [1]) is None
 
 
 def train_metrics(fallback: bool = False) -> dict:

@@ -57,10 +57,21 @@ def _learner(config) -> dict:
         "device": "device",
     }
     divergence = config.divergence if isinstance(config, TrainConfig) else DivergenceConfig
-    return {dest: (config, name) for dest, name in fields.items()} | {
-        "min_cases": (divergence, "min_cases"),
-        "mdn_epochs": (DivergenceConfig, "epochs"),
-    }
+    return (
+        {dest: (config, name) for dest, name in fields.items()}
+        | {
+            "min_cases": (divergence, "min_cases"),
+        }
+        | DIVERGENCE
+    )
+
+
+DIVERGENCE = {
+    "mdn_epochs": (DivergenceConfig, "epochs"),
+    "divergence_repeats": (DivergenceConfig, "repeats"),
+    "mc_draws": (DivergenceConfig, "n_mc"),
+}
+"""The divergence measure's options, defaults in DivergenceConfig wherever they appear."""
 
 
 OFFLINE = (
@@ -89,8 +100,7 @@ HOMES = {
     "generate": DATA,
     "data": DATA,
     "train": OFFLINE | {"strategy": (TrainConfig, "strategy")},
-    "divergence": DATA
-    | {"min_cases": (DivergenceConfig, "min_cases"), "mdn_epochs": (DivergenceConfig, "epochs")},
+    "divergence": DATA | {"min_cases": (DivergenceConfig, "min_cases")} | DIVERGENCE,
     "experiment": OFFLINE,
     "run": ONLINE,
     "demo": ONLINE
@@ -101,7 +111,6 @@ HOMES = {
         "lr": (demo, "LEARNING_RATE"),
         "optimizer": (demo, "OPTIMIZER"),
         "memory_cl": (demo, "MEMORY_CL"),
-        "mdn_epochs": (demo, "MDN_EPOCHS"),
     },
     "stress": {k: v for k, v in ONLINE.items() if k != "seconds_per_scenario"}
     | {"rerun": (VizConfig, "mode")},

@@ -196,6 +196,26 @@ def test_divergence_prints_both_matrices(tmp_path, capsys):
     assert result["ckld"][0][0] == 0.0 and result["ckld"][0][1] != 0.0
     assert result["weights"]["current"] > result["weights"]["past"]
     assert result["reliable"] is False and result["warnings"]
+    assert result["repeats"] == 3 and result["interval"] == 0.9
+    for key in ("ckld", "weighted_ckld"):
+        (low, high), mean = result[f"{key}_interval"][0][1], result[key][0][1]
+        assert low < mean < high
+    assert result["converged"] == [False, False]  # 3 epochs: stopped by --mdn-epochs
+    assert len(result["heldout_nll"]) == 2 and 0 <= result["mc_change"] < 1
+
+
+def test_divergence_prints_each_ckld_with_its_interval_and_the_fits(tmp_path, capsys):
+    args = ["divergence", "--stream", "fake:lanes,fake:weave", "--samples", "120"]
+    assert main([*args, "--min-cases", "0", "--divergence-repeats", "2", "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "weighted CKLD (row current), nats: mean (90% interval) over 2 MDN repeats" in printed
+    rows = [line.split("|")[1:-1] for line in printed.splitlines() if "| fake:lanes |" in line]
+    cells = [cell.strip() for cell in rows[1]]  # the weighted CKLD table: CKLD, weighted, fits
+    assert cells[1] == "-"
+    mean, span = cells[2].split(" (")
+    low, high = span.rstrip(")").split("-")
+    assert float(low) < float(mean) < float(high)
+    assert "MDN held-out NLL (nats)" in printed and "Monte-Carlo: 128 draws" in printed
 
 
 @pytest.mark.parametrize(

@@ -4,6 +4,7 @@ import numpy as np
 import torch
 
 from dgsm.data import Scenes
+from dgsm.divergence import DivergenceConfig
 from dgsm.metrics import constant_velocity
 from dgsm.model import ModelConfig, SocialSTGCNN
 from dgsm.trainer import load_model_weights
@@ -31,13 +32,14 @@ def test_demo_defaults_come_from_the_demo_spec():
     args = build_parser().parse_args(["demo"])
     assert args.init_from == demo.PRETRAINED
     assert args.seconds_per_scenario == demo.SECONDS_PER_SCENARIO
-    assert (args.optimizer, args.lr, args.train_every, args.mdn_epochs, args.memory_cl) == (
+    assert (args.optimizer, args.lr, args.train_every, args.memory_cl) == (
         demo.OPTIMIZER,
         demo.LEARNING_RATE,
         demo.TRAIN_EVERY,
-        demo.MDN_EPOCHS,
         demo.MEMORY_CL,
     )
+    divergence = DivergenceConfig()
+    assert (args.mdn_epochs, args.divergence_repeats) == (divergence.epochs, divergence.repeats)
     assert args.min_cases == 6000
     run = build_parser().parse_args(["run", "--stream", "x:y", "--out", "o"])
     assert run.init_from is None and run.min_cases == 6000

@@ -128,7 +128,7 @@ def test_the_second_scenario_trains_under_memory_of_the_first(tmp_path, monkeypa
 
     monkeypatch.setattr(OnlineLearner, "begin_scenario", count_projections)
     out = tmp_path / strategy
-    argv = ["--strategy", strategy, "--mdn-epochs", "2", "--rerun", "off"]
+    argv = ["--strategy", strategy, "--rerun", "off"]
     assert run(out, "fake:lanes,fake:weave", *argv) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     first, second = metrics["segments"]

@@ -203,6 +203,9 @@ class ScriptedLearner:
     def weighted_ckld_per_past(self) -> dict[str, float]:
         return {name: 1.5 for name in self._trained(past=True)}
 
+    def weighted_ckld_interval_per_past(self) -> dict[str, list[float]]:
+        return {name: [1.2, 1.9] for name in self._trained(past=True)}
+
     def add_traffic(self, paths: np.ndarray) -> None:
         assert paths.shape[1:] == (60, 2) and np.isfinite(paths).all()
         self.traffic.seen += len(paths)
@@ -532,11 +535,13 @@ def test_one_run_of_two_scenarios_by_value():
         "ticks": 150,
         "memory": {},
         "weighted_ckld": {},
+        "weighted_ckld_interval": {},
         "divergence_fallback": False,
         "divergence_cases": 375,
     }
     assert second["start_tick"] == 150 and second["end_tick"] == 300 and second["index"] == 1
     assert second["memory"] == {"script:a": 16} and second["weighted_ckld"] == {"script:a": 1.5}
+    assert second["weighted_ckld_interval"] == {"script:a": [1.2, 1.9]}
     assert second["divergence_cases"] == 750
 
     # training: one call every 4 ticks; it steps once two training windows arrived (tick 60 of
@@ -614,7 +619,7 @@ def test_one_run_of_two_scenarios_by_value():
         (0, 0.0, "scenario 1: script:a?label=a", "INFO"),
         (150, 15.0, "scenario 2: script:b?label=b", "INFO"),
         (150, 15.0, "memory script:a 16: split equally, divergence not measured yet", "WARN"),
-        (233, 23.3, "memory script:a 16 (weighted CKLD 1.5 nats)", "INFO"),
+        (233, 23.3, "memory script:a 16 (weighted CKLD 1.5 nats, 1.2-1.9)", "INFO"),
     ]
     assert engine.logged[0] == "[1] script:a?label=a (seed 11): 15 s, memory -"
     assert engine.logged[1] == "[2] script:b?label=b (seed 12): 15 s, memory {'script:a': 16}"

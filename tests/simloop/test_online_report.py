@@ -70,6 +70,10 @@ def make_online_metrics(
                 weighted_ckld={
                     p: round(0.4 + 0.123 * k + 0.05 * index, 4) for k, p in enumerate(past)
                 },
+                weighted_ckld_interval={
+                    p: [round(0.3 + 0.123 * k, 4), round(0.5 + 0.123 * k + 0.1 * index, 4)]
+                    for k, p in enumerate(past)
+                },
                 divergence_fallback=index in fallback,
                 divergence_cases=40 * (index + 1),
             )
@@ -231,9 +235,10 @@ def test_online_report_writes_plots_and_the_numbers(tmp_path):
     assert segments[2][3:5] == ["120.00", "60.00"]
     assert segments[2][5] == f"a: {third['memory']['a']}, b: {third['memory']['b']}"
     assert segments[2][6] == str(sum(third["memory"].values()))
+    (low_a, high_a), (low_b, high_b) = (third["weighted_ckld_interval"][p] for p in "ab")
     assert (
-        segments[2][7] == f"a: {third['weighted_ckld']['a']:.3f}, "
-        f"b: {third['weighted_ckld']['b']:.3f}"
+        segments[2][7] == f"a: {third['weighted_ckld']['a']:.3f} ({low_a:.3f}-{high_a:.3f}), "
+        f"b: {third['weighted_ckld']['b']:.3f} ({low_b:.3f}-{high_b:.3f})"
     )
     assert segments[1][8].startswith("yes") and segments[2][8] == "no"
     holdout = table_rows(section(text, "Held-out ADE at the end of the run"))

@@ -76,6 +76,10 @@ def make_metrics(
             for c in range(n)
         ],
         "weighted_ckld": weighted_ckld,
+        "weighted_ckld_interval": [
+            [[round(0.9 * w, 5), round(1.2 * w, 5)] for w in row] for row in weighted_ckld
+        ],
+        "mdn_heldout_nll": [round(-40.0 - c, 5) if measures and c else None for c in range(n)],
         "allocation": allocation,
         "divergence_fallback": [c in fallback for c in range(n)],
         "memory_samples_used": memory,
@@ -168,8 +172,13 @@ def test_run_report_shows_matrices_summary_and_links_to_images(tmp_path):
     assert allocation[1][4].startswith("yes") and allocation[2][4] == "no"
     assert allocation[2][2] == str(metrics["memory_samples_used"][2])
     assert allocation[2][3] == ", ".join(
-        f"{n}: {w:.3f}"
-        for n, w in zip(["merge", "roundabout"], metrics["weighted_ckld"][2], strict=True)
+        f"{n}: {w:.3f} ({low:.3f}-{high:.3f})"
+        for n, w, (low, high) in zip(
+            ["merge", "roundabout"],
+            metrics["weighted_ckld"][2],
+            metrics["weighted_ckld_interval"][2],
+            strict=True,
+        )
     )
     per_scenario = table_rows(section(text, "Per scenario"))
     assert [row[3] for row in per_scenario[:2]] == [f"{f:+.3f}" for f in metrics["forgetting"]]
@@ -321,10 +330,11 @@ def test_forgetting_report_fits_a_line_per_strategy(tmp_path):
     assert fits["vanilla"][1:] == ["3", "+2.0000", "1.000", "+4.0000", "1.000"]
     rows = table_rows(section(text, "Pairs"))
     by_run = {(row[0], row[2]): row for row in rows}
-    assert by_run[("dgsm", "c")][3:9] == ["2.000", "2.000", "5.000", "3.000", "+3.000", "+150.0"]
+    assert by_run[("dgsm", "c")][3] == "2.000 (1.800-2.400)"  # the interval over repeats
+    assert by_run[("dgsm", "c")][4:9] == ["2.000", "5.000", "3.000", "+3.000", "+150.0"]
     assert by_run[("dgsm", "c")][11] == "7.000"
-    assert by_run[("vanilla", "d")][3] == "3.000"
-    assert by_run[("dgsm", "e")][3] == "9.000 (unreliable)"
+    assert by_run[("vanilla", "d")][3] == "3.000 (2.700-3.600)"  # measured by dgsm's run
+    assert by_run[("dgsm", "e")][3] == "9.000 (8.100-10.800) (unreliable)"
     assert by_run[("vanilla", "c")][12] == "+8.000"
 
 
