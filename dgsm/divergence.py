@@ -383,14 +383,8 @@ class GaussianMixture:
     means: torch.Tensor
     scales: torch.Tensor
 
-    def log_prob(self, y: torch.Tensor) -> torch.Tensor:
-        """log p(y) [..., m] in nats per unit^D of y, for y [..., m, D]; direct (small m)."""
-        standard = (y[..., :, None, :] - self.means[..., None, :, :]) / self.scales[..., None, :, :]
-        per_component = self._log_norm()[..., None, :] - 0.5 * standard.square().sum(-1)
-        return torch.logsumexp(self.log_weights[..., None, :] + per_component, dim=-1)
-
     def log_prob_many(self, y: torch.Tensor) -> torch.Tensor:
-        """log p(y) [..., m] (float64) like ``log_prob``, fast for many points y [..., m, D].
+        """log p(y) [..., m] (float64) in nats per unit^D of y, for points y [..., m, D].
 
         The squared Mahalanobis distance is expanded as y^2 . P - 2 y . (mu P) + mu^2 . P with
         P = 1 / scale^2 and evaluated with batched matrix products in float64, so no
