@@ -7,16 +7,18 @@ early stopping) unless it says otherwise; every CKLD is the mean over the repeat
 - ``noise_floor``: the shift family's first variant from two stream seeds: their weighted CKLD
   and interval, whether that interval overlaps the one of the last variant's two seeds (another
   pair without a shift), and whether it lies below every pair with a real shift;
-- ``shift_spearman``: ``sumo:merge`` at 5 speed limits (``SHIFT_VALUES``): Spearman's rank
-  correlation of each variant's weighted CKLD to the first (as the current scenario) with the
-  speed shift (target >= 0.9);
+- ``shift_spearman``: ``sumo:merge`` at 5 speed limits (``SHIFT_VALUES``, every other parameter
+  pinned by ``pinned_spec``): Spearman's rank correlation of each variant's weighted CKLD to
+  the first (as the current scenario) with the speed shift (target >= 0.9);
 - ``source_vs_source_ok``: highway-env's merge against SUMO's roundabout is more divergent than
   two highway-env merges of different seeds (their intervals apart);
 - ``mc_convergence``: the largest relative change of a weighted CKLD of the 4-scenario matrix
   when the Monte-Carlo draws are doubled (target <= 5 %);
-- ``forgetting_spearman``: the paper's Experiment I on the shift family: vanilla training on the
-  first variant then variant j; Spearman's correlation of the first variant's ADE increase with
-  the weighted CKLD of the pair, over the 4 pairs (target >= 0.8);
+- ``forgetting_spearman``: the paper's Experiment I on the shift family, per base model
+  (``FORGETTING_MODELS``): vanilla training on the first variant then variant j; Spearman's
+  correlation of the first variant's ADE increase with the weighted CKLD of the pair, over the
+  4 pairs (target >= 0.8); ``forgetting`` gives each model's ADE on the first variant after
+  training on it beside constant velocity's, and the increases;
 - ``matrix4_seconds``: the CKLD matrix of 4 scenarios (highway-env merge and roundabout, SUMO
   roundabout and intersection) at 7,000 cases each, all repeats (target <= 120 s), and
   ``pair6k_seconds``: one weighted CKLD of two synthetic kinematic scenarios of 6,000 windows
@@ -39,6 +41,7 @@ import torch
 
 from dgsm import divergence as div
 from dgsm.trainer import ScenarioData, TrainConfig
+from scenarios.spec import scenario_def
 from simloop import cli, report
 from simloop.learn import divergence_between, learner_stream, train_stream
 
@@ -52,9 +55,15 @@ PAIR_CASES = 6000
 SHIFT_SPEC = "sumo:merge"
 SHIFT_PARAMETER = "speed"
 SHIFT_VALUES = (22.0, 25.0, 28.0, 31.0, 34.0)
-"""Speed limits (m/s) of the shift family, the first one the reference."""
+"""Speed limits (m/s) of the shift family, the first one the reference; every other parameter
+a seed would vary is pinned at its default (``pinned_spec``), so the variants differ in the
+speed limit alone and two stream seeds of one variant only in the simulation's randomness."""
+FORGETTING_MODELS = ("cv-residual", "paper")
 FORGETTING_EPOCHS = 4
 """Epochs per scenario of Experiment I's vanilla runs (the paper's 250 would take hours here)."""
+FORGETTING_OPTIMIZER = "adam"
+"""Experiment I's optimiser (at the trainer's learning rate): with its default, SGD, 4 epochs
+left the paper model so under-trained that every later scenario lowered d1's error."""
 TARGETS = {
     "shift_spearman": 0.9,
     "mc_convergence": 0.05,
@@ -124,6 +133,15 @@ def scenarios(specs: list[str], seed: int, samples: int = SAMPLES) -> list[Scena
         + ["--samples", str(samples), "--stride", str(STRIDE), "--quiet"]
     )
     return learner_stream(cli._stream_parts(args))
+
+
+def pinned_spec(base: str, **values: float) -> str:
+    """``base`` (``source:name``) with ``values`` set and every other parameter that a seed would
+    vary at its default: one variant, whatever the seed."""
+    source, name = base.split(":")
+    params = scenario_def(source, name, {}).params
+    pinned = {p.name: p.default for p in params if p.vary} | values
+    return f"{base}?" + "&".join(f"{key}={value}" for key, value in pinned.items())
 
 
 def _named(data: ScenarioData, name: str) -> ScenarioData:
@@ -199,7 +217,7 @@ def matrix_figures(config: div.DivergenceConfig, seed: int = 0) -> dict:
 def shift_figures(config: div.DivergenceConfig, seed: int = 0) -> dict:
     """The shift family's weighted CKLDs to its first variant, the noise floor between two seeds
     of one variant, and Experiment I's forgetting on the family."""
-    specs = [f"{SHIFT_SPEC}?{SHIFT_PARAMETER}={value}" for value in SHIFT_VALUES]
+    specs = [pinned_spec(SHIFT_SPEC, **{SHIFT_PARAMETER: value}) for value in SHIFT_VALUES]
     family = scenarios(specs, seed)
     twins = [
         _named(data, f"{spec} (seed {seed + 1})")
@@ -215,7 +233,7 @@ def shift_figures(config: div.DivergenceConfig, seed: int = 0) -> dict:
     shifts = [abs(v - SHIFT_VALUES[0]) for v in SHIFT_VALUES[1:]]
     floor, other_floor = interval[n, 0], interval[n + 1, n - 1]
     shifted_lows = interval[1:n, 0, 0]
-    forgetting = _forgetting(family, seed)
+    forgetting = {model: _forgetting(family, model, seed) for model in FORGETTING_MODELS}
     return {
         "shift_family": specs,
         "shift_weighted_ckld_to_first": to_first.round(3).tolist(),
@@ -233,21 +251,35 @@ def shift_figures(config: div.DivergenceConfig, seed: int = 0) -> dict:
             "below_every_shift": bool(floor[1] < shifted_lows.min()),
         },
         "shift_converged": measured["converged"],
-        "forgetting_ade_increase": forgetting,
-        "forgetting_spearman": report.spearman(to_first.tolist(), forgetting),
+        "forgetting": forgetting,
+        "forgetting_spearman": {
+            model: report.spearman(to_first.tolist(), runs["ade_increase"])
+            for model, runs in forgetting.items()
+        },
     }
 
 
-def _forgetting(family: list[ScenarioData], seed: int) -> list[float]:
-    """Experiment I: the first variant's test ADE increase (m) after vanilla training on it and
-    then on each other variant."""
-    cfg = TrainConfig(strategy="vanilla", epochs=FORGETTING_EPOCHS, seed=seed)
+def _forgetting(family: list[ScenarioData], model: str, seed: int) -> dict:
+    """Experiment I with base model ``model``: the first variant's test ADE (m) after vanilla
+    training on it, constant velocity's beside it, and its increase after then training on each
+    other variant."""
+    cfg = TrainConfig(
+        strategy="vanilla",
+        model=model,
+        optimizer=FORGETTING_OPTIMIZER,
+        epochs=FORGETTING_EPOCHS,
+        seed=seed,
+    )
     increases = []
     with tempfile.TemporaryDirectory() as scratch:
         for j, other in enumerate(family[1:], start=2):
             metrics = train_stream([family[0], other], cfg, Path(scratch) / f"d1_d{j}")
             increases.append(round(metrics["ade"][1][0] - metrics["ade"][0][0], 5))
-    return increases
+    return {
+        "first_ade": round(metrics["ade"][0][0], 4),
+        "first_cv_ade": round(metrics["cv_ade"][0], 4),
+        "ade_increase": increases,
+    }
 
 
 def source_figures(config: div.DivergenceConfig, seed: int = 0) -> dict:

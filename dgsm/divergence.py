@@ -34,8 +34,9 @@ Choices the paper leaves open (defaults in DivergenceConfig):
   resample of the cases outside its own held-out tenth, with its own seed; repeat r of one
   scenario meets repeat r of another, and every CKLD is reported as the mean over the repeats
   with the central ``interval`` (90 %) of them;
-- each MDN stops early on its held-out NLL (the state of the best epoch is kept); one that has
-  not stopped by ``epochs`` has not converged, and its scenario's CKLDs count as unreliable;
+- each MDN stops early on its held-out NLL, not before ``min_epochs`` (the state of the best
+  epoch is kept); one that has not stopped by ``epochs`` has not converged, and its scenario's
+  CKLDs count as unreliable;
 - all MDNs of a measurement train together as one stack (batched matrix products, a fused loss
   with a hand-written backward, a stacked Adam), each on its own minibatches: a model's result
   does not depend on the others in the stack.
@@ -91,9 +92,11 @@ class DivergenceConfig:
     """Hidden layer widths of the MDN (tanh), as in the reference code."""
     min_scale: float = 1e-3
     """Floor of each Gaussian's standard deviation, in standardised units."""
-    learning_rate: float = 5e-3
+    learning_rate: float = 1e-2
     """Adam learning rate of the MDN's first epoch (the reference used 4e-4 with batches of
-    4,096)."""
+    4,096). Against 5e-3 on ``python -m bench divergence``'s 4-scenario matrix, 1e-2 gave
+    held-out NLLs 3.6-5.7 nats lower on three scenarios (the same on the fourth) in 15 % less
+    time."""
     lr_decay: float = 0.9
     """Factor on the MDN's learning rate after each epoch: late epochs settle instead of
     jumping around the held-out optimum, so early stopping finds it."""
@@ -101,6 +104,12 @@ class DivergenceConfig:
     """MDN training cases per optimiser step."""
     epochs: int = 100
     """Most MDN training epochs; early stopping on the held-out cases ends a fit sooner."""
+    min_epochs: int = 20
+    """Fewest MDN epochs (at most ``epochs``) before early stopping may end a fit: at the first
+    epochs' learning rates the held-out NLL can stall for ``patience`` epochs. One of the 12 MDNs
+    of the benchmark's 4-scenario matrix (``sumo:intersection``) stopped with its best at epoch 9
+    where its repeats went on to epochs 65-70; held to 20 epochs it went on to epoch 23 and its
+    scenario's mean held-out NLL fell from -9.8 to -21.4 nats."""
     patience: int = 5
     """Epochs without a held-out improvement after which an MDN stops (and counts as converged)."""
     min_improvement: float = 0.05
@@ -115,9 +124,10 @@ class DivergenceConfig:
     mc_tolerance: float = 0.05
     """Largest relative change of a weighted CKLD between half and all of its Monte-Carlo draws
     that counts as converged in the draws."""
-    n_mc: int = 128
-    """Monte-Carlo samples of Y per condition (MC error ~1e-4 relative over 6,000 conditions;
-    the reference drew 20,480 per condition)."""
+    n_mc: int = 64
+    """Monte-Carlo samples of Y per condition (the reference drew 20,480 per condition): over
+    6,000 conditions doubling them moves a weighted CKLD by about 1e-3 relative (``python -m
+    bench divergence``, ``mc_convergence``)."""
     mc_chunk: int = 512
     """Conditions per Monte-Carlo pass: bounds memory (~250 MB at 512 with 3 repeats); changes
     only the draws."""
@@ -145,6 +155,7 @@ class DivergenceConfig:
             "n_components",
             "batch_size",
             "epochs",
+            "min_epochs",
             "patience",
             "repeats",
             "n_mc",
@@ -457,24 +468,24 @@ class _HeadLogProb(torch.autograd.Function):
     @staticmethod
     def forward(ctx, out, y, n_components, min_scale):
         logits, means, raw_log_scales = _head_parts(out, n_components)
-        log_scales = raw_log_scales.clamp_min(math.log(min_scale))
-        inverse = torch.exp(-log_scales)
-        z = (y[:, None] - means) * inverse
-        squared = z * z
+        inverse = raw_log_scales.clamp_min(math.log(min_scale))
+        log_scale_sum = inverse.sum(-1)
+        inverse.neg_().exp_()
+        z = torch.sub(y[:, None], means).mul_(inverse)
         log_weights = F.log_softmax(logits, dim=-1)
         dims = means.shape[-1]
         norm = 0.5 * dims * math.log(2 * math.pi)
-        joint = log_weights - log_scales.sum(-1) - 0.5 * squared.sum(-1) - norm
+        joint = log_weights - log_scale_sum - 0.5 * torch.linalg.vecdot(z, z) - norm
         top = joint.amax(-1, keepdim=True)
         shifted = (joint - top).clamp_min_(_LOG_NEGLIGIBLE)
         log_prob = (top + shifted.exp().sum(-1, keepdim=True).log())[:, 0]
-        ctx.save_for_backward(z, inverse, squared, joint - log_prob[:, None], log_weights)
-        ctx.floored = raw_log_scales < math.log(min_scale)
+        ctx.save_for_backward(z, inverse, joint - log_prob[:, None], log_weights, raw_log_scales)
+        ctx.floor = math.log(min_scale)
         return log_prob
 
     @staticmethod
     def backward(ctx, grad):
-        z, inverse, squared, log_resp, log_weights = ctx.saved_tensors
+        z, inverse, log_resp, log_weights, raw_log_scales = ctx.saved_tensors
         n, k, d = z.shape
         grad_out = torch.empty(n, k * (1 + 2 * d), dtype=z.dtype)
         negligible = log_resp < _LOG_NEGLIGIBLE
@@ -482,10 +493,11 @@ class _HeadLogProb(torch.autograd.Function):
         grad_logits, grad_means, grad_log_scales = grad_out.split([k, k * d, k * d], dim=-1)
         per_component = (grad[:, None] * responsibility)[..., None]
         torch.mul(grad[:, None], responsibility - log_weights.exp(), out=grad_logits)
-        grad_means.view(n, k, d).copy_(per_component * z * inverse)
-        grad_log_scales.view(n, k, d).copy_(
-            (per_component * (squared - 1.0)).masked_fill_(ctx.floored, 0.0)
-        )
+        scaled = z * per_component
+        grad_log_scales = grad_log_scales.view(n, k, d)
+        torch.addcmul(-per_component, scaled, z, out=grad_log_scales)
+        grad_log_scales.masked_fill_(raw_log_scales < ctx.floor, 0.0)
+        torch.mul(scaled, inverse, out=grad_means.view(n, k, d))
         return grad_out, None, None, None
 
 
@@ -698,9 +710,9 @@ def fit_mdns(
     Each model holds out a seeded ``holdout_fraction`` of its cases (with ``resample`` its
     training cases are a bootstrap resample of the rest), trains with Adam on seeded minibatches
     of ``batch_size`` (learning rate times ``lr_decay`` after each epoch) and keeps the state of
-    its lowest held-out NLL; it stops after ``patience`` epochs without an improvement of
-    ``min_improvement`` nats, or at ``epochs``. A model's result depends only on its cases, seed
-    and the config, not on the models trained beside it.
+    its lowest held-out NLL; from ``min_epochs`` on it stops after ``patience`` epochs without
+    an improvement of ``min_improvement`` nats, or at ``epochs``. A model's result depends only
+    on its cases, seed and the config, not on the models trained beside it.
     """
     if any(len(cases) < 2 for cases in case_sets):
         raise DgsmError(
@@ -727,6 +739,7 @@ def fit_mdns(
     best_nll = np.full(len(ids), np.inf)
     best_epoch = np.zeros(len(ids), dtype=np.int64)
     converged = np.zeros(len(ids), dtype=bool)
+    first_stop = min(config.min_epochs, config.epochs)
     for epoch in range(1, config.epochs + 1):
         orders = [torch.randperm(len(train[m][0]), generator=shuffles[m]) for m in ids]
         x_all, y_all, valid_all, batches = _padded(
@@ -749,7 +762,7 @@ def fit_mdns(
                 best_nll[m], best_epoch[m] = nll[row], epoch
                 for kept, param in zip(best, adam.params, strict=True):
                     kept[m] = param[row]
-            elif epoch - best_epoch[m] >= config.patience:
+            elif epoch - best_epoch[m] >= config.patience and epoch >= first_stop:
                 converged[m] = True
         training = np.flatnonzero(~converged[ids])
         if len(training) < len(ids):

@@ -45,6 +45,8 @@ UNITS_NOTE = (
     "Units: ADE, FDE, minADE, minFDE, forgetting and BWT in metres (m); times in seconds (s); "
     "CKLD and weighted CKLD in nats; memory in samples. " + CV_NOTE
 )
+INTERVAL_LABEL = "weighted CKLD: interval over the MDN repeats"
+"""Legend entry of the horizontal error bars every plot of a weighted CKLD draws."""
 BWT_NOTE = (
     "BWT = mean over earlier scenarios j of (ADE of j right after learning it - ADE of j after "
     "the last scenario), m, Lopez-Paz and Ranzato's (GEM) BWT on negative error: negative means "

@@ -31,6 +31,7 @@ from simloop.errors import SimloopError
 from simloop.report.common import (
     BWT_NOTE,
     DEFAULT_STYLE,
+    INTERVAL_LABEL,
     REPORT_FILE,
     UNITS_NOTE,
     LineFit,
@@ -240,6 +241,7 @@ def _forgetting_panel(
                 ecolor=colour,
                 elinewidth=0.8,
                 capsize=2,
+                label=INTERVAL_LABEL if number == 0 else None,
             )
         label_points(ax, [(style.short(r.second), r.weighted_ckld, getattr(r, key)) for r in mine])
         if fit.slope is not None:

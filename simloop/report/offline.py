@@ -27,6 +27,7 @@ from simloop.errors import SimloopError
 from simloop.report.common import (
     BWT_NOTE,
     DEFAULT_STYLE,
+    INTERVAL_LABEL,
     REPORT_FILE,
     UNITS_NOTE,
     ReportStyle,
@@ -254,7 +255,7 @@ def _run_forgetting_figure(
             ecolor="C0",
             elinewidth=0.8,
             capsize=2,
-            label="interval over the divergence repeats",
+            label=INTERVAL_LABEL,
         )
     label_points(ax, [(f"d{j + 1} {style.short(names[j])}", x, y) for j, x, y in points])
     ax.axhline(0.0, color="grey", linewidth=0.8)

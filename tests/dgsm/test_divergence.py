@@ -425,6 +425,19 @@ def test_early_stopping_marks_a_stalled_fit_converged_and_a_cut_short_one_not():
     assert not report.reliable and "did not converge" in report.reason
 
 
+@pytest.mark.parametrize("min_epochs, trained", [(1, 2), (7, 7)])
+def test_early_stopping_waits_for_min_epochs(monkeypatch, min_epochs, trained):
+    evaluated = []
+    heldout_nll = div._heldout_nll
+    monkeypatch.setattr(
+        div, "_heldout_nll", lambda *args: evaluated.append(1) or heldout_nll(*args)
+    )
+    never_better = replace(SMALL, patience=1, min_improvement=1e9, min_epochs=min_epochs)
+    fit = fit_mdns([linear_cases(300, seed=0)], never_better, [1])
+    assert fit.converged[0] and fit.best_epoch[0] == 1
+    assert len(evaluated) == trained
+
+
 def test_repeats_give_each_ckld_a_spread_and_one_repeat_a_point():
     current, past = linear_cases(500, seed=0), linear_cases(500, seed=1, shift=1.0)
     spread = measure_divergence(current, [past], replace(SMALL, repeats=4), seed=0)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from dgsm.divergence import DivergenceConfig
 from dgsm.trainer import ContinualRunner, OfflineMetrics
 from scenarios import spec as spec_module
 from simloop.cli import main
@@ -215,7 +216,8 @@ def test_divergence_prints_each_ckld_with_its_interval_and_the_fits(tmp_path, ca
     mean, span = cells[2].split(" (")
     low, high = span.rstrip(")").split("-")
     assert float(low) < float(mean) < float(high)
-    assert "MDN held-out NLL (nats)" in printed and "Monte-Carlo: 128 draws" in printed
+    draws = DivergenceConfig().n_mc
+    assert "MDN held-out NLL (nats)" in printed and f"Monte-Carlo: {draws} draws" in printed
 
 
 @pytest.mark.parametrize(
