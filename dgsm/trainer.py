@@ -89,6 +89,12 @@ class TrainConfig:
             raise DgsmError(
                 f"option optimizer {self.optimizer!r} not one of {', '.join(OPTIMIZERS)}"
             )
+        try:
+            torch.device(self.device)
+        except RuntimeError:
+            raise DgsmError(
+                f"option device {self.device!r}: not a torch device (cpu, cuda or cuda:N)"
+            ) from None
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise DgsmError(f"option device {self.device!r}: no CUDA device is available here")
         GemConfig(self.margin, self.eps, self.solver)

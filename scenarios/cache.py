@@ -7,15 +7,22 @@ import os
 from pathlib import Path
 
 
+def cache_folder() -> Path:
+    """Where the cache lives: ``$SIMLOOP_CACHE`` or ``~/.cache/simloop`` (maybe not there yet)."""
+    return Path(os.environ.get("SIMLOOP_CACHE") or Path.home() / ".cache" / "simloop")
+
+
 def cache_root() -> Path:
-    """The cache folder: ``$SIMLOOP_CACHE`` or ``~/.cache/simloop`` (created on demand)."""
-    root = Path(os.environ.get("SIMLOOP_CACHE") or Path.home() / ".cache" / "simloop")
+    """The cache folder (``cache_folder``), created on demand."""
+    root = cache_folder()
     root.mkdir(parents=True, exist_ok=True)
     return root
 
 
 def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file and a rename: never half-written."""
+    """Write ``data`` to ``path`` through a temporary file and a rename: never half-written. An
+    OSError on the temporary file, or naming none (a full disk on write), is raised naming
+    ``path``."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
@@ -24,8 +31,13 @@ def write_atomic(path: Path, data: bytes) -> None:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
+    except OSError as exc:
+        if exc.filename is None or os.fspath(exc.filename) == os.fspath(tmp):
+            exc.filename = os.fspath(path)
+        raise
     finally:
-        tmp.unlink(missing_ok=True)
+        if tmp.exists():  # (unlink(missing_ok=True) fails on a read-only file system)
+            tmp.unlink()
 
 
 def write_json(path: Path, payload: dict) -> None:

@@ -75,9 +75,11 @@ def parse_stream(text: str, options: Mapping[str, str] | None = None) -> Stream:
 def _parse_toml(path: Path, options: Mapping[str, str]) -> Stream:
     """A Stream from a TOML file (schema in the module docstring)."""
     try:
-        doc = tomllib.loads(path.read_text())
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ScenarioError(f"{path}: stream file not found") from None
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{path}: not UTF-8 text (byte {exc.start})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: {exc}") from None
     unknown = sorted(set(doc) - {"endless", "scenario"})
@@ -95,8 +97,8 @@ def _parse_toml(path: Path, options: Mapping[str, str]) -> Stream:
         if extra:
             raise ScenarioError(f"{where}: unknown keys {', '.join(extra)}; valid: spec, seed")
         seed = entry.get("seed")
-        if seed is not None and not isinstance(seed, int):
-            raise ScenarioError(f"{where}: seed must be an integer")
+        if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool) or seed < 0):
+            raise ScenarioError(f"{where}: seed must be an integer >= 0, got {seed!r}")
         try:
             spec = parse_spec(str(entry["spec"]), options)
         except ScenarioError as exc:

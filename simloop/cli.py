@@ -38,6 +38,7 @@ from dgsm.model import MODEL_VARIANTS, ModelConfig, SocialSTGCNN
 from dgsm.online import ONLINE_TRAINING, OnlineConfig
 from dgsm.strategies import STRATEGIES, make_strategy
 from dgsm.trainer import CHECKPOINT, OPTIMIZERS, TrainConfig, load_model_weights
+from scenarios.cache import cache_folder
 from scenarios.errors import ScenarioError
 from scenarios.samples import SPLITS, SampleSet
 from scenarios.spec import SOURCES, get_source
@@ -52,7 +53,7 @@ from scenarios.stream import (
 from scenarios.windows import WindowConfig
 from simloop import demo as demo_spec
 from simloop import report
-from simloop.errors import SimloopError
+from simloop.errors import INTERRUPTED, SimloopError, os_error_line
 from simloop.learn import (
     divergence_between,
     experiment_compare,
@@ -127,15 +128,25 @@ def _port(text: str) -> int:
     return value
 
 
-def _positive_int(text: str) -> int:
-    """argparse type: an integer >= 1."""
+def _integer(text: str, low: int) -> int:
+    """``text`` as an integer >= ``low``; argparse.ArgumentTypeError otherwise."""
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text} must be at least 1")
+    if value < low:
+        raise argparse.ArgumentTypeError(f"{text} must be at least {low}")
     return value
+
+
+def _seed(text: str) -> int:
+    """argparse type: a seed, an integer >= 0."""
+    return _integer(text, 0)
+
+
+def _positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    return _integer(text, 1)
 
 
 def _add_data_options(parser: argparse.ArgumentParser) -> None:
@@ -145,7 +156,7 @@ def _add_data_options(parser: argparse.ArgumentParser) -> None:
         metavar="DIR",
         help="INTERACTION data set folder (default: $INTERACTION_ROOT)",
     )
-    _config_option(parser, "--seed", TrainConfig, "seed", "stream seed", type=int)
+    _config_option(parser, "--seed", TrainConfig, "seed", "stream seed", type=_seed)
     for option, help_text in (
         ("obs_frames", "observed frames"),
         ("fut_frames", "future frames"),
@@ -327,7 +338,7 @@ def _add_run_options(parser: argparse.ArgumentParser, out_required: bool = True)
     """Options of the online loop (``run``, ``demo``, ``stress``): defaults from
     ``LoopConfig``, ``OnlineConfig``, ``ONLINE_TRAINING`` and ``VizConfig``."""
     parser.add_argument("--interaction-root", metavar="DIR", help="INTERACTION data set folder")
-    _config_option(parser, "--seed", ONLINE_TRAINING, "seed", "stream seed", type=int)
+    _config_option(parser, "--seed", ONLINE_TRAINING, "seed", "stream seed", type=_seed)
     parser.add_argument(
         "--endless", choices=ENDLESS_MODES, help="draw new variants of the stream forever"
     )
@@ -1013,6 +1024,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         # What stdout still buffers goes to devnull: the flush at exit would fail again.
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
+    except KeyboardInterrupt:
+        print(INTERRUPTED, file=sys.stderr)
+        return 130
 
 
 def _dispatch(argv: Sequence[str] | None) -> int:
@@ -1034,9 +1048,12 @@ def _dispatch(argv: Sequence[str] | None) -> int:
     except (ScenarioError, DgsmError, SimloopError, CliError) as exc:
         print(f"simloop: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("simloop: interrupted", file=sys.stderr)
-        return 130
+    except BrokenPipeError:
+        raise
+    except OSError as exc:
+        out = getattr(args, "out", None)
+        print(os_error_line(exc, {"output": out, "cache": cache_folder()}), file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

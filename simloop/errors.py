@@ -1,2 +1,65 @@
+"""The command's errors and the one-line forms of what reaches its top level.
+
+Light on purpose (no torch, no simulators): the entry point imports it before anything else.
+"""
+
+import errno
+import os
+from pathlib import Path
+
+INTERRUPTED = "simloop: interrupted"
+"""What Ctrl-C prints, at any moment (start-up included); the exit status is then 130."""
+SHOWN_CHARACTERS = 80
+"""Longest echo of a value (a path, a spec) in an error line; longer ones are cut in the
+middle."""
+
+_OS_REASONS = {
+    errno.EROFS: "read-only file system",
+    errno.ENOSPC: "no space left on device",
+    errno.EDQUOT: "disk quota exceeded",
+    errno.ENAMETOOLONG: "name too long",
+    errno.EISDIR: "is a directory",
+    errno.ENOTDIR: "a parent folder is a file",
+    errno.EACCES: "permission denied",
+    errno.EPERM: "operation not permitted",
+    errno.EEXIST: "exists and is not a folder",
+    errno.ENOENT: "does not exist",
+}
+
+
 class SimloopError(Exception):
     """Bad input to simloop; the message is one line naming what and where."""
+
+
+def shown(value: object) -> str:
+    """``value`` as an error line echoes it: control characters escaped, at most
+    SHOWN_CHARACTERS characters (the middle cut)."""
+    text = repr(str(value))[1:-1]
+    if len(text) <= SHOWN_CHARACTERS:
+        return text
+    half = (SHOWN_CHARACTERS - 3) // 2
+    return f"{text[:half]}...{text[-half:]}"
+
+
+def os_error_line(exc: OSError, roles: dict[str, Path | None]) -> str:
+    """One line for an OSError that ended a command: what the path is (the first of ``roles``,
+    e.g. {"output": --out, "cache": the cache folder}, that holds it; "file" otherwise), which
+    path and why."""
+    path = exc.filename
+    reason = _OS_REASONS.get(exc.errno, exc.strerror or type(exc).__name__)
+    if path is None:
+        return f"simloop: error: {reason}"
+    role = next(
+        (name for name, root in roles.items() if root is not None and _within(path, root)), "file"
+    )
+    return f"simloop: error: {role} {shown(os.fsdecode(path))}: {reason}"
+
+
+def _within(path: str | bytes | int, root: Path) -> bool:
+    """Whether ``path`` is ``root``, lies below it, or is a file written beside it on its way to
+    ``root`` (``.NAME.PID.tmp``); both made absolute, links not followed."""
+    if isinstance(path, int):
+        return False
+    here, top = Path(os.path.abspath(os.fsdecode(path))), Path(os.path.abspath(root))
+    on_its_way = here.parent == top.parent and here.name.startswith(f".{top.name}.")
+    return here == top or top in here.parents or on_its_way

@@ -5,7 +5,6 @@ import argparse
 import functools
 import importlib.metadata
 import subprocess
-import sys
 import tomllib
 from pathlib import Path
 
@@ -19,6 +18,7 @@ from simloop import demo
 from simloop.cli import build_parser, main
 from simloop.loop import LoopConfig
 from simloop.viz import VizConfig
+from tests.command import simloop_command
 
 COMMANDS = {
     "scenarios": ["scenarios"],
@@ -249,15 +249,11 @@ def test_version_falls_back_to_pyproject_without_package_metadata(capsys, monkey
     assert capsys.readouterr().out == f"simloop {version}\n"
 
 
-def _simloop() -> list[str]:
-    """The installed ``simloop`` script beside this interpreter, else ``python -m``."""
-    script = Path(sys.executable).with_name("simloop")
-    return [str(script)] if script.exists() else [sys.executable, "-m", "simloop.cli"]
-
-
 @pytest.mark.parametrize("argv", [["scenarios", "--json"], ["train", "--help"]])
 def test_a_reader_that_closed_stdout_ends_the_command_quietly(argv):
-    process = subprocess.Popen([*_simloop(), *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    process = subprocess.Popen(
+        [*simloop_command(), *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE
+    )
     process.stdout.close()  # before the command (busy importing torch) writes a byte
     stderr = process.stderr.read().decode()
     process.stderr.close()
@@ -266,7 +262,7 @@ def test_a_reader_that_closed_stdout_ends_the_command_quietly(argv):
 
 
 def test_piping_scenarios_into_head_shows_no_traceback():
-    command = " ".join(_simloop()) + " scenarios --json | head -c 10"
+    command = " ".join(simloop_command()) + " scenarios --json | head -c 10"
     done = subprocess.run(command, shell=True, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and len(done.stdout) == 10
     assert "Traceback" not in done.stderr, done.stderr

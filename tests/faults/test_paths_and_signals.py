@@ -1,0 +1,136 @@
+"""Faults a user meets on inputs, outputs and the cache, and Ctrl-C at any moment, through the
+real command: each gives one line on stderr naming what, which path and why, exit status 2
+(130 for Ctrl-C), no traceback, and nothing half-written.
+
+A full or read-only disk is a small tmpfs mounted for the test: that needs root (chmod does not
+stop root); elsewhere those cases are skipped with the reason."""
+
+import contextlib
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from simloop.errors import INTERRUPTED, SHOWN_CHARACTERS, shown
+from tests.command import command_env, run_simloop, simloop_command
+
+GENERATE = ["generate", "highway:merge", "--samples", "20", "--no-cache", "--quiet"]
+
+
+def one_error_line(done: subprocess.CompletedProcess) -> str:
+    """The single stderr line of a command that failed with exit status 2."""
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.splitlines()
+    assert len(lines) == 1 and "Traceback" not in done.stderr, done.stderr
+    return lines[0]
+
+
+@contextlib.contextmanager
+def tmpfs(folder: Path, options: str):
+    """``folder`` as a fresh 64 KiB tmpfs mounted with ``options``, unmounted afterwards."""
+    folder.mkdir()
+    mounted = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"{options},size=64k", "tmpfs", str(folder)],
+        capture_output=True,
+        check=False,
+    )
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.decode().strip()}")
+    try:
+        yield folder
+    finally:
+        subprocess.run(["umount", str(folder)], check=True)
+
+
+@pytest.mark.parametrize(
+    "options, reason", [("rw", "no space left on device"), ("ro", "read-only file system")]
+)
+def test_a_full_or_read_only_output_disk_is_one_line_and_leaves_nothing(tmp_path, options, reason):
+    with tmpfs(tmp_path / "disk", options) as disk:
+        out = disk / "windows.npz"
+        line = one_error_line(run_simloop([*GENERATE, "--out", str(out)], tmp_path / "cache"))
+        assert line == f"simloop: error: output {shown(out)}: {reason}"
+        assert list(disk.iterdir()) == []
+
+
+def test_an_output_name_too_long_for_the_file_system_is_named_shortened(tmp_path):
+    out = tmp_path / ("w" * 300 + ".npz")
+    line = one_error_line(run_simloop([*GENERATE, "--out", str(out)], tmp_path / "cache"))
+    assert line.startswith("simloop: error: output ") and line.endswith(": name too long")
+    shown_path = line.removeprefix("simloop: error: output ").removesuffix(": name too long")
+    assert len(shown_path) <= SHOWN_CHARACTERS and "..." in shown_path
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_output_folder_below_a_file_is_named(tmp_path):
+    (tmp_path / "taken").write_text("not a folder")
+    out = tmp_path / "taken" / "run"
+    args = ["train", "--stream", "highway:merge", "--out", str(out), "--quiet"]
+    line = one_error_line(run_simloop(args, tmp_path / "cache"))
+    assert line == f"simloop: error: output {shown(out)}: a parent folder is a file"
+
+
+def test_a_cache_that_is_a_file_is_named(tmp_path):
+    cache = tmp_path / "cache"
+    cache.write_text("not a folder")
+    args = ["generate", "highway:merge", "--samples", "5", "--out", str(tmp_path / "w.npz")]
+    line = one_error_line(run_simloop([*args, "--quiet"], cache))
+    assert line == f"simloop: error: cache {shown(cache)}: exists and is not a folder"
+    assert not (tmp_path / "w.npz").exists()
+
+
+def test_a_stream_file_that_is_a_folder_or_not_text_is_named(tmp_path):
+    folder = tmp_path / "stream.toml"
+    folder.mkdir()
+    args = ["divergence", "--stream", str(folder), "--quiet"]
+    assert one_error_line(run_simloop(args, tmp_path / "cache")) == (
+        f"simloop: error: file {shown(folder)}: is a directory"
+    )
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"[[scenario]]\nspec = '\xff\xfe'\n")
+    args = ["divergence", "--stream", str(binary), "--quiet"]
+    assert one_error_line(run_simloop(args, tmp_path / "cache")) == (
+        f"simloop: error: {binary}: not UTF-8 text (byte 21)"
+    )
+
+
+@pytest.mark.parametrize("delay", [0.3, 8.0])
+def test_ctrl_c_during_start_up_or_work_exits_130_with_one_line(tmp_path, delay):
+    """0.3 s is inside ``import torch``; 8 s is inside the simulation."""
+    args = ["generate", "highway:merge", "--samples", "100000", "--no-cache", "--quiet"]
+    process = subprocess.Popen(
+        [*simloop_command(), *args, "--out", str(tmp_path / "w.npz")],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=command_env(tmp_path / "cache"),
+    )
+    time.sleep(delay)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 130, stderr
+    assert stderr.splitlines() == [INTERRUPTED]
+    assert not (tmp_path / "w.npz").exists()
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["generate", "highway:merge", "--seed", "-1"], "argument --seed: -1 must be at least 0"),
+        (["generate", "STREAM_TOML"], "scenario 1: seed must be an integer >= 0, got -1"),
+        (
+            ["train", "--stream", "highway:merge", "--device", "tpu9"],
+            "option device 'tpu9': not a torch device (cpu, cuda or cuda:N)",
+        ),
+    ],
+)
+def test_a_negative_seed_or_an_unknown_device_is_refused_up_front(tmp_path, args, message):
+    stream = tmp_path / "stream.toml"
+    stream.write_text('[[scenario]]\nspec = "highway:merge"\nseed = -1\n')
+    out = tmp_path / ("w.npz" if args[0] == "generate" else "run")
+    args = [str(stream) if a == "STREAM_TOML" else a for a in args]
+    line = one_error_line(run_simloop([*args, "--out", str(out), "--quiet"], tmp_path / "cache"))
+    assert message in line
+    assert not out.exists()
