@@ -106,10 +106,15 @@ def test_ctrl_c_during_start_up_or_work_exits_130_with_one_line(tmp_path, delay)
         stderr=subprocess.PIPE,
         text=True,
         env=command_env(tmp_path / "cache"),
+        # As at a terminal: a background job (CI) ignores SIGINT, and its children inherit that.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
-    time.sleep(delay)
-    process.send_signal(signal.SIGINT)
-    _, stderr = process.communicate(timeout=120)
+    try:
+        time.sleep(delay)
+        process.send_signal(signal.SIGINT)
+        _, stderr = process.communicate(timeout=120)
+    finally:
+        process.kill()
     assert process.returncode == 130, stderr
     assert stderr.splitlines() == [INTERRUPTED]
     assert not (tmp_path / "w.npz").exists()
