@@ -25,8 +25,12 @@ def write_atomic(path: Path, data: bytes) -> None:
     ``path``."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    # Cleanup touches the temporary only once it exists: on a read-only file system, or with a
+    # name too long, even asking whether it exists raises.
+    opened = False
     try:
         with open(tmp, "wb") as fh:
+            opened = True
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
@@ -36,8 +40,8 @@ def write_atomic(path: Path, data: bytes) -> None:
             exc.filename = os.fspath(path)
         raise
     finally:
-        if tmp.exists():  # (unlink(missing_ok=True) fails on a read-only file system)
-            tmp.unlink()
+        if opened:
+            tmp.unlink(missing_ok=True)
 
 
 def write_json(path: Path, payload: dict) -> None:

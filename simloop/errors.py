@@ -56,10 +56,8 @@ def os_error_line(exc: OSError, roles: dict[str, Path | None]) -> str:
 
 
 def _within(path: str | bytes | int, root: Path) -> bool:
-    """Whether ``path`` is ``root``, lies below it, or is a file written beside it on its way to
-    ``root`` (``.NAME.PID.tmp``); both made absolute, links not followed."""
-    if isinstance(path, int):
+    """Whether ``path`` is ``root`` or lies below it (both made absolute, links not followed)."""
+    if isinstance(path, int):  # a file descriptor
         return False
     here, top = Path(os.path.abspath(os.fsdecode(path))), Path(os.path.abspath(root))
-    on_its_way = here.parent == top.parent and here.name.startswith(f".{top.name}.")
-    return here == top or top in here.parents or on_its_way
+    return here == top or top in here.parents
