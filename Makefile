@@ -15,14 +15,14 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/simloop demo --out runs/demo
+	$(VENV)/bin/simloop demo --out runs/demo --overwrite
 
 test: $(STAMP)
 	$(PY) -m pytest tests
 
 runs/demo/recording.rrd: | $(STAMP)
 	@echo "no runs/demo/recording.rrd yet: running the demo first"
-	$(VENV)/bin/simloop demo --out runs/demo
+	$(VENV)/bin/simloop demo --out runs/demo --overwrite
 
 screenshot: $(STAMP) runs/demo/recording.rrd
 	$(PY) -m tests.simloop.browser runs/demo/recording.rrd docs/demo.png

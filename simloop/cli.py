@@ -37,7 +37,7 @@ from dgsm.errors import DgsmError
 from dgsm.model import MODEL_VARIANTS, ModelConfig, SocialSTGCNN
 from dgsm.online import ONLINE_TRAINING, OnlineConfig
 from dgsm.strategies import STRATEGIES, make_strategy
-from dgsm.trainer import CHECKPOINT, OPTIMIZERS, TrainConfig, load_model_weights
+from dgsm.trainer import OPTIMIZERS, TrainConfig, load_model_weights
 from scenarios.cache import cache_folder
 from scenarios.errors import ScenarioError
 from scenarios.samples import SPLITS, SampleSet
@@ -63,6 +63,7 @@ from simloop.learn import (
     train_stream,
 )
 from simloop.loop import LoopConfig, run_online
+from simloop.outfolder import claim_output
 from simloop.progress import progress_factory
 from simloop.stress import PERTURBATIONS, run_stress
 from simloop.viz import VizConfig, taken_ports, viewer_url
@@ -292,7 +293,9 @@ def _add_learner_options(
     _config_option(parser, "--device", learner, "device", "torch device: cpu or cuda")
 
 
-def _add_train_options(parser: argparse.ArgumentParser, strategy: bool = True) -> None:
+def _add_train_options(
+    parser: argparse.ArgumentParser, strategy: bool = True, resume: bool = True
+) -> None:
     """Options of the offline learner (the paper's defaults, ``TrainConfig``)."""
     _add_learner_options(parser, TrainConfig, strategy)
     _config_option(
@@ -302,7 +305,17 @@ def _add_train_options(parser: argparse.ArgumentParser, strategy: bool = True) -
         parser, "--batch-size", TrainConfig, "batch_size", "scenes per step", type=_positive_int
     )
     parser.add_argument("--out", required=True, type=Path, help="output folder")
-    parser.add_argument("--resume", action="store_true", help="continue a killed run in --out")
+    _add_overwrite_option(parser)
+    if resume:
+        parser.add_argument("--resume", action="store_true", help="continue a killed run in --out")
+
+
+def _add_overwrite_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the earlier run in --out (everything in that run folder is removed)",
+    )
 
 
 _LOOP_OPTIONS = (
@@ -410,6 +423,7 @@ def _add_run_options(parser: argparse.ArgumentParser, out_required: bool = True)
         help="with --rerun serve: keep the viewer up after the run until Ctrl-C",
     )
     parser.add_argument("--out", type=Path, required=out_required, help="output folder")
+    _add_overwrite_option(parser)
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
@@ -510,7 +524,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--memory-sizes", default="0,100,500,1000", help="memory: samples per past scenario"
     )
     _add_data_options(experiment)
-    _add_train_options(experiment, strategy=False)
+    _add_train_options(experiment, strategy=False, resume=False)
     return parser
 
 
@@ -775,30 +789,22 @@ def _epoch_bars(args: argparse.Namespace):
     return make
 
 
-def _check_out(args: argparse.Namespace) -> None:
-    """A fresh --out folder unless --resume: never overwrite an earlier run by accident."""
-    if not args.resume and (args.out / CHECKPOINT).exists():
-        raise CliError(
-            f"--out {args.out}: holds an earlier run; pass --resume to continue it or choose "
-            f"another folder"
-        )
-
-
 def cmd_train(args: argparse.Namespace) -> int:
     """Train one strategy over the stream and write metrics.json and report.md."""
     cfg = _train_config(args, args.strategy)
-    _check_out(args)
     _check_init_from(cfg, args.obs_frames, args.fut_frames)
-    scenarios = learner_stream(_stream_parts(args), args.device)
-    metrics = train_stream(
-        scenarios,
-        cfg,
-        args.out,
-        resume=args.resume,
-        log=_log(args),
-        epoch_progress=_epoch_bars(args),
-        extra={"stream": args.stream, "windows": _window_config(args).as_dict()},
-    )
+    stream = _resolve_stream(args, args.stream)
+    with claim_output(args.out, overwrite=args.overwrite, resume=args.resume):
+        scenarios = learner_stream(_parts_of(args, stream), args.device)
+        metrics = train_stream(
+            scenarios,
+            cfg,
+            args.out,
+            resume=args.resume,
+            log=_log(args),
+            epoch_progress=_epoch_bars(args),
+            extra={"stream": args.stream, "windows": _window_config(args).as_dict()},
+        )
     print(report.summary_table(metrics))
     print(f"wrote {args.out / 'metrics.json'} and {args.out / 'report.md'}")
     return 0
@@ -858,18 +864,22 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     """Run one of the paper's experiments on the stream."""
     cfg = _train_config(args, "dgsm")
     _check_init_from(cfg, args.obs_frames, args.fut_frames)
-    scenarios = learner_stream(_stream_parts(args), args.device)
-    log = _log(args)
-    if args.which == "forgetting":
-        path = experiment_forgetting(scenarios, cfg, args.out, log)
-    elif args.which == "memory":
+    if args.which == "memory":
         sizes = _int_list(args.memory_sizes, "--memory-sizes")
-        path = experiment_memory(scenarios, cfg, args.out, sizes, log)
-    else:
+    elif args.which == "compare":
         names = [n.strip() for n in args.strategies.split(",") if n.strip()]
         for name in names:
             make_strategy(name)
-        path = experiment_compare(scenarios, cfg, args.out, names, log)
+    stream = _resolve_stream(args, args.stream)
+    log = _log(args)
+    with claim_output(args.out, overwrite=args.overwrite):
+        scenarios = learner_stream(_parts_of(args, stream), args.device)
+        if args.which == "forgetting":
+            path = experiment_forgetting(scenarios, cfg, args.out, log)
+        elif args.which == "memory":
+            path = experiment_memory(scenarios, cfg, args.out, sizes, log)
+        else:
+            path = experiment_compare(scenarios, cfg, args.out, names, log)
     print(f"wrote {path}")
     return 0
 
@@ -911,17 +921,18 @@ def _online_run(args: argparse.Namespace, stream_text: str) -> int:
         _warn("endless stream without --duration: stop it with Ctrl-C")
     loop_cfg, train_cfg, online_cfg = _online_configs(args)
     viz_cfg = _viz_config(args, stream_text)
-    metrics, sink = run_online(
-        variants,
-        loop_cfg,
-        train_cfg,
-        online_cfg,
-        viz_cfg,
-        _options(args),
-        _log(args),
-        stream_text,
-        _warn,
-    )
+    with claim_output(args.out, overwrite=args.overwrite):
+        metrics, sink = run_online(
+            variants,
+            loop_cfg,
+            train_cfg,
+            online_cfg,
+            viz_cfg,
+            _options(args),
+            _log(args),
+            stream_text,
+            _warn,
+        )
     print(report.online_summary(metrics))
     print(f"wrote {args.out / 'metrics.json'}, {args.out / 'report.md'}")
     if sink.path is not None:
@@ -965,20 +976,21 @@ def cmd_stress(args: argparse.Namespace) -> int:
     perturbations = [n.strip() for n in args.perturbations.split(",") if n.strip()]
     stream = parse_stream(args.stream, _options(args))
     loop_cfg, train_cfg, online_cfg = _online_configs(args)
-    path = run_stress(
-        stream,
-        perturbations,
-        strategies,
-        args.seed,
-        loop_cfg,
-        train_cfg,
-        online_cfg,
-        args.out,
-        _options(args),
-        args.rerun,
-        _log(args),
-        _warn,
-    )
+    with claim_output(args.out, overwrite=args.overwrite):
+        path = run_stress(
+            stream,
+            perturbations,
+            strategies,
+            args.seed,
+            loop_cfg,
+            train_cfg,
+            online_cfg,
+            args.out,
+            _options(args),
+            args.rerun,
+            _log(args),
+            _warn,
+        )
     print(f"wrote {path} and {args.out / 'stress.json'}")
     return 0
 

@@ -52,7 +52,9 @@ def test_train_writes_metrics_and_report_and_refuses_to_overwrite(tmp_path, caps
     report = (out / "report.md").read_text()
     assert "error_matrix.png" in report and (out / "error_matrix.png").exists()
     assert main(["train", "--stream", STREAM, "--strategy", "dgsm", "--out", str(out), *TINY]) == 2
-    assert "holds an earlier run; pass --resume" in capsys.readouterr().err
+    assert "holds an earlier run; pass --overwrite to replace it, --resume to continue it" in (
+        capsys.readouterr().err
+    )
     assert (
         main(
             [

@@ -1,0 +1,88 @@
+"""The output folder of a command that writes a run (``train``, ``run``, ``demo``, ``stress``,
+``experiment``): claimed by one process at a time, never overwritten by accident.
+
+A run folder holds ``RUN_MARKER``, a lock file: the process writing the folder holds an
+exclusive ``flock`` on it for as long as it lives (the kernel drops the lock when the process
+ends, however it ends, so a killed run leaves no stale lock) and keeps its pid in it.
+"""
+
+import errno
+import fcntl
+import os
+import shutil
+from pathlib import Path
+
+from dgsm.trainer import CHECKPOINT
+from simloop.errors import SimloopError, shown
+
+RUN_MARKER = ".simloop-run"
+"""The lock file that makes a folder a simloop run folder."""
+EARLIER_RUN_FILES = ("metrics.json", CHECKPOINT)
+"""Files that mark a run folder written before ``RUN_MARKER`` existed."""
+
+
+class Claim:
+    """A run folder this process holds: ``release`` (or the end of a ``with`` block, or of the
+    process) lets another process claim it."""
+
+    def __init__(self, descriptor: int) -> None:
+        self._descriptor: int | None = descriptor
+
+    def release(self) -> None:
+        if self._descriptor is not None:
+            os.close(self._descriptor)
+            self._descriptor = None
+
+    def __enter__(self) -> "Claim":
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.release()
+
+
+def claim_output(out: Path, *, overwrite: bool = False, resume: bool | None = None) -> Claim:
+    """Make ``out`` this process's run folder, or raise a one-line SimloopError.
+
+    A new or empty folder is claimed as it is. A run folder (``RUN_MARKER`` or an earlier run's
+    files) is emptied first with ``overwrite``, continued with ``resume`` (None: the command
+    cannot resume) and refused otherwise; a folder with other files in it is always refused, and
+    so is a run folder that another live process holds.
+    """
+    if out.exists() and not out.is_dir():
+        raise SimloopError(f"--out {shown(out)}: exists and is not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    entries = [entry for entry in out.iterdir() if entry.name != RUN_MARKER]
+    is_run = (out / RUN_MARKER).exists() or any((out / n).exists() for n in EARLIER_RUN_FILES)
+    if entries and not is_run:
+        raise SimloopError(
+            f"--out {shown(out)}: is not empty and not a simloop run folder; choose a new or "
+            f"empty folder"
+        )
+    descriptor = os.open(out / RUN_MARKER, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        holder = os.read(descriptor, 32).decode("ascii", "replace").strip() or "?"
+        os.close(descriptor)
+        if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN):
+            raise SimloopError(
+                f"--out {shown(out)}: another simloop process (pid {holder}) is writing to it; "
+                f"wait for it or choose another folder"
+            ) from None
+        raise
+    if entries and not resume:
+        if not overwrite:
+            os.close(descriptor)
+            raise SimloopError(
+                f"--out {shown(out)}: holds an earlier run; pass --overwrite to replace it"
+                + (", --resume to continue it," if resume is not None else "")
+                + " or choose another folder"
+            )
+        for entry in entries:
+            if entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
+    os.ftruncate(descriptor, 0)
+    os.pwrite(descriptor, f"{os.getpid()}\n".encode("ascii"), 0)
+    return Claim(descriptor)
