@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bench.machine import gemm_gflops
 from dgsm import divergence as div
 from dgsm.trainer import ScenarioData, TrainConfig
 from scenarios.spec import scenario_def
@@ -300,11 +301,13 @@ def source_figures(config: div.DivergenceConfig, seed: int = 0) -> dict:
 
 def measure(parts: tuple[str, ...] = PARTS, seed: int = 0) -> dict:
     """The figures of ``parts``, each target beside its figure; ``load_average`` (1 min, at the
-    start) and ``torch_threads`` say under what conditions the seconds were measured."""
+    start), ``torch_threads`` and ``gemm_fp32_gflops`` (the machine's fp32 GEMM throughput at
+    the start and at the end) say under what conditions the seconds were measured."""
     config = div.DivergenceConfig()
     figures: dict = {
         "load_average": os.getloadavg()[0],
         "torch_threads": torch.get_num_threads(),
+        "gemm_fp32_gflops": [round(gemm_gflops(), 1)],
         "repeats": config.repeats,
         "n_mc": config.n_mc,
     }
@@ -316,6 +319,7 @@ def measure(parts: tuple[str, ...] = PARTS, seed: int = 0) -> dict:
         figures |= shift_figures(config, seed)
     if "sources" in parts:
         figures |= source_figures(config, seed)
+    figures["gemm_fp32_gflops"].append(round(gemm_gflops(), 1))
     figures["targets"] = TARGETS
     return figures
 

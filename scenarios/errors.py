@@ -1,5 +1,26 @@
-"""The one error type the scenarios package raises for bad input."""
+"""The one error type the scenarios package raises for bad input, and how its messages echo
+what they were given."""
+
+SHOWN_CHARACTERS = 80
+"""Longest echo of a value (a path, a spec) in an error line; longer ones are cut in the
+middle."""
 
 
 class ScenarioError(Exception):
     """Bad input or an unrecoverable source fault; the message is one line naming what and where."""
+
+
+def shown(value: object) -> str:
+    """``value`` as an error line echoes it: control characters escaped, at most
+    SHOWN_CHARACTERS characters (the middle cut)."""
+    text = repr(str(value))[1:-1]
+    if len(text) <= SHOWN_CHARACTERS:
+        return text
+    half = (SHOWN_CHARACTERS - 3) // 2
+    return f"{text[:half]}...{text[-half:]}"
+
+
+def quoted(value: object) -> str:
+    """``value`` as an error line quotes it: a string in single quotes, escaped and shortened
+    like ``shown``; anything else as its repr."""
+    return f"'{shown(value)}'" if isinstance(value, str) else repr(value)

@@ -11,7 +11,7 @@ from urllib.parse import parse_qsl
 import numpy as np
 
 from scenarios import seeds
-from scenarios.errors import ScenarioError
+from scenarios.errors import ScenarioError, quoted, shown
 from scenarios.tracks import Tracks
 
 Value = float | int | str
@@ -48,10 +48,12 @@ class Param:
                 value = self.kind(float(text)) if self.kind is int else float(text)
             except ValueError:
                 raise ScenarioError(
-                    f"{where}: parameter {self.name}={text!r} is not a number"
+                    f"{where}: parameter {self.name}={quoted(text)} is not a number"
                 ) from None
             if self.kind is int and float(text) != int(float(text)):
-                raise ScenarioError(f"{where}: parameter {self.name}={text!r} must be an integer")
+                raise ScenarioError(
+                    f"{where}: parameter {self.name}={quoted(text)} must be an integer"
+                )
         self.check(value, where)
         return value
 
@@ -59,11 +61,12 @@ class Param:
         """Raise ScenarioError if ``value`` is outside the allowed range or choices."""
         if self.choices and value not in self.choices:
             raise ScenarioError(
-                f"{where}: parameter {self.name}={value!r} not one of {', '.join(self.choices)}"
+                f"{where}: parameter {self.name}={quoted(value)} not one of "
+                f"{', '.join(self.choices)}"
             )
         if self.kind is not str:
             if not np.isfinite(value):
-                raise ScenarioError(f"{where}: parameter {self.name}={value!r} is not finite")
+                raise ScenarioError(f"{where}: parameter {self.name}={quoted(value)} is not finite")
             if (self.low is not None and value < self.low) or (
                 self.high is not None and value > self.high
             ):
@@ -118,15 +121,21 @@ def checked_params(
     for name in params:
         if definition.param(name) is None:
             valid = ", ".join(p.name for p in definition.params)
-            raise ScenarioError(f"{where}: unknown parameter {name!r}; valid parameters: {valid}")
+            raise ScenarioError(
+                f"{where}: unknown parameter {quoted(name)}; valid parameters: {valid}"
+            )
     resolved: dict[str, Value] = {}
     for param in definition.params:
         value = params.get(param.name, param.default)
         if param.kind is not str:
             if isinstance(value, str | bool) or not isinstance(value, int | float | np.number):
-                raise ScenarioError(f"{where}: parameter {param.name}={value!r} is not a number")
+                raise ScenarioError(
+                    f"{where}: parameter {param.name}={quoted(value)} is not a number"
+                )
             if param.kind is int and not float(value).is_integer():
-                raise ScenarioError(f"{where}: parameter {param.name}={value!r} must be an integer")
+                raise ScenarioError(
+                    f"{where}: parameter {param.name}={quoted(value)} must be an integer"
+                )
             value = param.kind(value)
         param.check(value, where)
         resolved[param.name] = value
@@ -231,7 +240,7 @@ SOURCES: dict[str, str] = {
 def get_source(name: str) -> Source:
     """The source registered as ``name``; ScenarioError listing valid sources otherwise."""
     if name not in SOURCES:
-        raise ScenarioError(f"unknown source {name!r}; valid sources: {', '.join(SOURCES)}")
+        raise ScenarioError(f"unknown source {quoted(name)}; valid sources: {', '.join(SOURCES)}")
     return importlib.import_module(SOURCES[name]).SOURCE
 
 
@@ -269,7 +278,7 @@ def scenario_def(source: str, name: str, options: Mapping[str, str]) -> Scenario
 
 def parse_spec(text: str, options: Mapping[str, str] | None = None) -> Spec:
     """Parse ``source:name[?key=value&...]``, checking source, name and every parameter."""
-    where = f"spec {text!r}"
+    where = f"spec '{shown(text)}'"
     head, _, query = text.strip().partition("?")
     source, sep, name = head.partition(":")
     if not sep or not source or not name:
@@ -280,8 +289,12 @@ def parse_spec(text: str, options: Mapping[str, str] | None = None) -> Spec:
         param = definition.param(key)
         if param is None:
             valid = ", ".join(p.name for p in definition.params) or "(none)"
-            raise ScenarioError(f"{where}: unknown parameter {key!r}; valid parameters: {valid}")
+            raise ScenarioError(
+                f"{where}: unknown parameter {quoted(key)}; valid parameters: {valid}"
+            )
+        if any(key == seen for seen, _ in given):
+            raise ScenarioError(f"{where}: parameter {quoted(key)} given twice")
         given.append((key, param.parse(raw, where)))
     if query and not given:
-        raise ScenarioError(f"{where}: malformed parameters {query!r}")
+        raise ScenarioError(f"{where}: malformed parameters {quoted(query)}")
     return Spec(source, name, tuple(given))

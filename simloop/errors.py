@@ -7,11 +7,12 @@ import errno
 import os
 from pathlib import Path
 
+from scenarios.errors import SHOWN_CHARACTERS, shown
+
+__all__ = ["INTERRUPTED", "SHOWN_CHARACTERS", "SimloopError", "os_error_line", "shown"]
+
 INTERRUPTED = "simloop: interrupted"
 """What Ctrl-C prints, at any moment (start-up included); the exit status is then 130."""
-SHOWN_CHARACTERS = 80
-"""Longest echo of a value (a path, a spec) in an error line; longer ones are cut in the
-middle."""
 
 _OS_REASONS = {
     errno.EROFS: "read-only file system",
@@ -29,16 +30,6 @@ _OS_REASONS = {
 
 class SimloopError(Exception):
     """Bad input to simloop; the message is one line naming what and where."""
-
-
-def shown(value: object) -> str:
-    """``value`` as an error line echoes it: control characters escaped, at most
-    SHOWN_CHARACTERS characters (the middle cut)."""
-    text = repr(str(value))[1:-1]
-    if len(text) <= SHOWN_CHARACTERS:
-        return text
-    half = (SHOWN_CHARACTERS - 3) // 2
-    return f"{text[:half]}...{text[-half:]}"
 
 
 def os_error_line(exc: OSError, roles: dict[str, Path | None]) -> str:

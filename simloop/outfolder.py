@@ -6,6 +6,7 @@ exclusive ``flock`` on it for as long as it lives (the kernel drops the lock whe
 ends, however it ends, so a killed run leaves no stale lock) and keeps its pid in it.
 """
 
+import contextlib
 import errno
 import fcntl
 import os
@@ -23,15 +24,29 @@ EARLIER_RUN_FILES = ("metrics.json", CHECKPOINT)
 
 class Claim:
     """A run folder this process holds: ``release`` (or the end of a ``with`` block, or of the
-    process) lets another process claim it."""
+    process) lets another process claim it. A release that finds nothing written beside the
+    marker removes the marker and the folders the claim created: a job that failed before
+    writing anything leaves the disk as it found it."""
 
-    def __init__(self, descriptor: int) -> None:
+    def __init__(self, out: Path, descriptor: int, created: Path | None) -> None:
+        self.out, self._created = out, created
         self._descriptor: int | None = descriptor
 
     def release(self) -> None:
-        if self._descriptor is not None:
-            os.close(self._descriptor)
-            self._descriptor = None
+        if self._descriptor is None:
+            return
+        os.close(self._descriptor)
+        self._descriptor = None
+        with contextlib.suppress(OSError):  # best effort: never hides the job's own error
+            if [entry.name for entry in self.out.iterdir()] != [RUN_MARKER]:
+                return
+            (self.out / RUN_MARKER).unlink()
+            folder = self.out
+            while self._created is not None:
+                folder.rmdir()
+                if folder == self._created:
+                    break
+                folder = folder.parent
 
     def __enter__(self) -> "Claim":
         return self
@@ -50,6 +65,7 @@ def claim_output(out: Path, *, overwrite: bool = False, resume: bool | None = No
     """
     if out.exists() and not out.is_dir():
         raise SimloopError(f"--out {shown(out)}: exists and is not a folder")
+    created = next((p for p in reversed((out, *out.parents)) if not p.exists()), None)
     out.mkdir(parents=True, exist_ok=True)
     entries = [entry for entry in out.iterdir() if entry.name != RUN_MARKER]
     is_run = (out / RUN_MARKER).exists() or any((out / n).exists() for n in EARLIER_RUN_FILES)
@@ -85,4 +101,4 @@ def claim_output(out: Path, *, overwrite: bool = False, resume: bool | None = No
                 entry.unlink()
     os.ftruncate(descriptor, 0)
     os.pwrite(descriptor, f"{os.getpid()}\n".encode("ascii"), 0)
-    return Claim(descriptor)
+    return Claim(out, descriptor, created)

@@ -8,9 +8,11 @@ the plain XML into a ``.net.xml`` with netconvert once per distinct input and ca
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import importlib.metadata
 import importlib.util
+import json
 import math
 import os
 import shutil
@@ -26,6 +28,8 @@ from scenarios.errors import ScenarioError
 
 NETS_FOLDER = "sumo-nets"
 NET_FILE = "net.net.xml"
+MANIFEST = "MANIFEST.json"
+"""Each cache folder's record of its files' SHA-256 digests."""
 CONTROLS = ("priority", "allway_stop", "traffic_light")
 """Junction control types a layout may ask netconvert for (SUMO node types)."""
 
@@ -86,21 +90,29 @@ def cached_build(folder: str, inputs: Mapping[str, str], build: Callable[[Path],
     """The cache folder holding ``inputs`` (file name -> text) and what ``build`` made from them.
 
     The key hashes the inputs and the SUMO version. A missing folder is built in a temporary
-    sibling and renamed into place, so readers never see a half-built one.
+    sibling and renamed into place, so readers never see a half-built one; its ``MANIFEST``
+    records every file's SHA-256, and a folder whose files no longer match it (truncated,
+    edited, missing, or written before manifests) is moved aside and built again.
     """
     digest = hashlib.sha256(sumo_version().encode())
     for name in sorted(inputs):
         digest.update(f"\0{name}\0{inputs[name]}".encode())
     target = cache_root() / folder / digest.hexdigest()[:24]
     if target.is_dir():
-        return target
+        if _intact(target):
+            return target
+        broken = _sibling(target, "broken")
+        with contextlib.suppress(FileNotFoundError):  # another process moved it first
+            os.rename(target, broken)
+        shutil.rmtree(broken, ignore_errors=True)
     target.parent.mkdir(parents=True, exist_ok=True)
-    staging = target.with_name(f".{target.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
+    staging = _sibling(target, "tmp")
     staging.mkdir()
     try:
         for name, text in inputs.items():
             (staging / name).write_text(text)
         build(staging)
+        (staging / MANIFEST).write_text(json.dumps(_digests(staging), indent=1, sort_keys=True))
         try:
             os.rename(staging, target)
         except OSError:
@@ -109,6 +121,29 @@ def cached_build(folder: str, inputs: Mapping[str, str], build: Callable[[Path],
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return target
+
+
+def _sibling(target: Path, kind: str) -> Path:
+    """A hidden name beside ``target`` no other process picks."""
+    return target.with_name(f".{target.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.{kind}")
+
+
+def _digests(folder: Path) -> dict[str, str]:
+    """SHA-256 of every file in ``folder`` but the manifest, by name."""
+    return {
+        path.name: hashlib.sha256(path.read_bytes()).hexdigest()
+        for path in sorted(folder.iterdir())
+        if path.is_file() and path.name != MANIFEST
+    }
+
+
+def _intact(folder: Path) -> bool:
+    """Whether ``folder``'s files are the ones its manifest records."""
+    try:
+        recorded = json.loads((folder / MANIFEST).read_text())
+        return recorded == _digests(folder)
+    except (OSError, ValueError):
+        return False
 
 
 @dataclass(frozen=True)

@@ -12,8 +12,10 @@ import pytest
 from simloop.outfolder import RUN_MARKER
 from tests.command import run_simloop
 from tests.faults.test_paths_and_signals import one_error_line
+from tests.scenarios.interaction_fixtures import FixtureSpec, read_lines, rewrite_line, write_v10
 
 TRAIN = ["train", "--stream", "highway:merge", "--samples", "30", "--epochs", "1", "--quiet"]
+FT = "DR_USA_Roundabout_FT"
 HOLD = (
     "import sys, time; from pathlib import Path; from simloop.outfolder import claim_output; "
     "claim_output(Path(sys.argv[1])); print('claimed', flush=True); time.sleep(600)"
@@ -97,3 +99,17 @@ def test_a_run_folder_another_process_writes_is_refused_until_it_ends(tmp_path):
     done = run_simloop([*TRAIN, "--out", str(out)], tmp_path / "c")
     assert done.returncode == 0, done.stderr
     assert (out / RUN_MARKER).read_text() != f"{other.pid}\n"
+
+
+def test_a_job_that_fails_before_writing_leaves_no_folder(tmp_path):
+    root = tmp_path / "interaction"
+    write_v10(root, FT, n_recordings=1, spec=FixtureSpec(track_frames=300))
+    tracks = root / "recorded_trackfiles" / FT / "vehicle_tracks_000.csv"
+    header, row = read_lines(tracks)[0].split(","), read_lines(tracks)[50].split(",")
+    row[header.index("x")] = "oops"
+    rewrite_line(tracks, 51, ",".join(row))
+    out = tmp_path / "new" / "run"
+    args = ["train", "--stream", f"interaction:{FT}", "--interaction-root", str(root)]
+    line = one_error_line(run_simloop([*args, "--out", str(out), "--quiet"], tmp_path / "c"))
+    assert line == f"simloop: error: {tracks}:51: column 'x' value 'oops' is not a number"
+    assert not (tmp_path / "new").exists()

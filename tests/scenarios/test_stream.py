@@ -31,6 +31,14 @@ def test_spec_parses_parameters(fake_source):
         ("fake:lanes?mode=c", "mode='c' not one of a, b"),
         ("fake:lanes?speed=nan", "not finite"),
         ("lanes", "expected source:name"),
+        (
+            "fake:lanes?speed=5&speed=6",
+            "spec 'fake:lanes?speed=5&speed=6': parameter 'speed' given",
+        ),
+        (
+            "fake:lanes?mode=\x1b[2J",
+            "spec 'fake:lanes?mode=\\x1b[2J': parameter mode='\\x1b[2J' not one",
+        ),
     ],
 )
 def test_bad_specs_name_what_is_wrong(fake_source, text, message):
@@ -38,6 +46,15 @@ def test_bad_specs_name_what_is_wrong(fake_source, text, message):
         parse_spec(text)
     assert message in str(info.value)
     assert "\n" not in str(info.value)
+
+
+def test_a_huge_spec_is_echoed_shortened(fake_source):
+    text = "fake:lanes?rate=0.2&" + "x" * 100_000 + "=1"
+    with pytest.raises(ScenarioError) as info:
+        parse_spec(text)
+    message = str(info.value)
+    assert message.startswith(f"spec '{text[:38]}...{text[-38:]}': unknown parameter")
+    assert len(message) < 1000
 
 
 def test_unset_parameters_vary_by_seed_and_set_ones_hold(fake_source):

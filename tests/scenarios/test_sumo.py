@@ -8,6 +8,7 @@ import importlib.util
 import os
 import signal
 import xml.etree.ElementTree as ET
+from pathlib import Path
 
 import numpy as np
 import psutil
@@ -162,6 +163,41 @@ def test_network_cache_is_reused(tmp_path, monkeypatch):
     assert first == second and first.is_file()
     assert first.parent.parent == tmp_path / "sumo-nets"
     assert [p.name for p in first.parent.parent.iterdir()] == [first.parent.name]
+
+
+def unstamped(net: Path) -> str:
+    """A netconvert output without its header comment (a time stamp and the build folder)."""
+    return net.read_text().split("-->", 1)[1]
+
+
+@pytest.mark.parametrize(
+    "damage",
+    [
+        lambda net: net.write_bytes(net.read_bytes()[: len(net.read_bytes()) // 2]),
+        lambda net: net.unlink(),
+        lambda net: (net.parent / networks.MANIFEST).unlink(),
+        lambda net: (net.parent / networks.MANIFEST).write_text("{not json"),
+    ],
+    ids=["truncated", "missing", "no-manifest", "bad-manifest"],
+)
+def test_a_damaged_network_in_the_cache_is_built_again(tmp_path, monkeypatch, damage):
+    monkeypatch.setenv("SIMLOOP_CACHE", str(tmp_path))
+    layout = networks.roundabout(20.0, 4, 1, 1, 100.0, 8.0, 13.9, 400.0, arc_points=8)
+    net = networks.build_network(layout.network)
+    built = unstamped(net)
+    damage(net)
+    calls = []
+    real_run = networks.subprocess.run
+
+    def counting_run(command, *args, **kwargs):
+        calls.append(os.path.basename(command[0]))
+        return real_run(command, *args, **kwargs)
+
+    monkeypatch.setattr(networks.subprocess, "run", counting_run)
+    assert networks.build_network(layout.network) == net
+    assert calls == ["netconvert"] and unstamped(net) == built
+    assert networks.build_network(layout.network) == net and calls == ["netconvert"]
+    assert [p.name for p in net.parent.parent.iterdir()] == [net.parent.name]
 
 
 def test_killed_worker_is_restarted_and_the_stream_goes_on():

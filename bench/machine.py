@@ -1,0 +1,29 @@
+"""The machine's own limits, measured in the run that reports against them.
+
+A benchmark's seconds on a shared 2-core machine move with its neighbours (the same code's
+``pair6k_seconds`` read 50 s one day and 22 s another); the GEMM throughput measured beside them
+says how fast the machine was at the time.
+"""
+
+from __future__ import annotations
+
+import time
+
+import torch
+
+GEMM_SIZE = 2048
+"""Side of the square matrices of the GEMM peak: large enough for the matrix units' peak."""
+
+
+def gemm_gflops(dtype: torch.dtype = torch.float32, seconds: float = 1.0) -> float:
+    """Throughput (GFLOP/s) of GEMM_SIZE-square matrix products in ``dtype`` over ``seconds``,
+    after warm-up, on torch's current threads."""
+    generator = torch.Generator().manual_seed(0)
+    a, b = (torch.randn(GEMM_SIZE, GEMM_SIZE, generator=generator).to(dtype) for _ in range(2))
+    for _ in range(3):
+        torch.mm(a, b)
+    products, started = 0, time.perf_counter()
+    while (elapsed := time.perf_counter() - started) < seconds:
+        torch.mm(a, b)
+        products += 1
+    return 2 * GEMM_SIZE**3 * products / elapsed / 1e9
