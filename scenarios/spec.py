@@ -173,10 +173,12 @@ def checked_request(
 
 class Run(Protocol):
     """What ``Source.open`` returns: an iterator of Tracks with ``faults``, the simulator
-    restarts it survived so far (0 for recordings), and ``close()``, which releases the
-    simulator or the files (call it once done, also after an error)."""
+    restarts it survived so far (0 for recordings), ``last_fault``, the cause of the latest
+    (None before the first), and ``close()``, which releases the simulator or the files (call it
+    once done, also after an error)."""
 
     faults: int
+    last_fault: str | None
 
     def __iter__(self) -> Iterator[Tracks]: ...
 
@@ -189,6 +191,7 @@ class RecordingRun:
     """The Run of a recorded source: its recordings one by one, never a fault."""
 
     faults = 0
+    last_fault = None
 
     def __init__(self, recordings: Generator[Tracks, None, None]) -> None:
         self._recordings = recordings

@@ -23,6 +23,7 @@ import contextlib
 import dataclasses
 import importlib.metadata
 import json
+import math
 import os
 import sys
 import tomllib
@@ -50,6 +51,8 @@ from scenarios.stream import (
     parse_stream,
     stream_samples,
 )
+from scenarios.sumo.source import OPTION_PREFIX as SUMO_OPTION_PREFIX
+from scenarios.sumo.source import SumoConfig
 from scenarios.windows import WindowConfig
 from simloop import demo as demo_spec
 from simloop import report
@@ -150,6 +153,30 @@ def _positive_int(text: str) -> int:
     return _integer(text, 1)
 
 
+def _positive_seconds(text: str) -> float:
+    """argparse type: a finite number of seconds > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0 < value < math.inf:
+        raise argparse.ArgumentTypeError(f"{text} must be a positive number of seconds")
+    return value
+
+
+def _add_sim_timeout(parser: argparse.ArgumentParser) -> None:
+    _config_option(
+        parser,
+        "--sim-timeout",
+        SumoConfig,
+        "worker_timeout_s",
+        "seconds a SUMO worker may go without an answer before it is killed, restarted and "
+        "counted as a simulator fault",
+        type=_positive_seconds,
+        metavar="SECONDS",
+    )
+
+
 def _add_data_options(parser: argparse.ArgumentParser) -> None:
     """Options shared by every command that reads scenarios."""
     parser.add_argument(
@@ -157,6 +184,7 @@ def _add_data_options(parser: argparse.ArgumentParser) -> None:
         metavar="DIR",
         help="INTERACTION data set folder (default: $INTERACTION_ROOT)",
     )
+    _add_sim_timeout(parser)
     _config_option(parser, "--seed", TrainConfig, "seed", "stream seed", type=_seed)
     for option, help_text in (
         ("obs_frames", "observed frames"),
@@ -351,6 +379,7 @@ def _add_run_options(parser: argparse.ArgumentParser, out_required: bool = True)
     """Options of the online loop (``run``, ``demo``, ``stress``): defaults from
     ``LoopConfig``, ``OnlineConfig``, ``ONLINE_TRAINING`` and ``VizConfig``."""
     parser.add_argument("--interaction-root", metavar="DIR", help="INTERACTION data set folder")
+    _add_sim_timeout(parser)
     _config_option(parser, "--seed", ONLINE_TRAINING, "seed", "stream seed", type=_seed)
     parser.add_argument(
         "--endless", choices=ENDLESS_MODES, help="draw new variants of the stream forever"
@@ -531,7 +560,11 @@ def build_parser() -> argparse.ArgumentParser:
 def _options(args: argparse.Namespace) -> dict[str, str]:
     """Source options from the command line (and the environment)."""
     root = args.interaction_root or os.environ.get("INTERACTION_ROOT", "")
-    return {"interaction_root": root} if root else {}
+    options = {"interaction_root": root} if root else {}
+    timeout = getattr(args, "sim_timeout", _default(SumoConfig, "worker_timeout_s"))
+    if timeout != _default(SumoConfig, "worker_timeout_s"):
+        options[f"{SUMO_OPTION_PREFIX}worker_timeout_s"] = repr(timeout)
+    return options
 
 
 def _window_config(args: argparse.Namespace) -> WindowConfig:

@@ -372,6 +372,7 @@ class OnlineLoop:
             run = source.open(spec.name, params, run_seed, self.options, self.cfg.chunk_frames)
             frames = _frames(run, spec)
             recording = None
+            survived = 0
             try:
                 while done < ticks:
                     try:
@@ -386,6 +387,9 @@ class OnlineLoop:
                             return
                         run_seed = derive_seed(run_seed, restarts)
                         break
+                    if run.faults > survived:
+                        survived = run.faults
+                        self.log(f"    simulator fault ({run.last_fault}); restarted inside {spec}")
                     if not map_logged:
                         sim_time = self.tick * FRAME_SECONDS
                         self.sink.log_map(self.tick, sim_time, name, list(chunk.map_lines))

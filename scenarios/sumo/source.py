@@ -8,6 +8,7 @@ in ``SumoConfig``; ``options`` keys ``sumo.<field>`` override them (e.g. ``sumo.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -37,7 +38,9 @@ class SumoConfig:
     max_depart_delay_s: float = 10.0
     lane_change_duration_s: float = 3.0
     demand_end_s: float = 1e9
-    worker_timeout_s: float = 120.0
+    worker_timeout_s: float = 30.0
+    """Seconds a worker may go without an answer (a chunk) before it counts as hung: it is
+    killed, restarted and counted as a fault (``simloop --sim-timeout``)."""
     max_consecutive_faults: int = 3
     start_method: str = "forkserver"
     arc_points: int = 12
@@ -64,8 +67,9 @@ class SumoConfig:
         config = replace(self, **changes)
         if config.start_method not in ("spawn", "forkserver"):
             raise ScenarioError(f"option {OPTION_PREFIX}start_method: use spawn or forkserver")
-        if not config.step_length_s > 0:
-            raise ScenarioError(f"option {OPTION_PREFIX}step_length_s: must be positive")
+        for name in ("step_length_s", "worker_timeout_s"):
+            if not 0 < getattr(config, name) < math.inf:
+                raise ScenarioError(f"option {OPTION_PREFIX}{name}: must be positive")
         return config
 
 

@@ -93,7 +93,8 @@ class Worker:
 
 
 class SumoStream:
-    """Endless iterator of Tracks chunks of one SUMO scenario; ``faults`` counts restarted runs.
+    """Endless iterator of Tracks chunks of one SUMO scenario; ``faults`` counts restarted runs,
+    ``last_fault`` says why the latest one died.
 
     Close it with ``close()``, a ``with`` block, or by dropping it: the worker ends with it.
     """
@@ -108,6 +109,7 @@ class SumoStream:
         meta: dict[str, Any],
     ) -> None:
         self.faults = 0
+        self.last_fault: str | None = None
         self._make_request = make_request
         self._chunk_frames = chunk_frames
         self._start_method = start_method
@@ -143,6 +145,7 @@ class SumoStream:
                 break
             except WorkerFault as fault:
                 self.faults += 1
+                self.last_fault = str(fault)
                 consecutive += 1
                 self._worker.stop()
                 if consecutive >= self._max_consecutive_faults:

@@ -35,6 +35,7 @@ class _Run:
     """Endless chunks: a vehicle enters each frame with probability ``rate``, lives ``life``."""
 
     faults = 0
+    last_fault = None
 
     def __init__(
         self, params: Mapping[str, Value], seed: int, chunk_frames: int, weave: bool = False
