@@ -102,6 +102,9 @@ ID_COLUMN, LABEL_COLUMN, CASE_COLUMN = "track_id", "agent_type", "case_id"
 MOTION_COLUMNS = ("frame_id", "timestamp_ms", "x", "y", "vx", "vy")
 SHAPE_COLUMNS = ("psi_rad", "length", "width")
 INTEGER_COLUMNS = ("frame_id", CASE_COLUMN)
+MAX_COORDINATE = 1e6
+"""Largest |x| or |y| (m) a track row may have: the data set's maps span a few hundred metres
+in a local frame, so a larger value is a corrupt cell, not a position."""
 TRACK_FILE = re.compile(r"(vehicle|pedestrian)_tracks_(\d+)\.csv")
 NUMBER = re.compile(r"\s*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?\s*")
 VEHICLE_ID = re.compile(r"\d+")
@@ -435,6 +438,17 @@ def _numbers(
                 problems.append(
                     (row, f"column {name!r} value {values[name][row]} is not an integer")
                 )
+    for name in ("frame_id", "timestamp_ms", CASE_COLUMN):
+        if name in values and not problems and (values[name] < 0).any():
+            row = int(np.argmax(values[name] < 0))
+            problems.append((row, f"column {name!r} value {values[name][row]:g} is negative"))
+    for name in ("x", "y"):
+        beyond = np.abs(values[name]) > MAX_COORDINATE
+        if not problems and beyond.any():
+            row = int(np.argmax(beyond))
+            problems.append(
+                (row, f"column {name!r} value {values[name][row]:g} is beyond {MAX_COORDINATE:g} m")
+            )
     if problems:
         row, problem = min(problems)
         raise ScenarioError(f"{path}:{_line(row)}: {problem}")

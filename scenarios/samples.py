@@ -272,7 +272,7 @@ class SampleSet:
         if missing:
             raise ScenarioError(f"{where}: sample set lacks arrays {', '.join(missing)}")
         try:
-            return cls(
+            samples = cls(
                 obs_frames=meta["obs_frames"],
                 fut_frames=meta["fut_frames"],
                 dt=meta["dt"],
@@ -284,6 +284,58 @@ class SampleSet:
             )
         except KeyError as exc:
             raise ScenarioError(f"{where}: sample set metadata lacks {exc}") from None
+        except (TypeError, ValueError) as exc:
+            raise ScenarioError(f"{where}: not a readable sample set ({exc})") from None
+        except ScenarioError as exc:
+            raise ScenarioError(f"{where}: {exc}") from None
+        problem = samples.schema_problem()
+        if problem:
+            raise ScenarioError(f"{where}: {problem}")
+        return samples
+
+    def schema_problem(self) -> str | None:
+        """The first way this SampleSet breaks the file schema (shapes, finite values, indices
+        in range, monotonic offsets, split codes), as "array NAME: ...", or None."""
+        if not (_whole(self.obs_frames) and _whole(self.fut_frames) and self.obs_frames >= 1):
+            return f"metadata: obs_frames={self.obs_frames}, fut_frames={self.fut_frames}"
+        if not (isinstance(self.dt, int | float) and 0 < self.dt < np.inf):
+            return f"metadata: dt={self.dt!r} is not a positive number"
+        n_rows, n_agents = len(self.row_xy), len(self.agent_row)
+        shapes = {
+            "row_xy": (n_rows, 2),
+            "row_vel": (n_rows, 2),
+            "row_heading": (n_rows,),
+            "sample_scenario": (len(self),),
+            "sample_recording": (len(self),),
+            "sample_split": (len(self),),
+            "sample_offset": (len(self) + 1,),
+            "agent_row": (n_agents,),
+            "agent_track": (n_agents,),
+            "map_xy": (len(self.map_xy), 2),
+            "map_offset": (len(self.map_scenario) + 1,),
+        }
+        for name, shape in shapes.items():
+            if getattr(self, name).shape != shape:
+                return f"array {name}: shape {getattr(self, name).shape}, want {shape}"
+        for name in ("row_xy", "row_vel", "row_heading", "map_xy"):
+            if not np.isfinite(getattr(self, name)).all():
+                return f"array {name}: holds NaN or infinite values"
+        ranges = {
+            "sample_scenario": len(self.scenarios),
+            "sample_recording": len(self.recordings),
+            "sample_split": len(SPLITS),
+            "map_scenario": len(self.scenarios),
+            "agent_row": n_rows - self.window_frames + 1,
+        }
+        for name, stop in ranges.items():
+            values = getattr(self, name)
+            if len(values) and (values.min() < 0 or values.max() >= stop):
+                return f"array {name}: values outside 0..{stop - 1}"
+        for name, total in (("sample_offset", n_agents), ("map_offset", len(self.map_xy))):
+            offsets = getattr(self, name)
+            if offsets[0] != 0 or offsets[-1] != total or (np.diff(offsets) < 0).any():
+                return f"array {name}: not non-decreasing from 0 to {total}"
+        return None
 
     def save(self, path: Path) -> None:
         """Write the file atomically (a temporary file renamed into place)."""
@@ -298,6 +350,11 @@ class SampleSet:
         except OSError as exc:
             raise ScenarioError(f"{path}: cannot read ({exc.strerror})") from None
         return cls.from_bytes(data, str(path))
+
+
+def _whole(value: object) -> bool:
+    """Whether ``value`` is an int (not a bool)."""
+    return isinstance(value, int) and not isinstance(value, bool)
 
 
 def _pruned(base: SampleSet, **samples: np.ndarray) -> SampleSet:

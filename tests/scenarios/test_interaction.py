@@ -379,6 +379,10 @@ def set_cell(path: Path, line: int, column: str, text: str) -> None:
         (14, "track_id", "1000001", "track_id 1000001 outside 0..999999"),
         (15, "agent_type", "", "column 'agent_type' is empty"),
         (16, "timestamp_ms", "1.2.3", "column 'timestamp_ms' value '1.2.3' is not a number"),
+        (17, "frame_id", "-5", "column 'frame_id' value -5 is negative"),
+        (18, "timestamp_ms", "-100", "column 'timestamp_ms' value -100 is negative"),
+        (19, "x", "1e300", "column 'x' value 1e+300 is beyond 1e+06 m"),
+        (20, "y", "-2000000", "column 'y' value -2e+06 is beyond 1e+06 m"),
     ],
 )
 def test_bad_vehicle_cell_names_file_line_and_column(tmp_path, line, column, text, complaint):

@@ -1,5 +1,6 @@
 """Windowing and the SampleSet file: the guarantees the learner and users rely on."""
 
+import copy
 import hashlib
 import io
 import json
@@ -122,6 +123,45 @@ def test_corrupted_file_is_reported(samples, tmp_path):
     path.write_bytes(bytes(data))
     with pytest.raises(ScenarioError, match="not a readable sample set"):
         SampleSet.load(path)
+
+
+def _broken(samples: SampleSet, name: str, change) -> SampleSet:
+    """``samples`` with array ``name`` replaced by ``change(copy of it)``, unchecked."""
+    broken = copy.copy(samples)
+    object.__setattr__(broken, name, change(getattr(samples, name).copy()))
+    return broken
+
+
+def _set(index, value):
+    def change(array):
+        array[index] = value
+        return array
+
+    return change
+
+
+@pytest.mark.parametrize(
+    "name, change, problem",
+    [
+        ("agent_row", _set(-1, 10**9), "array agent_row: values outside 0.."),
+        ("row_xy", _set((3, 0), np.nan), "array row_xy: holds NaN or infinite values"),
+        ("row_heading", _set(0, np.inf), "array row_heading: holds NaN or infinite values"),
+        ("sample_offset", lambda a: a[::-1].copy(), "array sample_offset: not non-decreasing"),
+        ("sample_split", _set(0, 3), "array sample_split: values outside 0..2"),
+        ("sample_scenario", _set(0, 5), "array sample_scenario: values outside 0..0"),
+        ("row_vel", lambda a: a[:-1], "array row_vel: shape"),
+        ("sample_offset", lambda a: a[:-1], "sample_offset must have one entry per sample"),
+    ],
+)
+def test_a_file_breaking_the_schema_is_refused_naming_file_and_array(
+    samples, tmp_path, name, change, problem
+):
+    path = tmp_path / "s.npz"
+    path.write_bytes(_broken(samples, name, change).to_bytes())
+    with pytest.raises(ScenarioError) as error:
+        SampleSet.load(path)
+    assert str(error.value).startswith(f"{path}: ") and problem in str(error.value)
+    assert "\n" not in str(error.value)
 
 
 def test_no_window_gives_a_clear_error():
