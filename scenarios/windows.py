@@ -17,6 +17,7 @@ provided there are at least ``split_min_windows`` such recordings to share out.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -39,10 +40,20 @@ class WindowConfig:
     samples_per_scenario: int = 10_000
     split_min_windows: int = 10
 
+    MAX_SAMPLES_PER_SCENARIO: ClassVar[int] = 1_000_000
+    """Most samples a scenario may ask for: a simulated scenario keeps every frame it simulates
+    in memory until its windows are cut, about 0.5 GB and an hour of highway-env at this
+    bound."""
+
     def __post_init__(self) -> None:
         for name in ("obs_frames", "fut_frames", "stride", "samples_per_scenario"):
             if getattr(self, name) < 1:
                 raise ScenarioError(f"window option {name} must be at least 1")
+        if self.samples_per_scenario > self.MAX_SAMPLES_PER_SCENARIO:
+            raise ScenarioError(
+                f"window option samples_per_scenario={self.samples_per_scenario} is above the "
+                f"bound of {self.MAX_SAMPLES_PER_SCENARIO:,}"
+            )
         if self.min_agents < 1 or self.max_agents < self.min_agents:
             raise ScenarioError("window options need 1 <= min_agents <= max_agents")
         if len(self.split) != 3 or min(self.split) < 0 or abs(sum(self.split) - 1) > 1e-9:

@@ -164,6 +164,16 @@ def _positive_seconds(text: str) -> float:
     return value
 
 
+def _samples(text: str) -> int:
+    """argparse type: samples per scenario, 1..WindowConfig.MAX_SAMPLES_PER_SCENARIO."""
+    value = _positive_int(text)
+    if value > WindowConfig.MAX_SAMPLES_PER_SCENARIO:
+        raise argparse.ArgumentTypeError(
+            f"{text} is above the bound of {WindowConfig.MAX_SAMPLES_PER_SCENARIO:,} per scenario"
+        )
+    return value
+
+
 def _add_sim_timeout(parser: argparse.ArgumentParser) -> None:
     _config_option(
         parser,
@@ -216,9 +226,10 @@ def _add_data_options(parser: argparse.ArgumentParser) -> None:
         "--samples",
         "--samples-per-scenario",
         dest="samples",
-        type=_positive_int,
+        type=_samples,
         default=_default(WindowConfig, "samples_per_scenario"),
-        help="samples per scenario, a seeded uniform subsample",
+        help=f"samples per scenario, a seeded uniform subsample (at most "
+        f"{WindowConfig.MAX_SAMPLES_PER_SCENARIO:,})",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")

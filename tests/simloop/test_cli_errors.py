@@ -96,6 +96,26 @@ def unknown_option(tmp_path: Path, out: Path) -> tuple[list[str], list[str]]:
     return argv, ["unrecognized arguments: --bogus"]
 
 
+def samples_beyond_the_bound(tmp_path: Path, out: Path) -> tuple[list[str], list[str]]:
+    """--samples above WindowConfig.MAX_SAMPLES_PER_SCENARIO: refused before any work."""
+    argv = ["generate", "fake:lanes", "--samples", str(10**12), "--out", str(out / "x.npz")]
+    return argv, ["--samples", "1000000000000 is above the bound of 1,000,000 per scenario"]
+
+
+def bad_sim_timeout(tmp_path: Path, out: Path) -> tuple[list[str], list[str]]:
+    """--sim-timeout that is no positive number of seconds."""
+    argv = ["run", "--stream", "fake:lanes", "--sim-timeout", "-3", "--out", str(out / "run")]
+    return argv, ["--sim-timeout", "-3 must be a positive number of seconds"]
+
+
+def train_into_a_folder_of_other_files(tmp_path: Path, out: Path) -> tuple[list[str], list[str]]:
+    """``train --out`` a folder that holds a user's files (left as they are)."""
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("mine")
+    argv = ["train", "--stream", "fake:lanes", "--out", str(tmp_path / "mine"), "--overwrite"]
+    return argv, ["is not empty and not a simloop run folder"]
+
+
 def missing_option(tmp_path: Path, out: Path) -> tuple[list[str], list[str]]:
     """A required option left out, on a nested subcommand's parser too."""
     return ["data", "inspect"], ["simloop data inspect: error: ", "SPEC|FILE"]
@@ -110,6 +130,9 @@ def missing_option(tmp_path: Path, out: Path) -> tuple[list[str], list[str]]:
         bad_option_type,
         bad_option_value,
         unknown_option,
+        samples_beyond_the_bound,
+        bad_sim_timeout,
+        train_into_a_folder_of_other_files,
         missing_option,
     ],
     ids=lambda case: case.__name__,
