@@ -7,9 +7,9 @@ early stopping) unless it says otherwise; every CKLD is the mean over the repeat
 - ``noise_floor``: the shift family's first variant from two stream seeds: their weighted CKLD
   and interval, whether that interval overlaps the one of the last variant's two seeds (another
   pair without a shift), and whether it lies below every pair with a real shift;
-- ``shift_spearman``: ``sumo:merge`` at 5 speed limits (``SHIFT_VALUES``, every other parameter
-  pinned by ``pinned_spec``): Spearman's rank correlation of each variant's weighted CKLD to
-  the first (as the current scenario) with the speed shift (target >= 0.9);
+- ``shift_spearman``: ``sumo:roundabout`` at 5 ring radii (``SHIFT_VALUES``, every other
+  parameter pinned by ``pinned_spec``): Spearman's rank correlation of each variant's weighted
+  CKLD to the first (as the current scenario) with the radius shift (target >= 0.9);
 - ``source_vs_source_ok``: highway-env's merge against SUMO's roundabout is more divergent than
   two highway-env merges of different seeds (their intervals apart);
 - ``mc_convergence``: the largest relative change of a weighted CKLD of the 4-scenario matrix
@@ -53,12 +53,16 @@ STRIDE = 5
 MATRIX_SPECS = ("highway:merge", "highway:roundabout", "sumo:roundabout", "sumo:intersection")
 MATRIX_CASES = 7000
 PAIR_CASES = 6000
-SHIFT_SPEC = "sumo:merge"
-SHIFT_PARAMETER = "speed"
-SHIFT_VALUES = (22.0, 25.0, 28.0, 31.0, 34.0)
-"""Speed limits (m/s) of the shift family, the first one the reference; every other parameter
-a seed would vary is pinned at its default (``pinned_spec``), so the variants differ in the
-speed limit alone and two stream seeds of one variant only in the simulation's randomness."""
+SHIFT_SPEC = "sumo:roundabout"
+SHIFT_PARAMETER = "radius"
+SHIFT_VALUES = (15.0, 20.0, 28.0, 40.0, 60.0)
+"""Ring radii (m) of the shift family, the first one the reference; every other parameter a
+seed would vary is pinned at its default (``pinned_spec``), so the variants differ in the
+radius alone and two stream seeds of one variant only in the simulation's randomness. A ring's
+curvature is what constant velocity gets wrong and a learned predictor can learn, so training
+on another radius has something to overwrite: on ``sumo:merge`` at five speed limits (22-34
+m/s) constant velocity was already within 0.37 m and cv-residual's forgetting was noise
+(Spearman 0.20 with the weighted CKLD)."""
 FORGETTING_MODELS = ("cv-residual", "paper")
 FORGETTING_EPOCHS = 4
 """Epochs per scenario of Experiment I's vanilla runs (the paper's 250 would take hours here)."""

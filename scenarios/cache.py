@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
+import shutil
+import tempfile
+import warnings
 from pathlib import Path
+
+from scenarios.errors import os_reason, shown
 
 
 def cache_folder() -> Path:
@@ -12,11 +18,45 @@ def cache_folder() -> Path:
     return Path(os.environ.get("SIMLOOP_CACHE") or Path.home() / ".cache" / "simloop")
 
 
+class CacheWarning(UserWarning):
+    """The cache cannot be written; the job goes on without keeping what it builds."""
+
+
+_scratch: list[Path] = []
+"""This process's stand-in cache folder, once one was needed."""
+
+
 def cache_root() -> Path:
-    """The cache folder (``cache_folder``), created on demand."""
+    """The cache folder (``cache_folder``), created on demand; where it cannot be created, a
+    CacheWarning and this process's scratch folder (``scratch_root``) instead."""
     root = cache_folder()
-    root.mkdir(parents=True, exist_ok=True)
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        return uncached(exc)
     return root
+
+
+def scratch_root() -> Path:
+    """A temporary folder of this process that stands in for an unwritable cache: what is built
+    there is used by this process and removed when it exits."""
+    if not _scratch:
+        _scratch.append(Path(tempfile.mkdtemp(prefix="simloop-uncached-")))
+        atexit.register(shutil.rmtree, _scratch[0], ignore_errors=True)
+    return _scratch[0]
+
+
+def uncached(exc: OSError) -> Path:
+    """``scratch_root()``, for what the job builds instead of caching it: the cache could not be
+    written because of ``exc``. The first call of a process warns (CacheWarning), naming the
+    cache folder and why."""
+    if not _scratch:
+        warnings.warn(
+            f"cache {shown(cache_folder())}: {os_reason(exc)}; going on without caching",
+            CacheWarning,
+            stacklevel=2,
+        )
+    return scratch_root()
 
 
 def write_atomic(path: Path, data: bytes) -> None:

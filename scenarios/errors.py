@@ -1,6 +1,8 @@
 """The one error type the scenarios package raises for bad input, and how its messages echo
 what they were given."""
 
+import errno
+
 SHOWN_CHARACTERS = 80
 """Longest echo of a value (a path, a spec) in an error line; longer ones are cut in the
 middle."""
@@ -24,3 +26,22 @@ def quoted(value: object) -> str:
     """``value`` as an error line quotes it: a string in single quotes, escaped and shortened
     like ``shown``; anything else as its repr."""
     return f"'{shown(value)}'" if isinstance(value, str) else repr(value)
+
+
+_OS_REASONS = {
+    errno.EROFS: "read-only file system",
+    errno.ENOSPC: "no space left on device",
+    errno.EDQUOT: "disk quota exceeded",
+    errno.ENAMETOOLONG: "name too long",
+    errno.EISDIR: "is a directory",
+    errno.ENOTDIR: "a parent folder is a file",
+    errno.EACCES: "permission denied",
+    errno.EPERM: "operation not permitted",
+    errno.EEXIST: "exists and is not a folder",
+    errno.ENOENT: "does not exist",
+}
+
+
+def os_reason(exc: OSError) -> str:
+    """Why an OSError happened, in the words of an error line ("read-only file system")."""
+    return _OS_REASONS.get(exc.errno, exc.strerror or type(exc).__name__)

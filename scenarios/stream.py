@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from scenarios import seeds
-from scenarios.cache import cache_root
+from scenarios.cache import cache_root, uncached
 from scenarios.errors import ScenarioError
 from scenarios.samples import FORMAT_VERSION, SampleSet
 from scenarios.seeds import derive_seed
@@ -275,7 +275,10 @@ def cached_samples(
         except ScenarioError:
             origin = "rebuilt"
     samples = build_samples(spec, seed, cfg, options, progress)
-    samples.save(path)
+    try:
+        samples.save(path)
+    except OSError as exc:
+        uncached(exc)
     return samples, origin
 
 

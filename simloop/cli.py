@@ -1073,7 +1073,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     quietly with status 141, as a shell reports a process that SIGPIPE ended."""
     try:
         try:
-            return _dispatch(argv)
+            with warnings.catch_warnings():
+                warnings.showwarning = _one_line_warning
+                return _dispatch(argv)
         finally:
             sys.stdout.flush()
     except BrokenPipeError:
@@ -1083,6 +1085,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(INTERRUPTED, file=sys.stderr)
         return 130
+
+
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """How a warning shows while a command runs: ``simloop: warning: MESSAGE``, one line."""
+    _warn(str(message))
 
 
 def _dispatch(argv: Sequence[str] | None) -> int:

@@ -3,29 +3,15 @@
 Light on purpose (no torch, no simulators): the entry point imports it before anything else.
 """
 
-import errno
 import os
 from pathlib import Path
 
-from scenarios.errors import SHOWN_CHARACTERS, shown
+from scenarios.errors import SHOWN_CHARACTERS, os_reason, shown
 
 __all__ = ["INTERRUPTED", "SHOWN_CHARACTERS", "SimloopError", "os_error_line", "shown"]
 
 INTERRUPTED = "simloop: interrupted"
 """What Ctrl-C prints, at any moment (start-up included); the exit status is then 130."""
-
-_OS_REASONS = {
-    errno.EROFS: "read-only file system",
-    errno.ENOSPC: "no space left on device",
-    errno.EDQUOT: "disk quota exceeded",
-    errno.ENAMETOOLONG: "name too long",
-    errno.EISDIR: "is a directory",
-    errno.ENOTDIR: "a parent folder is a file",
-    errno.EACCES: "permission denied",
-    errno.EPERM: "operation not permitted",
-    errno.EEXIST: "exists and is not a folder",
-    errno.ENOENT: "does not exist",
-}
 
 
 class SimloopError(Exception):
@@ -37,7 +23,7 @@ def os_error_line(exc: OSError, roles: dict[str, Path | None]) -> str:
     e.g. {"output": --out, "cache": the cache folder}, that holds it; "file" otherwise), which
     path and why."""
     path = exc.filename
-    reason = _OS_REASONS.get(exc.errno, exc.strerror or type(exc).__name__)
+    reason = os_reason(exc)
     if path is None:
         return f"simloop: error: {reason}"
     role = next(

@@ -23,7 +23,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from scenarios.cache import cache_root
+from scenarios.cache import cache_root, uncached
 from scenarios.errors import ScenarioError
 
 NETS_FOLDER = "sumo-nets"
@@ -97,7 +97,18 @@ def cached_build(folder: str, inputs: Mapping[str, str], build: Callable[[Path],
     digest = hashlib.sha256(sumo_version().encode())
     for name in sorted(inputs):
         digest.update(f"\0{name}\0{inputs[name]}".encode())
-    target = cache_root() / folder / digest.hexdigest()[:24]
+    key = digest.hexdigest()[:24]
+    target = cache_root() / folder / key
+    if target.is_dir() and _intact(target):
+        return target
+    try:
+        return _build_into(target, inputs, build)
+    except OSError as exc:  # an unwritable cache: build where this process may write
+        return _build_into(uncached(exc) / folder / key, inputs, build)
+
+
+def _build_into(target: Path, inputs: Mapping[str, str], build: Callable[[Path], None]) -> Path:
+    """``target`` built from ``inputs`` (see cached_build), replacing a damaged one."""
     if target.is_dir():
         if _intact(target):
             return target

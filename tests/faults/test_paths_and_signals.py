@@ -72,15 +72,6 @@ def test_an_output_folder_below_a_file_is_named(tmp_path):
     assert line == f"simloop: error: output {shown(out)}: a parent folder is a file"
 
 
-def test_a_cache_that_is_a_file_is_named(tmp_path):
-    cache = tmp_path / "cache"
-    cache.write_text("not a folder")
-    args = ["generate", "highway:merge", "--samples", "5", "--out", str(tmp_path / "w.npz")]
-    line = one_error_line(run_simloop([*args, "--quiet"], cache))
-    assert line == f"simloop: error: cache {shown(cache)}: exists and is not a folder"
-    assert not (tmp_path / "w.npz").exists()
-
-
 def test_a_stream_file_that_is_a_folder_or_not_text_is_named(tmp_path):
     folder = tmp_path / "stream.toml"
     folder.mkdir()

@@ -1,0 +1,45 @@
+"""An unwritable cache through the real command: one warning line naming the cache and why,
+and the job goes on without caching (SUMO networks built in a scratch folder that is gone when
+the command ends); exit 0 and the output written."""
+
+import tempfile
+from pathlib import Path
+
+import pytest
+
+from simloop.errors import shown
+from tests.command import run_simloop
+from tests.faults.test_paths_and_signals import tmpfs
+
+GENERATE = ["generate", "--samples", "20", "--quiet"]
+
+
+def scratch_folders() -> set[Path]:
+    return set(Path(tempfile.gettempdir()).glob("simloop-uncached-*"))
+
+
+def assert_warned_and_done(done, cache: Path, reason: str, out: Path) -> None:
+    assert done.returncode == 0, done.stderr
+    warning = f"simloop: warning: cache {shown(cache)}: {reason}; going on without caching"
+    assert done.stderr.splitlines() == [warning]
+    assert out.stat().st_size > 0
+
+
+def test_a_cache_that_is_a_file_is_a_warning_and_the_job_goes_on(tmp_path):
+    cache = tmp_path / "cache"
+    cache.write_text("not a folder")
+    out = tmp_path / "w.npz"
+    done = run_simloop([*GENERATE, "highway:merge", "--out", str(out)], cache)
+    assert_warned_and_done(done, cache, "exists and is not a folder", out)
+    assert cache.read_text() == "not a folder"
+
+
+@pytest.mark.parametrize("spec", ["highway:merge", "sumo:merge"])
+def test_a_read_only_cache_is_a_warning_and_the_job_goes_on_uncached(tmp_path, spec):
+    before = scratch_folders()
+    with tmpfs(tmp_path / "cache", "ro") as cache:
+        out = tmp_path / "w.npz"
+        done = run_simloop([*GENERATE, spec, "--out", str(out)], cache)
+        assert_warned_and_done(done, cache, "read-only file system", out)
+        assert list(cache.iterdir()) == []
+    assert scratch_folders() == before
