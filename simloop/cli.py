@@ -985,7 +985,10 @@ def _online_run(args: argparse.Namespace, stream_text: str) -> int:
         with contextlib.suppress(KeyboardInterrupt):  # a Ctrl-C right after the line, too
             print(f"serving {sink.viewer_url} until Ctrl-C", flush=True)
             sink.serve_until_interrupted()
-    return 130 if metrics["interrupted"] else 0
+    if metrics["interrupted"]:
+        print(INTERRUPTED, file=sys.stderr)
+        return 130
+    return 0
 
 
 def _viz_config(args: argparse.Namespace, stream_text: str) -> VizConfig:

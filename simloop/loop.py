@@ -46,6 +46,7 @@ from scenarios.spec import Spec, get_source
 from scenarios.tracks import FRAME_SECONDS, Tracks
 from simloop import report
 from simloop.errors import SimloopError
+from simloop.interrupts import held_interrupts
 from simloop.metrics import (
     HoldoutPoint,
     OnlineMetrics,
@@ -305,7 +306,9 @@ class OnlineLoop:
             self.result.interrupted = True
             self.log("interrupted: finishing cleanly")
         finally:
-            self.learner.end_scenario()
+            with held_interrupts() as pressed:  # another Ctrl-C lets the learner finish
+                self.learner.end_scenario()
+            self.result.interrupted |= bool(pressed)
             self.result.wall_seconds = time.perf_counter() - started
         return self.result
 
@@ -658,15 +661,18 @@ def run_online(
     try:
         loop.run()
     finally:
-        sink.close()
-        save_learner(out, loop)
-        config: OnlineRunConfig = {
-            "loop": asdict(loop_cfg),
-            "train": asdict(train_cfg),
-            "online": asdict(online_cfg),
-            "stream": label,
-        }
-        metrics = loop_metrics(loop, config)
-        write_json(out / report.METRICS_FILE, metrics)
-        report.write_online_report(metrics, out)
+        with held_interrupts() as pressed:  # a second Ctrl-C still gets the results written
+            sink.close()
+            save_learner(out, loop)
+            config: OnlineRunConfig = {
+                "loop": asdict(loop_cfg),
+                "train": asdict(train_cfg),
+                "online": asdict(online_cfg),
+                "stream": label,
+            }
+            metrics = loop_metrics(loop, config)
+            write_json(out / report.METRICS_FILE, metrics)
+            report.write_online_report(metrics, out)
+    if pressed:
+        raise KeyboardInterrupt
     return metrics, sink

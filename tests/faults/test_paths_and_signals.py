@@ -6,8 +6,10 @@ A full or read-only disk is a small tmpfs mounted for the test: that needs root 
 stop root); elsewhere those cases are skipped with the reason."""
 
 import contextlib
+import json
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -130,3 +132,41 @@ def test_a_negative_seed_or_an_unknown_device_is_refused_up_front(tmp_path, args
     line = one_error_line(run_simloop([*args, "--out", str(out), "--quiet"], tmp_path / "cache"))
     assert message in line
     assert not out.exists()
+
+
+@pytest.mark.parametrize("second_press", [None, 0.3])
+def test_ctrl_c_during_a_run_once_or_twice_leaves_complete_results(tmp_path, second_press):
+    """The first Ctrl-C ends the drive; a second one, while the results are being written,
+    does not cut them short: metrics, report and a recording that passes ``rrd verify``."""
+    out = tmp_path / "run"
+    args = ["run", "--stream", "highway:merge", "--seconds-per-scenario", "600", "--quiet"]
+    process = subprocess.Popen(
+        [*simloop_command(), *args, "--out", str(out)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=command_env(tmp_path / "cache"),
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    try:
+        deadline = time.monotonic() + 300
+        while not (out / "recording.rrd").exists() or (out / "recording.rrd").stat().st_size < 1e5:
+            assert process.poll() is None and time.monotonic() < deadline, process.stderr.read()
+            time.sleep(0.1)
+        process.send_signal(signal.SIGINT)
+        if second_press is not None:
+            time.sleep(second_press)
+            process.send_signal(signal.SIGINT)
+        _, stderr = process.communicate(timeout=300)
+    finally:
+        process.kill()
+    assert process.returncode == 130, stderr
+    assert stderr.splitlines() == [INTERRUPTED]
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["interrupted"] and 0 < metrics["sim_seconds"] < 600
+    assert "interrupted" in (out / "report.md").read_text()
+    rerun = Path(sys.executable).with_name("rerun")
+    verify = subprocess.run(
+        [str(rerun), "rrd", "verify", str(out / "recording.rrd")], capture_output=True, text=True
+    )
+    assert verify.returncode == 0, verify.stderr
