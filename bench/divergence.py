@@ -7,18 +7,19 @@ early stopping) unless it says otherwise; every CKLD is the mean over the repeat
 - ``noise_floor``: the shift family's first variant from two stream seeds: their weighted CKLD
   and interval, whether that interval overlaps the one of the last variant's two seeds (another
   pair without a shift), and whether it lies below every pair with a real shift;
-- ``shift_spearman``: ``sumo:roundabout`` at 5 ring radii (``SHIFT_VALUES``, every other
-  parameter pinned by ``pinned_spec``): Spearman's rank correlation of each variant's weighted
-  CKLD to the first (as the current scenario) with the radius shift (target >= 0.9);
+- ``shift_spearman``: ``sumo:merge`` at 5 speed limits (``SHIFT_VALUES``, every other parameter
+  pinned by ``pinned_spec``): Spearman's rank correlation of each variant's weighted CKLD to
+  the first (as the current scenario) with the speed shift (target >= 0.9);
 - ``source_vs_source_ok``: highway-env's merge against SUMO's roundabout is more divergent than
   two highway-env merges of different seeds (their intervals apart);
 - ``mc_convergence``: the largest relative change of a weighted CKLD of the 4-scenario matrix
   when the Monte-Carlo draws are doubled (target <= 5 %);
-- ``forgetting_spearman``: the paper's Experiment I on the shift family, per base model
-  (``FORGETTING_MODELS``): vanilla training on the first variant then variant j; Spearman's
-  correlation of the first variant's ADE increase with the weighted CKLD of the pair, over the
-  4 pairs (target >= 0.8); ``forgetting`` gives each model's ADE on the first variant after
-  training on it beside constant velocity's, and the increases;
+- ``forgetting_spearman``: the paper's Experiment I on ``sumo:roundabout`` at 5 ring radii
+  (``FORGETTING_VALUES``, pinned likewise), per base model (``FORGETTING_MODELS``): vanilla
+  training on the first variant then variant j; Spearman's correlation of the first variant's
+  ADE increase with the weighted CKLD of the pair, over the 4 pairs (target >= 0.8);
+  ``forgetting`` gives each model's ADE on the first variant after training on it beside
+  constant velocity's, and the increases;
 - ``matrix4_seconds``: the CKLD matrix of 4 scenarios (highway-env merge and roundabout, SUMO
   roundabout and intersection) at 7,000 cases each, all repeats (target <= 120 s), and
   ``pair6k_seconds``: one weighted CKLD of two synthetic kinematic scenarios of 6,000 windows
@@ -53,16 +54,21 @@ STRIDE = 5
 MATRIX_SPECS = ("highway:merge", "highway:roundabout", "sumo:roundabout", "sumo:intersection")
 MATRIX_CASES = 7000
 PAIR_CASES = 6000
-SHIFT_SPEC = "sumo:roundabout"
-SHIFT_PARAMETER = "radius"
-SHIFT_VALUES = (15.0, 20.0, 28.0, 40.0, 60.0)
-"""Ring radii (m) of the shift family, the first one the reference; every other parameter a
-seed would vary is pinned at its default (``pinned_spec``), so the variants differ in the
-radius alone and two stream seeds of one variant only in the simulation's randomness. A ring's
-curvature is what constant velocity gets wrong and a learned predictor can learn, so training
-on another radius has something to overwrite: on ``sumo:merge`` at five speed limits (22-34
-m/s) constant velocity was already within 0.37 m and cv-residual's forgetting was noise
-(Spearman 0.20 with the weighted CKLD)."""
+SHIFT_SPEC = "sumo:merge"
+SHIFT_PARAMETER = "speed"
+SHIFT_VALUES = (22.0, 25.0, 28.0, 31.0, 34.0)
+"""Speed limits (m/s) of the calibration family, the first one the reference; every other
+parameter a seed would vary is pinned at its default (``pinned_spec``), so the variants differ
+in the speed limit alone and two stream seeds of one variant only in the simulation's
+randomness."""
+FORGETTING_SPEC = "sumo:roundabout"
+FORGETTING_PARAMETER = "radius"
+FORGETTING_VALUES = (15.0, 20.0, 28.0, 40.0, 60.0)
+"""Ring radii (m) of Experiment I's family, pinned like the calibration family. A ring's
+curvature is what constant velocity gets wrong and a learned predictor can learn, so training on
+another radius has something to overwrite; on the merge family constant velocity errs 0.37 m and
+cv-residual's forgetting was noise (Spearman 0.20). Its CKLDs are not the calibration family:
+two seeds of the 15 m ring differ by about as much as the 15 and 20 m rings."""
 FORGETTING_MODELS = ("cv-residual", "paper")
 FORGETTING_EPOCHS = 4
 """Epochs per scenario of Experiment I's vanilla runs (the paper's 250 would take hours here)."""
@@ -76,7 +82,7 @@ TARGETS = {
     "matrix4_seconds": 120.0,
     "pair6k_seconds": 30.0,
 }
-PARTS = ("pair", "matrix", "shift", "sources")
+PARTS = ("pair", "matrix", "shift", "forgetting", "sources")
 
 
 @dataclass(frozen=True)
@@ -220,8 +226,8 @@ def matrix_figures(config: div.DivergenceConfig, seed: int = 0) -> dict:
 
 
 def shift_figures(config: div.DivergenceConfig, seed: int = 0) -> dict:
-    """The shift family's weighted CKLDs to its first variant, the noise floor between two seeds
-    of one variant, and Experiment I's forgetting on the family."""
+    """The calibration family's weighted CKLDs to its first variant and the noise floor between
+    two seeds of one variant."""
     specs = [pinned_spec(SHIFT_SPEC, **{SHIFT_PARAMETER: value}) for value in SHIFT_VALUES]
     family = scenarios(specs, seed)
     twins = [
@@ -235,15 +241,13 @@ def shift_figures(config: div.DivergenceConfig, seed: int = 0) -> dict:
     weighted = np.asarray(measured["weighted_ckld"])
     interval = np.asarray(measured["weighted_ckld_interval"])
     to_first = weighted[1:n, 0]
-    shifts = [abs(v - SHIFT_VALUES[0]) for v in SHIFT_VALUES[1:]]
     floor, other_floor = interval[n, 0], interval[n + 1, n - 1]
     shifted_lows = interval[1:n, 0, 0]
-    forgetting = {model: _forgetting(family, model, seed) for model in FORGETTING_MODELS}
     return {
         "shift_family": specs,
         "shift_weighted_ckld_to_first": to_first.round(3).tolist(),
-        "shift_weighted_ckld_interval": interval[1 : len(family), 0].round(3).tolist(),
-        "shift_spearman": report.spearman(shifts, to_first.tolist()),
+        "shift_weighted_ckld_interval": interval[1:n, 0].round(3).tolist(),
+        "shift_spearman": report.spearman(_shifts(SHIFT_VALUES), to_first.tolist()),
         "noise_floor": {
             "weighted_ckld": round(float(weighted[n, 0]), 3),
             "interval": floor.round(3).tolist(),
@@ -256,6 +260,31 @@ def shift_figures(config: div.DivergenceConfig, seed: int = 0) -> dict:
             "below_every_shift": bool(floor[1] < shifted_lows.min()),
         },
         "shift_converged": measured["converged"],
+    }
+
+
+def _shifts(values: tuple[float, ...]) -> list[float]:
+    """Each later variant's distance from the first along the family's parameter."""
+    return [abs(value - values[0]) for value in values[1:]]
+
+
+def forgetting_figures(config: div.DivergenceConfig, seed: int = 0) -> dict:
+    """Experiment I on its family: the weighted CKLD of each later variant to the first, and per
+    base model the first variant's forgetting after training on each of them."""
+    specs = [
+        pinned_spec(FORGETTING_SPEC, **{FORGETTING_PARAMETER: value}) for value in FORGETTING_VALUES
+    ]
+    family = scenarios(specs, seed)
+    measured = divergence_between(family, config, seed)
+    to_first = np.asarray(measured["weighted_ckld"])[1:, 0]
+    forgetting = {model: _forgetting(family, model, seed) for model in FORGETTING_MODELS}
+    return {
+        "forgetting_family": specs,
+        "forgetting_weighted_ckld_to_first": to_first.round(3).tolist(),
+        "forgetting_weighted_ckld_interval": np.asarray(measured["weighted_ckld_interval"])[1:, 0]
+        .round(3)
+        .tolist(),
+        "forgetting_shift_spearman": report.spearman(_shifts(FORGETTING_VALUES), to_first.tolist()),
         "forgetting": forgetting,
         "forgetting_spearman": {
             model: report.spearman(to_first.tolist(), runs["ade_increase"])
@@ -321,6 +350,8 @@ def measure(parts: tuple[str, ...] = PARTS, seed: int = 0) -> dict:
         figures |= matrix_figures(config, seed)
     if "shift" in parts:
         figures |= shift_figures(config, seed)
+    if "forgetting" in parts:
+        figures |= forgetting_figures(config, seed)
     if "sources" in parts:
         figures |= source_figures(config, seed)
     figures["gemm_fp32_gflops"].append(round(gemm_gflops(), 1))
