@@ -45,3 +45,8 @@ _OS_REASONS = {
 def os_reason(exc: OSError) -> str:
     """Why an OSError happened, in the words of an error line ("read-only file system")."""
     return _OS_REASONS.get(exc.errno, exc.strerror or type(exc).__name__)
+
+
+class SimulatorError(ScenarioError):
+    """A simulator that keeps failing however often it is restarted: not bad input, so the
+    command exits with status 1 rather than 2; the message is one line with the last cause."""

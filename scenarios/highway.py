@@ -39,7 +39,7 @@ from highway_env.road.lane import LineType, StraightLane
 from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 
-from scenarios.errors import ScenarioError
+from scenarios.errors import ScenarioError, SimulatorError
 from scenarios.seeds import derive_seed
 from scenarios.spec import Param, ScenarioDef, Value, checked_request
 from scenarios.tracks import AGENT_TYPES, FRAME_SECONDS, Tracks
@@ -464,7 +464,7 @@ class HighwayRun:
                 consecutive += 1
                 self._count_fault(error, "reset")
                 if consecutive >= self._settings.max_consecutive_faults:
-                    raise ScenarioError(
+                    raise SimulatorError(
                         f"{self._where}: highway-env failed {consecutive} times in a row, "
                         f"last: {self.last_fault}"
                     ) from error

@@ -40,7 +40,7 @@ from dgsm.online import ONLINE_TRAINING, OnlineConfig
 from dgsm.strategies import STRATEGIES, make_strategy
 from dgsm.trainer import OPTIMIZERS, TrainConfig, load_model_weights
 from scenarios.cache import cache_folder
-from scenarios.errors import ScenarioError
+from scenarios.errors import ScenarioError, SimulatorError
 from scenarios.samples import SPLITS, SampleSet
 from scenarios.spec import SOURCES, get_source
 from scenarios.stream import (
@@ -1111,6 +1111,9 @@ def _dispatch(argv: Sequence[str] | None) -> int:
     }
     try:
         return handlers[args.command](args)
+    except SimulatorError as exc:  # not bad input: the simulator itself keeps failing
+        print(f"simloop: error: {exc}", file=sys.stderr)
+        return 1
     except (ScenarioError, DgsmError, SimloopError, CliError) as exc:
         print(f"simloop: error: {exc}", file=sys.stderr)
         return 2

@@ -40,7 +40,7 @@ from dgsm.online import OnlineConfig, OnlineLearner
 from dgsm.seeds import derived_seed
 from dgsm.trainer import CHECKPOINT, TrainConfig
 from scenarios.cache import write_atomic, write_json
-from scenarios.errors import ScenarioError
+from scenarios.errors import ScenarioError, SimulatorError
 from scenarios.seeds import derive_seed
 from scenarios.spec import Spec, get_source
 from scenarios.tracks import FRAME_SECONDS, Tracks
@@ -387,12 +387,18 @@ class OnlineLoop:
                     except Exception as exc:  # noqa: BLE001 - a simulator fault of any kind
                         restarts += 1
                         if self._fault(spec, exc, restarts):
+                            if done == 0:
+                                raise SimulatorError(
+                                    f"{spec}: the simulator failed {restarts} times in a row "
+                                    f"and simulated nothing, last: {type(exc).__name__}: {exc}"
+                                ) from None
                             return
                         run_seed = derive_seed(run_seed, restarts)
                         break
                     if run.faults > survived:
                         survived = run.faults
-                        self.log(f"    simulator fault ({run.last_fault}); restarted inside {spec}")
+                        cause = getattr(run, "last_fault", None) or "cause not given"
+                        self.log(f"    simulator fault ({cause}); restarted inside {spec}")
                     if not map_logged:
                         sim_time = self.tick * FRAME_SECONDS
                         self.sink.log_map(self.tick, sim_time, name, list(chunk.map_lines))
@@ -409,7 +415,8 @@ class OnlineLoop:
                 run.close()
 
     def _fault(self, spec: Spec, exc: Exception, restarts: int) -> bool:
-        """Count and log a simulator fault; True once it is more than ``max_restarts``."""
+        """Count and log a simulator fault; True once it is more than ``max_restarts`` (the
+        scenario ends there; SimulatorError if it simulated nothing)."""
         self.result.simulator_restarts += 1
         self.log(f"    simulator fault ({type(exc).__name__}: {exc}); restart {restarts}")
         if restarts <= self.cfg.max_restarts:

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from scenarios.errors import ScenarioError
+from scenarios.errors import ScenarioError, SimulatorError
 from scenarios.sumo.worker import RunRequest, serve
 from scenarios.tracks import Tracks
 
@@ -150,7 +150,7 @@ class SumoStream:
                 self._worker.stop()
                 if consecutive >= self._max_consecutive_faults:
                     self.close()
-                    raise ScenarioError(
+                    raise SimulatorError(
                         f"sumo:{self._meta['scenario']}: {consecutive} SUMO runs in a row "
                         f"failed, last: {fault}"
                     ) from None

@@ -8,6 +8,7 @@ message); a broken ``--init-from`` checkpoint stands in as the bad file a comman
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from pathlib import Path
 
@@ -15,6 +16,7 @@ import pytest
 
 from scenarios import spec as spec_module
 from simloop.cli import main
+from tests.scenarios import fake_source
 from tests.scenarios.interaction_fixtures import read_lines, rewrite_line, write_v10
 
 FT = "DR_USA_Roundabout_FT"
@@ -157,3 +159,19 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, case:
     assert list(out.iterdir()) == []
     cache = tmp_path / "cache"
     assert not cache.exists() or [p for p in cache.rglob("*") if p.is_file()] == []
+
+
+def test_a_simulator_that_never_runs_fails_the_command_with_status_1(tmp_path, capsys, monkeypatch):
+    def crash(run):
+        raise RuntimeError("the simulator's own failure")
+
+    monkeypatch.setattr(fake_source._Run, "__next__", crash)
+    out = tmp_path / "run"
+    status = main(["run", "--stream", "fake:lanes", "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert status == 1, err
+    assert err.splitlines() == [
+        "simloop: error: fake:lanes: the simulator failed 6 times in a row and simulated "
+        "nothing, last: RuntimeError: the simulator's own failure"
+    ]
+    assert json.loads((out / "metrics.json").read_text())["faults"]["simulator_restarts"] == 6

@@ -31,7 +31,7 @@ from dgsm.online import OnlineConfig
 from dgsm.seeds import derived_seed
 from dgsm.trainer import TrainConfig
 from scenarios import spec as spec_module
-from scenarios.errors import ScenarioError
+from scenarios.errors import ScenarioError, SimulatorError
 from scenarios.seeds import derive_seed
 from scenarios.spec import Param, ScenarioDef, parse_spec
 from scenarios.tracks import Tracks
@@ -83,6 +83,7 @@ class _ScriptRun:
         self.frame, self.chunks = 0, 0
         self.failing = len(OPENED) <= int(params["fail_runs"])
         self.faults = int(params["faults"])
+        self.last_fault = "scripted survived fault" if self.faults else None
 
     def __iter__(self):
         return self
@@ -743,20 +744,26 @@ def test_a_crashed_simulator_is_reopened_with_a_derived_seed_and_a_fresh_history
 
 
 def test_a_simulator_that_keeps_crashing_is_given_up_after_max_restarts():
-    engine, sink = run_loop(("script:a?fail_runs=100", "script:b"), loop={"max_restarts": 2})
+    spec = "script:a?fail_runs=100&fail_chunk=2"  # each run crashes after its first chunk
+    engine, sink = run_loop((spec, "script:b"), loop={"max_restarts": 1})
     seeds_tried = [seed for _, seed in OPENED]
-    assert seeds_tried[:3] == [11, derive_seed(11, 1), derive_seed(derive_seed(11, 1), 2)]
-    assert len(OPENED) == 3 + 1
-    assert engine.result.simulator_restarts == 3
-    assert "    script:a?fail_runs=100: 3 faults, moving on to the next scenario" in engine.logged
+    assert seeds_tried[:2] == [11, derive_seed(11, 1)]
+    assert len(OPENED) == 2 + 1
+    assert engine.result.simulator_restarts == 2
+    assert f"    {spec}: 2 faults, moving on to the next scenario" in engine.logged
     first, second = engine.result.segments
-    assert (first["ticks"], first["end_tick"], second["start_tick"], second["ticks"]) == (
-        0,
-        0,
-        0,
-        150,
+    assert 0 < first["ticks"] < 150 and second["ticks"] == 150
+    assert [name for _, _, name, _ in sink.maps] == ["script:a", "script:b"]
+
+
+def test_a_simulator_that_crashes_before_simulating_anything_fails_the_run():
+    with pytest.raises(SimulatorError) as error:
+        run_loop(("script:a?fail_runs=100", "script:b"), loop={"max_restarts": 2})
+    assert str(error.value) == (
+        "script:a?fail_runs=100: the simulator failed 3 times in a row and simulated nothing, "
+        "last: RuntimeError: scripted simulator crash"
     )
-    assert sink.maps == [(0, 0.0, "script:b", 3)]
+    assert len(OPENED) == 3
 
 
 def test_an_error_of_the_learner_is_not_taken_for_a_simulator_fault(monkeypatch):
