@@ -20,6 +20,7 @@ BENCHES = {
     "rerun": "bench.rerun_log",
     "accuracy": "bench.accuracy",
     "mutants": "bench.mutants",
+    "faults": "bench.faults",
 }
 
 
