@@ -18,26 +18,44 @@ from simloop.errors import SimloopError, shown
 
 RUN_MARKER = ".simloop-run"
 """The lock file that makes a folder a simloop run folder."""
+PREVIOUS = ".simloop-previous"
+"""Where ``--overwrite`` keeps the earlier run until the new one is complete."""
 EARLIER_RUN_FILES = ("metrics.json", CHECKPOINT)
 """Files that mark a run folder written before ``RUN_MARKER`` existed."""
 
 
 class Claim:
     """A run folder this process holds: ``release`` (or the end of a ``with`` block, or of the
-    process) lets another process claim it. A release that finds nothing written beside the
-    marker removes the marker and the folders the claim created: a job that failed before
-    writing anything leaves the disk as it found it."""
+    process) lets another process claim it.
 
-    def __init__(self, out: Path, descriptor: int, created: Path | None) -> None:
-        self.out, self._created = out, created
+    With ``--overwrite`` the earlier run waits in ``PREVIOUS`` until the job ends: a job that
+    finishes removes it, one that fails or is interrupted puts it back in place of what it wrote,
+    so the folder holds the old complete run or the new one (a killed job leaves both; the next
+    claim sorts them out). A release that finds nothing written beside the marker removes the
+    marker and the folders the claim created: a job that failed before writing anything leaves
+    the disk as it found it."""
+
+    def __init__(self, out: Path, descriptor: int, created: Path | None, kept: bool) -> None:
+        self.out, self._created, self._kept = out, created, kept
         self._descriptor: int | None = descriptor
 
-    def release(self) -> None:
+    def release(self, finished: bool = True) -> None:
+        """Let the folder go; ``finished``: the job ended normally (see the class)."""
         if self._descriptor is None:
             return
+        previous = self.out / PREVIOUS
+        with contextlib.suppress(OSError):  # best effort: never hides the job's own error
+            if finished:
+                _remove(previous)
+            elif self._kept:
+                for entry in _entries(self.out):
+                    _remove(entry)
+                for entry in list(previous.iterdir()):
+                    os.rename(entry, self.out / entry.name)
+                previous.rmdir()
         os.close(self._descriptor)
         self._descriptor = None
-        with contextlib.suppress(OSError):  # best effort: never hides the job's own error
+        with contextlib.suppress(OSError):
             if [entry.name for entry in self.out.iterdir()] != [RUN_MARKER]:
                 return
             (self.out / RUN_MARKER).unlink()
@@ -51,15 +69,27 @@ class Claim:
     def __enter__(self) -> "Claim":
         return self
 
-    def __exit__(self, *exc_info: object) -> None:
-        self.release()
+    def __exit__(self, exc_type: type | None, *exc_info: object) -> None:
+        self.release(finished=exc_type is None)
+
+
+def _entries(out: Path) -> list[Path]:
+    """What a run wrote into ``out``: everything but the marker and the kept earlier run."""
+    return [entry for entry in out.iterdir() if entry.name not in (RUN_MARKER, PREVIOUS)]
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
 
 
 def claim_output(out: Path, *, overwrite: bool = False, resume: bool | None = None) -> Claim:
     """Make ``out`` this process's run folder, or raise a one-line SimloopError.
 
     A new or empty folder is claimed as it is. A run folder (``RUN_MARKER`` or an earlier run's
-    files) is emptied first with ``overwrite``, continued with ``resume`` (None: the command
+    files) is replaced with ``overwrite`` (see Claim), continued with ``resume`` (None: the command
     cannot resume) and refused otherwise; a folder with other files in it is always refused, and
     so is a run folder that another live process holds.
     """
@@ -67,7 +97,7 @@ def claim_output(out: Path, *, overwrite: bool = False, resume: bool | None = No
         raise SimloopError(f"--out {shown(out)}: exists and is not a folder")
     created = next((p for p in reversed((out, *out.parents)) if not p.exists()), None)
     out.mkdir(parents=True, exist_ok=True)
-    entries = [entry for entry in out.iterdir() if entry.name != RUN_MARKER]
+    entries = _entries(out) + [out / PREVIOUS] * (out / PREVIOUS).exists()
     is_run = (out / RUN_MARKER).exists() or any((out / n).exists() for n in EARLIER_RUN_FILES)
     if entries and not is_run:
         raise SimloopError(
@@ -94,11 +124,14 @@ def claim_output(out: Path, *, overwrite: bool = False, resume: bool | None = No
                 + (", --resume to continue it," if resume is not None else "")
                 + " or choose another folder"
             )
-        for entry in entries:
-            if entry.is_dir() and not entry.is_symlink():
-                shutil.rmtree(entry)
-            else:
-                entry.unlink()
+        previous = out / PREVIOUS
+        if previous.exists():  # a killed overwrite: the earlier complete run is still kept
+            for entry in _entries(out):
+                _remove(entry)
+        else:
+            previous.mkdir()
+            for entry in entries:
+                os.rename(entry, previous / entry.name)
     os.ftruncate(descriptor, 0)
     os.pwrite(descriptor, f"{os.getpid()}\n".encode("ascii"), 0)
-    return Claim(out, descriptor, created)
+    return Claim(out, descriptor, created, kept=bool(entries) and overwrite and not resume)

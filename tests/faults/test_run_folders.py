@@ -101,15 +101,34 @@ def test_a_run_folder_another_process_writes_is_refused_until_it_ends(tmp_path):
     assert (out / RUN_MARKER).read_text() != f"{other.pid}\n"
 
 
-def test_a_job_that_fails_before_writing_leaves_no_folder(tmp_path):
+def bad_interaction_train(tmp_path) -> tuple[list[str], object]:
+    """``train`` arguments over an INTERACTION recording whose line 51 has x = oops (an error
+    only found once the job has claimed its folder), and that file."""
     root = tmp_path / "interaction"
     write_v10(root, FT, n_recordings=1, spec=FixtureSpec(track_frames=300))
     tracks = root / "recorded_trackfiles" / FT / "vehicle_tracks_000.csv"
     header, row = read_lines(tracks)[0].split(","), read_lines(tracks)[50].split(",")
     row[header.index("x")] = "oops"
     rewrite_line(tracks, 51, ",".join(row))
+    return ["train", "--stream", f"interaction:{FT}", "--interaction-root", str(root)], tracks
+
+
+def test_a_job_that_fails_before_writing_leaves_no_folder(tmp_path):
+    args, tracks = bad_interaction_train(tmp_path)
     out = tmp_path / "new" / "run"
-    args = ["train", "--stream", f"interaction:{FT}", "--interaction-root", str(root)]
     line = one_error_line(run_simloop([*args, "--out", str(out), "--quiet"], tmp_path / "c"))
     assert line == f"simloop: error: {tracks}:51: column 'x' value 'oops' is not a number"
     assert not (tmp_path / "new").exists()
+
+
+def test_an_overwrite_that_fails_puts_the_earlier_run_back(earlier_run, tmp_path):
+    run, cache = earlier_run
+    copy = tmp_path / "run"
+    copy.mkdir()
+    for name, data in snapshot(run).items():
+        (copy / name).write_bytes(data)
+    args, _ = bad_interaction_train(tmp_path)
+    done = run_simloop([*args, "--out", str(copy), "--overwrite", "--quiet"], cache)
+    assert "column 'x' value 'oops' is not a number" in one_error_line(done)
+    assert snapshot(copy) == snapshot(run)
+    assert sorted(p.name for p in copy.iterdir()) == sorted([*snapshot(run), RUN_MARKER])
