@@ -31,11 +31,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import psutil
 
 from scenarios.windows import WindowConfig, make_samples
 from simloop.errors import INTERRUPTED
-from tests.command import command_env, simloop_command
+from tests.command import command_env, simloop_command, start_simloop, sumo_workers
 from tests.scenarios.interaction_fixtures import FixtureSpec, read_lines, rewrite_line, write_v10
 from tests.scenarios.synthetic import lane_traffic
 
@@ -391,29 +390,11 @@ def cases() -> list[Case]:
     return found
 
 
-def _sumo_workers(pid: int) -> list[psutil.Process]:
-    workers = []
-    for process in psutil.Process(pid).children(recursive=True):
-        try:
-            if "forkserver" in " ".join(process.parent().cmdline()):
-                workers.append(process)
-        except (psutil.NoSuchProcess, AttributeError):
-            continue
-    return workers
-
-
 def run_case(case: Case, folder: Path) -> dict:
     """Run one case in ``folder``; its outcome and what the command printed."""
     trial = case.setup(folder)
     started = time.monotonic()
-    process = subprocess.Popen(
-        [*simloop_command(), *trial.argv],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=command_env(trial.cache),
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
-    )
+    process = start_simloop(trial.argv, trial.cache)
     hung = False
     try:
         if trial.interrupt or trial.stop_worker:
@@ -426,7 +407,7 @@ def run_case(case: Case, folder: Path) -> dict:
                 time.sleep(max(0.0, since + delay - time.monotonic()))
                 process.send_signal(signal.SIGINT)
             while trial.stop_worker and process.poll() is None:
-                workers = _sumo_workers(process.pid)
+                workers = sumo_workers(process.pid)
                 if workers:
                     workers[0].send_signal(signal.SIGSTOP)
                     break

@@ -1,9 +1,12 @@
 """The real ``simloop`` command, for tests that run it as a user does (a subprocess)."""
 
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
+
+import psutil
 
 
 def simloop_command() -> list[str]:
@@ -27,3 +30,28 @@ def run_simloop(args: list[str], cache: Path, timeout: float = 600) -> subproces
         timeout=timeout,
         check=False,
     )
+
+
+def start_simloop(args: list[str], cache: Path, **popen: object) -> subprocess.Popen:
+    """``simloop ARGS`` started, not awaited (stdout and stderr as ``popen`` says, default
+    discarded and captured), with SIGINT at its default as at a terminal: a background job
+    (CI) ignores SIGINT, and its children inherit that."""
+    options = {"stdout": subprocess.DEVNULL, "stderr": subprocess.PIPE, "text": True} | popen
+    return subprocess.Popen(
+        [*simloop_command(), *args],
+        env=command_env(cache),
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        **options,
+    )
+
+
+def sumo_workers(pid: int) -> list[psutil.Process]:
+    """The SUMO worker processes below process ``pid``: the forkserver's children."""
+    workers = []
+    for process in psutil.Process(pid).children(recursive=True):
+        try:
+            if "forkserver" in " ".join(process.parent().cmdline()):
+                workers.append(process)
+        except (psutil.NoSuchProcess, AttributeError):
+            continue
+    return workers

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from simloop.errors import INTERRUPTED, SHOWN_CHARACTERS, shown
-from tests.command import command_env, run_simloop, simloop_command
+from tests.command import run_simloop, start_simloop
 
 GENERATE = ["generate", "highway:merge", "--samples", "20", "--no-cache", "--quiet"]
 
@@ -93,15 +93,7 @@ def test_a_stream_file_that_is_a_folder_or_not_text_is_named(tmp_path):
 def test_ctrl_c_during_start_up_or_work_exits_130_with_one_line(tmp_path, delay):
     """0.3 s is inside ``import torch``; 8 s is inside the simulation."""
     args = ["generate", "highway:merge", "--samples", "100000", "--no-cache", "--quiet"]
-    process = subprocess.Popen(
-        [*simloop_command(), *args, "--out", str(tmp_path / "w.npz")],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=command_env(tmp_path / "cache"),
-        # As at a terminal: a background job (CI) ignores SIGINT, and its children inherit that.
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
-    )
+    process = start_simloop([*args, "--out", str(tmp_path / "w.npz")], tmp_path / "cache")
     try:
         time.sleep(delay)
         process.send_signal(signal.SIGINT)
@@ -140,14 +132,7 @@ def test_ctrl_c_during_a_run_once_or_twice_leaves_complete_results(tmp_path, sec
     does not cut them short: metrics, report and a recording that passes ``rrd verify``."""
     out = tmp_path / "run"
     args = ["run", "--stream", "highway:merge", "--seconds-per-scenario", "600", "--quiet"]
-    process = subprocess.Popen(
-        [*simloop_command(), *args, "--out", str(out)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=command_env(tmp_path / "cache"),
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
-    )
+    process = start_simloop([*args, "--out", str(out)], tmp_path / "cache")
     try:
         deadline = time.monotonic() + 300
         while not (out / "recording.rrd").exists() or (out / "recording.rrd").stat().st_size < 1e5:

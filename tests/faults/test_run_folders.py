@@ -40,6 +40,14 @@ def earlier_run(tmp_path_factory):
     return root / "run", root / "cache"
 
 
+def copied(run, copy):
+    """A copy of the run folder ``run`` at ``copy`` (its files, not its lock)."""
+    copy.mkdir()
+    for name, data in snapshot(run).items():
+        (copy / name).write_bytes(data)
+    return copy
+
+
 def snapshot(folder) -> dict:
     return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.name != RUN_MARKER}
 
@@ -56,10 +64,7 @@ def test_an_earlier_run_is_refused_and_left_as_it_was(earlier_run, tmp_path, com
 
 def test_overwrite_replaces_the_earlier_run_entirely(earlier_run, tmp_path):
     run, cache = earlier_run
-    copy = tmp_path / "run"
-    copy.mkdir()
-    for name, data in snapshot(run).items():
-        (copy / name).write_bytes(data)
+    copy = copied(run, tmp_path / "run")
     (copy / RUN_MARKER).touch()
     (copy / "stale_plot.png").write_bytes(b"from an earlier run")
     done = run_simloop([*TRAIN, "--out", str(copy), "--overwrite"], cache)
@@ -123,10 +128,7 @@ def test_a_job_that_fails_before_writing_leaves_no_folder(tmp_path):
 
 def test_an_overwrite_that_fails_puts_the_earlier_run_back(earlier_run, tmp_path):
     run, cache = earlier_run
-    copy = tmp_path / "run"
-    copy.mkdir()
-    for name, data in snapshot(run).items():
-        (copy / name).write_bytes(data)
+    copy = copied(run, tmp_path / "run")
     args, _ = bad_interaction_train(tmp_path)
     done = run_simloop([*args, "--out", str(copy), "--overwrite", "--quiet"], cache)
     assert "column 'x' value 'oops' is not a number" in one_error_line(done)

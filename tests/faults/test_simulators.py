@@ -3,40 +3,23 @@ killed after --sim-timeout, restarted and counted; the run goes on and ends norm
 
 import json
 import signal
-import subprocess
 import time
 
 import psutil
 
-from tests.command import command_env, simloop_command
-
-
-def sumo_workers(command: psutil.Process) -> list[psutil.Process]:
-    """The SUMO worker processes below ``command``: the forkserver's children."""
-    workers = []
-    for process in command.children(recursive=True):
-        try:
-            if "forkserver" in " ".join(process.parent().cmdline()):
-                workers.append(process)
-        except (psutil.NoSuchProcess, AttributeError):
-            continue
-    return workers
+from tests.command import start_simloop, sumo_workers
 
 
 def test_a_stopped_sumo_worker_is_killed_after_the_timeout_restarted_and_counted(tmp_path):
     out = tmp_path / "run"
     args = ["run", "--stream", "sumo:merge", "--seconds-per-scenario", "120"]
     log = tmp_path / "stderr.txt"
-    process = subprocess.Popen(
-        [*simloop_command(), *args, "--sim-timeout", "3", "--out", str(out)],
-        env=command_env(tmp_path / "cache"),
-        stdout=subprocess.DEVNULL,
-        stderr=log.open("w"),
+    process = start_simloop(
+        [*args, "--sim-timeout", "3", "--out", str(out)], tmp_path / "cache", stderr=log.open("w")
     )
     try:
-        command = psutil.Process(process.pid)
         deadline = time.monotonic() + 300
-        while not (workers := sumo_workers(command)):
+        while not (workers := sumo_workers(process.pid)):
             assert process.poll() is None and time.monotonic() < deadline, log.read_text()
             time.sleep(0.05)
         stopped = workers[0]

@@ -146,8 +146,8 @@ def test_same_seed_same_bytes_other_seed_differs():
     assert runs[0] != runs[2]
 
 
-def test_network_cache_is_reused(tmp_path, monkeypatch):
-    monkeypatch.setenv("SIMLOOP_CACHE", str(tmp_path))
+def counted_tools(monkeypatch) -> list[str]:
+    """The names of the SUMO programs networks.py runs from now on, in order."""
     calls = []
     real_run = networks.subprocess.run
 
@@ -156,6 +156,12 @@ def test_network_cache_is_reused(tmp_path, monkeypatch):
         return real_run(command, *args, **kwargs)
 
     monkeypatch.setattr(networks.subprocess, "run", counting_run)
+    return calls
+
+
+def test_network_cache_is_reused(tmp_path, monkeypatch):
+    monkeypatch.setenv("SIMLOOP_CACHE", str(tmp_path))
+    calls = counted_tools(monkeypatch)
     layout = networks.roundabout(20.0, 4, 1, 1, 100.0, 8.0, 13.9, 400.0, arc_points=8)
     first = networks.build_network(layout.network)
     second = networks.build_network(layout.network)
@@ -186,14 +192,7 @@ def test_a_damaged_network_in_the_cache_is_built_again(tmp_path, monkeypatch, da
     net = networks.build_network(layout.network)
     built = unstamped(net)
     damage(net)
-    calls = []
-    real_run = networks.subprocess.run
-
-    def counting_run(command, *args, **kwargs):
-        calls.append(os.path.basename(command[0]))
-        return real_run(command, *args, **kwargs)
-
-    monkeypatch.setattr(networks.subprocess, "run", counting_run)
+    calls = counted_tools(monkeypatch)
     assert networks.build_network(layout.network) == net
     assert calls == ["netconvert"] and unstamped(net) == built
     assert networks.build_network(layout.network) == net and calls == ["netconvert"]
