@@ -13,6 +13,7 @@ import pytest
 from dgsm.divergence import DivergenceConfig
 from dgsm.online import ONLINE_TRAINING, OnlineConfig
 from dgsm.trainer import TrainConfig
+from scenarios.sumo.source import SumoConfig
 from scenarios.windows import WindowConfig
 from simloop import demo
 from simloop.cli import build_parser, main
@@ -40,6 +41,7 @@ DATA = {
     "stride": (WindowConfig, "stride"),
     "max_agents": (WindowConfig, "max_agents"),
     "samples": (WindowConfig, "samples_per_scenario"),
+    "sim_timeout": (SumoConfig, "worker_timeout_s"),
 }
 
 
@@ -94,6 +96,7 @@ ONLINE = _learner(ONLINE_TRAINING) | {
     "rerun_port": (VizConfig, "grpc_port"),
     "rerun_web_port": (VizConfig, "web_port"),
     "rerun_bind": (VizConfig, "bind"),
+    "sim_timeout": (SumoConfig, "worker_timeout_s"),
 }
 HOMES = {
     "scenarios": {},
@@ -130,6 +133,7 @@ NO_HOME = {
     "target",
     "which",
     "out",
+    "overwrite",
     "resume",
     "threads",
     "rerun",
