@@ -8,7 +8,8 @@ from typing import TextIO
 
 
 class ProgressBar:
-    """A one-line bar ``label [####----] done/total rate``, redrawn at most 10 times a second."""
+    """A one-line bar ``label [####----] done/total rate ETA h:mm:ss``, redrawn at most 10 times
+    a second; the time left is the rest at the mean rate so far."""
 
     def __init__(self, label: str, enabled: bool, stream: TextIO | None = None) -> None:
         self.label = label
@@ -29,8 +30,10 @@ class ProgressBar:
         share = done / total if total else 1.0
         filled = int(share * 30)
         rate = done / max(now - self.started, 1e-9)
+        left = f" ETA {_clock((total - done) / rate)}" if 0 < done < total else ""
         self.stream.write(
-            f"\r{self.label} [{'#' * filled}{'-' * (30 - filled)}] {done}/{total} {rate:,.0f}/s"
+            f"\r{self.label} [{'#' * filled}{'-' * (30 - filled)}] {done}/{total} "
+            f"{rate:,.0f}/s{left}\x1b[K"
         )
         self.drawn = True
         if done >= total:
@@ -43,6 +46,12 @@ class ProgressBar:
             self.stream.write("\n")
             self.stream.flush()
             self.drawn = False
+
+
+def _clock(seconds: float) -> str:
+    """``seconds`` as h:mm:ss."""
+    whole = int(round(seconds))
+    return f"{whole // 3600}:{whole // 60 % 60:02d}:{whole % 60:02d}"
 
 
 def progress_factory(quiet: bool, stream: TextIO | None = None):
