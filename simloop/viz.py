@@ -445,6 +445,7 @@ class RerunSink:
         self.url: str | None = None
         self.viewer_url: str | None = None
         self.failures = 0
+        self._release: threading.Thread | None = None
         self.seconds = 0.0
         self._warn = warn or _warn_runtime
         self._stream: rr.RecordingStream | None = None
@@ -530,9 +531,10 @@ class RerunSink:
         self._stream = None
         if stream is not None:
             rr.unregister_shutdown()
-            threading.Thread(
+            self._release = threading.Thread(
                 target=_disconnect_quietly, args=(stream,), name="rerun-release", daemon=True
-            ).start()
+            )
+            self._release.start()
         self._warn(
             f"rerun sink ({self.mode}) off after {type(exc).__name__} in {where}: {exc}; "
             "the run goes on without visualisation"
@@ -689,6 +691,26 @@ class RerunSink:
         else:
             stream.disconnect()
 
+    def check_recording(self) -> None:
+        """After ``close``: a recording without its footer (the disk filled up, or the writer
+        stopped after a fault) is renamed to ``NAME.incomplete`` and warned about, so no
+        half-written ``recording.rrd`` is left behind; ``path`` is then None."""
+        path = self.path
+        if path is None or not self.config.write_footer or not path.exists():
+            return
+        if self._release is not None:  # a disabled sink's stream may still be closing
+            self._release.join(self.config.flush_timeout_s)
+        if _has_footer(path):
+            return
+        incomplete = path.with_name(f"{path.name}.incomplete")
+        os.replace(path, incomplete)
+        self.failures = max(self.failures, 1)
+        self.path = None
+        self._warn(
+            f"rerun sink: {path.name} has no footer (a full disk, or the writer stopped); kept "
+            f"as {incomplete.name}, which rerun may not open"
+        )
+
     def serve_until_interrupted(self) -> None:
         """keep_serving: block with the viewer up until Ctrl-C, then end the server."""
         stream, self._held = self._held, None
@@ -739,6 +761,22 @@ def _disconnect_quietly(stream: rr.RecordingStream) -> None:
     """Disconnect a stream whose sink failed; a second fault changes nothing."""
     with contextlib.suppress(Exception):
         stream.disconnect()
+
+
+RRD_FOOTER_MAGIC = b"RRF2FOOT"
+"""What an .rrd file (rerun 0.41) ends with, before a 4-byte version, once its footer is
+written; a file cut short by a full disk lacks it (``rerun rrd verify``: "Missing RRD
+footer")."""
+
+
+def _has_footer(path: Path) -> bool:
+    """Whether the .rrd file at ``path`` ends in its footer."""
+    with path.open("rb") as file:
+        file.seek(0, os.SEEK_END)
+        if file.tell() < len(RRD_FOOTER_MAGIC) + 4:
+            return False
+        file.seek(-(len(RRD_FOOTER_MAGIC) + 4), os.SEEK_END)
+        return file.read(len(RRD_FOOTER_MAGIC)) == RRD_FOOTER_MAGIC
 
 
 def _warn_runtime(message: str) -> None:

@@ -155,3 +155,14 @@ def test_ctrl_c_during_a_run_once_or_twice_leaves_complete_results(tmp_path, sec
         [str(rerun), "rrd", "verify", str(out / "recording.rrd")], capture_output=True, text=True
     )
     assert verify.returncode == 0, verify.stderr
+
+
+def test_a_disk_that_fills_up_during_a_run_leaves_no_recording_without_its_footer(tmp_path):
+    with tmpfs(tmp_path / "disk", "rw") as disk:
+        out = disk / "run"
+        args = ["run", "--stream", "highway:merge", "--seconds-per-scenario", "30", "--quiet"]
+        done = run_simloop([*args, "--out", str(out)], tmp_path / "cache")
+        assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr
+        assert done.stderr.splitlines()[-1].endswith(": no space left on device")
+        assert "kept as recording.rrd.incomplete" in done.stderr
+        assert not (out / "recording.rrd").exists() and not (out / "metrics.json").exists()
