@@ -8,9 +8,11 @@ last delivered chunk ended, track ids start above every id delivered so far.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
+import sys
 import weakref
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from multiprocessing.connection import Connection
 from multiprocessing.process import BaseProcess
 from typing import Any
@@ -40,6 +42,28 @@ def _stop_worker(process: BaseProcess, conn: Connection) -> None:
     process.join()
 
 
+@contextlib.contextmanager
+def _caller_hidden() -> Iterator[None]:
+    """Start processes without re-importing the caller's script in them.
+
+    multiprocessing's spawn and forkserver import the parent's ``__main__`` module in the new
+    process (the forkserver on its first start) when it names a file or module; a script without
+    an ``if __name__ == "__main__":`` guard would then run again there and start workers of its
+    own, and every worker would die on start-up. The workers need nothing from ``__main__``
+    (their target lives in ``scenarios.sumo.worker``), so for the start the main module names
+    neither.
+    """
+    main = sys.modules["__main__"].__dict__
+    saved = {name: main[name] for name in ("__file__", "__spec__") if name in main}
+    main.pop("__file__", None)
+    main["__spec__"] = None
+    try:
+        yield
+    finally:
+        main.pop("__spec__", None)
+        main.update(saved)
+
+
 class Worker:
     """One worker process running one SUMO simulation, with a chunk always requested ahead."""
 
@@ -51,7 +75,8 @@ class Worker:
         self.process = context.Process(
             target=serve, args=(child_end, request), name="sumo-worker", daemon=True
         )
-        self.process.start()
+        with _caller_hidden():
+            self.process.start()
         child_end.close()
         self._timeout_s = timeout_s
         self._stop = weakref.finalize(self, _stop_worker, self.process, self._conn)

@@ -7,6 +7,8 @@ import gc
 import importlib.util
 import os
 import signal
+import subprocess
+import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -303,3 +305,29 @@ def test_building_grid_demand_writes_nothing_outside_the_cache(tmp_path, monkeyp
     monkeypatch.setenv("SIMLOOP_CACHE", str(tmp_path / "cache"))
     SOURCE.plan("grid", Spec("sumo", "grid", (("size", 3),)).resolve(0), 0, {}, 10)
     assert list(work.iterdir()) == []
+
+
+@pytest.mark.parametrize("start_method", ["forkserver", "spawn"])
+def test_a_script_without_a_main_guard_runs_sumo(tmp_path, start_method):
+    """The workers never re-import the caller's script: a notebook-style script works."""
+    script = tmp_path / "unguarded.py"
+    script.write_text(
+        "from scenarios.spec import parse_spec\n"
+        "from scenarios.stream import build_samples\n"
+        "from scenarios.windows import WindowConfig\n"
+        f"options = {{'sumo.start_method': {start_method!r}}}\n"
+        "config = WindowConfig(samples_per_scenario=20)\n"
+        "samples = build_samples(parse_spec('sumo:merge'), 1, config, options)\n"
+        "print('samples', len(samples))\n"
+    )
+    done = subprocess.run(
+        [sys.executable, str(script)],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        env=os.environ | {"SIMLOOP_CACHE": str(tmp_path / "cache")},
+        timeout=300,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.splitlines() == ["samples 20"]
