@@ -49,10 +49,11 @@ def scratch_root() -> Path:
 def uncached(exc: OSError) -> Path:
     """``scratch_root()``, for what the job builds instead of caching it: the cache could not be
     written because of ``exc``. The first call of a process warns (CacheWarning), naming the
-    cache folder and why."""
+    path in the cache that failed and why."""
     if not _scratch:
         warnings.warn(
-            f"cache {shown(cache_folder())}: {os_reason(exc)}; going on without caching",
+            f"cache {shown(os.fsdecode(exc.filename or cache_folder()))}: {os_reason(exc)}; "
+            f"going on without caching",
             CacheWarning,
             stacklevel=2,
         )

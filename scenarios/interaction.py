@@ -42,7 +42,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.csv as pacsv
 
-from scenarios.errors import ScenarioError
+from scenarios.errors import ScenarioError, shown
 from scenarios.spec import Param, RecordingRun, ScenarioDef, Value, checked_request
 from scenarios.tracks import AGENT_TYPES, FLOAT_COLUMNS, FRAME_SECONDS, INT_COLUMNS, Tracks
 
@@ -576,7 +576,8 @@ class InteractionSource:
         root = Path(text).expanduser()
         if not root.is_dir():
             given = "--interaction-root" if option_text else self.config.root_env
-            raise ScenarioError(f"INTERACTION root {root} (from {given}) does not exist")
+            why = "is a file, not a folder" if root.exists() else "does not exist"
+            raise ScenarioError(f"INTERACTION root {shown(root)} (from {given}) {why}")
         return root
 
     def _found(self, root: Path) -> dict[str, _Found]:

@@ -7,7 +7,6 @@ from pathlib import Path
 
 import pytest
 
-from simloop.errors import shown
 from tests.command import run_simloop
 from tests.faults.test_paths_and_signals import tmpfs
 
@@ -19,9 +18,12 @@ def scratch_folders() -> set[Path]:
 
 
 def assert_warned_and_done(done, cache: Path, reason: str, out: Path) -> None:
+    """Exit 0, the output written, and one warning naming a path in ``cache`` and why."""
     assert done.returncode == 0, done.stderr
-    warning = f"simloop: warning: cache {shown(cache)}: {reason}; going on without caching"
-    assert done.stderr.splitlines() == [warning]
+    (warning,) = done.stderr.splitlines()
+    assert warning.startswith("simloop: warning: cache "), warning
+    path, _, rest = warning.removeprefix("simloop: warning: cache ").rpartition(f": {reason}")
+    assert rest == "; going on without caching" and Path(path).is_relative_to(cache), warning
     assert out.stat().st_size > 0
 
 

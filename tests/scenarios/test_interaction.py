@@ -255,6 +255,9 @@ def test_root_must_be_set_and_exist(tmp_path, monkeypatch):
         SOURCE.scenarios({})
     with pytest.raises(ScenarioError, match="does not exist"):
         SOURCE.scenarios(options(tmp_path / "nowhere"))
+    (tmp_path / "a_file").write_text("not the data set")
+    with pytest.raises(ScenarioError, match="a_file .from --interaction-root. is a file, not a"):
+        SOURCE.scenarios(options(tmp_path / "a_file"))
     monkeypatch.setenv("INTERACTION_ROOT", str(tmp_path / "nowhere"))
     with pytest.raises(ScenarioError, match="from INTERACTION_ROOT"):
         SOURCE.scenarios({})
