@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from scenarios import stream as stream_module
 from scenarios.errors import ScenarioError
 from scenarios.spec import parse_spec
 from scenarios.stream import cached_samples, endless_variants, parse_stream
@@ -138,3 +139,16 @@ def test_simulated_run_is_closed_after_building(fake_source, monkeypatch):
     )
     cached_samples(parse_spec("fake:lanes"), 0, CFG, use_cache=False)
     assert runs and runs[0].closed
+
+
+def test_the_stream_file_example_in_the_docs_parses(tmp_path):
+    """The TOML example of ``scenarios.stream``'s docstring is a valid stream file."""
+    text = stream_module.__doc__.split("TOML file::", 1)[1].split("\n\n")[1]
+    example = tmp_path / "stream.toml"
+    example.write_text("\n".join(line.strip() for line in text.splitlines()))
+    stream = parse_stream(str(example))
+    assert [str(item.spec) for item in stream.items] == [
+        "highway:merge?vehicles_count=20",
+        "sumo:roundabout",
+    ]
+    assert stream.endless == "cycle" and stream.items[0].seed == 3
