@@ -298,3 +298,25 @@ def stream_samples(
         samples, _ = cached_samples(item.spec, item_seed, cfg, options, bar, use_cache, rebuild)
         result.append(samples)
     return result
+
+
+def stream_sample_set(
+    stream: Stream,
+    seed: int,
+    cfg: WindowConfig,
+    options: Mapping[str, str] | None = None,
+    progress: Callable[[str], Progress | None] | None = None,
+    use_cache: bool = True,
+    rebuild: bool = False,
+) -> SampleSet:
+    """The whole stream as one SampleSet (``stream_samples`` concatenated), its ``config``
+    saying how it was made: stream seed, windowing, the stream's specs and each part's own."""
+    parts = stream_samples(stream, seed, cfg, options, progress, use_cache, rebuild)
+    merged = SampleSet.concat(parts)
+    merged.config = {
+        "seed": seed,
+        "windows": cfg.as_dict(),
+        "stream": [str(item.spec) for item in stream.items],
+        "parts": [part.config for part in parts],
+    }
+    return merged

@@ -21,12 +21,10 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
-import importlib.metadata
 import json
 import math
 import os
 import sys
-import tomllib
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -49,13 +47,14 @@ from scenarios.stream import (
     StreamItem,
     endless_variants,
     parse_stream,
+    stream_sample_set,
     stream_samples,
 )
 from scenarios.sumo.source import OPTION_PREFIX as SUMO_OPTION_PREFIX
 from scenarios.sumo.source import SumoConfig
 from scenarios.windows import WindowConfig
 from simloop import demo as demo_spec
-from simloop import report
+from simloop import package_version, report
 from simloop.errors import INTERRUPTED, SimloopError, os_error_line
 from simloop.learn import (
     divergence_between,
@@ -109,19 +108,6 @@ def _default(config, name: str):
 def _config_option(parser, flag: str, config, name: str, help: str, **kwargs) -> None:
     """Add ``flag`` whose default is field ``name`` of ``config`` (see ``_default``)."""
     parser.add_argument(flag, default=_default(config, name), help=help, **kwargs)
-
-
-def _version() -> str:
-    """The installed package's version, else the one in the source tree's pyproject.toml."""
-    try:
-        return importlib.metadata.version("simloop")
-    except importlib.metadata.PackageNotFoundError:
-        pyproject = Path(__file__).resolve().parents[1] / "pyproject.toml"
-        try:
-            with pyproject.open("rb") as file:
-                return tomllib.load(file)["project"]["version"]
-        except (OSError, KeyError, tomllib.TOMLDecodeError):
-            return "unknown"
 
 
 def _port(text: str) -> int:
@@ -485,7 +471,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="simloop",
         description="Simulation-in-the-loop testbed for continual trajectory prediction.",
     )
-    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
     commands = parser.add_subparsers(
         dest="command", required=True, metavar="COMMAND", parser_class=_Parser
     )
@@ -601,16 +587,15 @@ def _resolve_stream(args: argparse.Namespace, text: str) -> Stream:
 
 def _samples_of(args: argparse.Namespace, text: str) -> SampleSet:
     """One SampleSet for the whole stream named on the command line."""
-    stream = _resolve_stream(args, text)
-    parts = _parts_of(args, stream)
-    merged = SampleSet.concat(parts)
-    merged.config = {
-        "seed": args.seed,
-        "windows": _window_config(args).as_dict(),
-        "stream": [str(item.spec) for item in stream.items],
-        "parts": [p.config for p in parts],
-    }
-    return merged
+    return stream_sample_set(
+        _resolve_stream(args, text),
+        args.seed,
+        _window_config(args),
+        _options(args),
+        progress_factory(args.quiet),
+        use_cache=not args.no_cache,
+        rebuild=args.rebuild,
+    )
 
 
 def summarise(samples: SampleSet) -> dict:
