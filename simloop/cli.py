@@ -67,6 +67,9 @@ from simloop.learn import (
 from simloop.loop import LoopConfig, run_online
 from simloop.outfolder import claim_output
 from simloop.progress import progress_factory
+from simloop.runconfig import add_config_options
+from simloop.runconfig import dump as dump_config
+from simloop.runconfig import expand as expand_config
 from simloop.stress import PERTURBATIONS, run_stress
 from simloop.viz import VizConfig, taken_ports, viewer_url
 
@@ -501,6 +504,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--stream", required=True, help="specs, comma-separated, or a .toml")
     _add_data_options(train)
     _add_train_options(train)
+    add_config_options(train)
 
     divergence = commands.add_parser(
         "divergence", help="CKLD matrix and weighted CKLD between a stream's scenarios"
@@ -514,6 +518,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--stream", required=True, help="specs, comma-separated, or a .toml")
     _add_run_options(run)
+    add_config_options(run)
 
     demo = commands.add_parser(
         "demo", help="the embedded demo: D-GSM online through merge, roundabout, intersection"
@@ -534,6 +539,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--strategies", default="vanilla,gsm,dgsm", help="strategies on each perturbation"
     )
     _add_run_options(stress)
+    add_config_options(stress)
     stress.set_defaults(rerun=_default(VizConfig, "mode"), seconds_per_scenario=30.0)
 
     experiment = commands.add_parser("experiment", help="the paper's experiments I, II, III")
@@ -551,6 +557,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_data_options(experiment)
     _add_train_options(experiment, strategy=False, resume=False)
+    add_config_options(experiment)
     return parser
 
 
@@ -1081,8 +1088,20 @@ def _one_line_warning(message, category, filename, lineno, file=None, line=None)
 
 
 def _dispatch(argv: Sequence[str] | None) -> int:
-    """Parse the command line and run its command."""
-    args = build_parser().parse_args(argv)
+    """Parse the command line (with its ``--config`` file) and run its command."""
+    parser = build_parser()
+    try:
+        argv = expand_config(parser, sys.argv[1:] if argv is None else argv)
+    except SimloopError as exc:
+        print(f"simloop: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(os_error_line(exc, {}), file=sys.stderr)
+        return 2
+    args = parser.parse_args(argv)
+    if getattr(args, "dump_config", False):
+        print(dump_config(parser, args))
+        return 0
     handlers = {
         "scenarios": cmd_scenarios,
         "generate": cmd_generate,

@@ -409,8 +409,10 @@ def polyline_strips(lines: Sequence[np.ndarray]) -> pa.ListArray:
 _Method = TypeVar("_Method", bound=Callable[..., None])
 
 
-def _guarded(method: _Method) -> _Method:
-    """Run a sink method only while the sink is live; time it; a rerun or OS fault disables it."""
+def _guarded(method: _Method, name: str | None = None) -> _Method:
+    """Run a sink method only while the sink is live; time it; a rerun or OS fault disables it
+    (the warning names the method, or ``name``)."""
+    where = name or method.__name__
 
     @functools.wraps(method)
     def guarded(self: RerunSink, *args: Any, **kwargs: Any) -> None:
@@ -418,12 +420,12 @@ def _guarded(method: _Method) -> _Method:
             return
         started = time.perf_counter()
         try:
-            with catch_and_log_exceptions(context=f"simloop.viz.{method.__name__}", strict=True):
+            with catch_and_log_exceptions(context=f"simloop.viz.{where}", strict=True):
                 method(self, *args, **kwargs)
         except SimloopError:
             raise
         except Exception as exc:
-            self._disable(method.__name__, exc, self._stream)
+            self._disable(where, exc, self._stream)
         finally:
             self.seconds += time.perf_counter() - started
 
@@ -678,9 +680,15 @@ class RerunSink:
         """Log a text event (e.g. a scenario change) at ``events``."""
         self._at(tick, sim_time).log("events", rr.TextLog(text, level=level))
 
-    @_guarded
     def close(self) -> None:
-        """Flush and close the sink (the .rrd is complete afterwards); later calls are no-ops."""
+        """Flush and close the sink (the .rrd is complete afterwards); later calls are no-ops.
+        A sink a fault disabled gets up to ``flush_timeout_s`` for its stream to finish closing
+        (on its own thread), so a process that exits right after does not tear it down midway."""
+        _guarded(RerunSink._flush_and_disconnect, "close")(self)
+        if self._release is not None:
+            self._release.join(self.config.flush_timeout_s)
+
+    def _flush_and_disconnect(self) -> None:
         stream = self._stream
         assert stream is not None
         self._send_agents()
@@ -698,8 +706,6 @@ class RerunSink:
         path = self.path
         if path is None or not self.config.write_footer or not path.exists():
             return
-        if self._release is not None:  # a disabled sink's stream may still be closing
-            self._release.join(self.config.flush_timeout_s)
         if _has_footer(path):
             return
         incomplete = path.with_name(f"{path.name}.incomplete")

@@ -134,6 +134,8 @@ NO_HOME = {
     "which",
     "out",
     "overwrite",
+    "config",
+    "dump_config",
     "resume",
     "threads",
     "rerun",
