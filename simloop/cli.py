@@ -198,7 +198,12 @@ def _add_data_options(parser: argparse.ArgumentParser) -> None:
             help=help_text,
         )
     parser.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
-    parser.add_argument("--rebuild", action="store_true", help="rebuild cached sample sets")
+    parser.add_argument(
+        "--rebuild",
+        action="store_true",
+        help="rebuild cached sample sets (SUMO networks and demand are checked against their "
+        "manifests on every use)",
+    )
     parser.add_argument(
         "--endless",
         choices=ENDLESS_MODES,

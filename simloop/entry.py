@@ -8,15 +8,22 @@ fallback then trips over with an unrelated error. A second Ctrl-C ends the start
 Once the command has returned, Ctrl-C is ignored while the interpreter shuts down.
 """
 
+import os
 import signal
 import sys
 
 from simloop.errors import INTERRUPTED
 from simloop.interrupts import held_interrupts
 
+QUIET_RUST_LOG = "off"
+"""``RUST_LOG`` unless the user sets it: rerun's own logger prints a multi-line, coloured error
+for each fault its sink meets, which the sink already reports as one ``simloop: warning:``
+line (``RUST_LOG=warn simloop ...`` shows them again)."""
+
 
 def main() -> int:
     """Import and run ``simloop.cli.main`` on the command line."""
+    os.environ.setdefault("RUST_LOG", QUIET_RUST_LOG)
     with held_interrupts(second_exits=True) as pressed:
         from simloop import cli
     if pressed:

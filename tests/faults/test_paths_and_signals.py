@@ -163,6 +163,8 @@ def test_a_disk_that_fills_up_during_a_run_leaves_no_recording_without_its_foote
         args = ["run", "--stream", "highway:merge", "--seconds-per-scenario", "30", "--quiet"]
         done = run_simloop([*args, "--out", str(out)], tmp_path / "cache")
         assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr
-        assert done.stderr.splitlines()[-1].endswith(": no space left on device")
-        assert "kept as recording.rrd.incomplete" in done.stderr
+        sink_off, incomplete, error = done.stderr.splitlines()
+        assert sink_off.startswith("simloop: warning: rerun sink (save) off after ")
+        assert incomplete.startswith("simloop: warning: rerun sink: recording.rrd has no footer")
+        assert error.startswith("simloop: error: output ") and "no space left" in error
         assert not (out / "recording.rrd").exists() and not (out / "metrics.json").exists()
