@@ -35,6 +35,9 @@ from scenarios.tracks import Tracks
 from scenarios.windows import WindowConfig, make_samples, split_counts
 
 ENDLESS_MODES = ("cycle", "random", "drift")
+MAX_ENDLESS_VARIANTS = 10_000
+"""Most variants of an endless stream a command takes at once (``--scenarios``): each is a
+whole scenario to simulate, minutes apiece."""
 Progress = Callable[[int, int], None]
 
 

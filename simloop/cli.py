@@ -43,6 +43,7 @@ from scenarios.samples import SPLITS, SampleSet
 from scenarios.spec import SOURCES, get_source
 from scenarios.stream import (
     ENDLESS_MODES,
+    MAX_ENDLESS_VARIANTS,
     Stream,
     StreamItem,
     endless_variants,
@@ -153,6 +154,14 @@ def _positive_seconds(text: str) -> float:
     return value
 
 
+def _variants(text: str) -> int:
+    """argparse type: variants of an endless stream, 1..MAX_ENDLESS_VARIANTS."""
+    value = _positive_int(text)
+    if value > MAX_ENDLESS_VARIANTS:
+        raise argparse.ArgumentTypeError(f"{text} is above the bound of {MAX_ENDLESS_VARIANTS:,}")
+    return value
+
+
 def _samples(text: str) -> int:
     """argparse type: samples per scenario, 1..WindowConfig.MAX_SAMPLES_PER_SCENARIO."""
     value = _positive_int(text)
@@ -211,10 +220,10 @@ def _add_data_options(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--scenarios",
-        type=_positive_int,
+        type=_variants,
         default=4,
         dest="n_scenarios",
-        help="with --endless: how many variants to take",
+        help=f"with --endless: how many variants to take (at most {MAX_ENDLESS_VARIANTS:,})",
     )
     parser.add_argument(
         "--samples",

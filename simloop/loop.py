@@ -55,6 +55,7 @@ from simloop.metrics import (
     OnlineScore,
     Segment,
 )
+from simloop.progress import clock
 from simloop.viz import AgentsFrame, PredictionsFrame, RerunSink, VizConfig
 
 Log = Callable[[str], None]
@@ -293,10 +294,11 @@ class OnlineLoop:
         self.block = loop.block_ticks
         self._plan: object = None
         self._process = psutil.Process()
+        self._started = time.perf_counter()
 
     def run(self) -> LoopResult:
         """Run until the stream or ``duration`` ends, or Ctrl-C; the learner ends consolidated."""
-        started = time.perf_counter()
+        started = self._started = time.perf_counter()
         try:
             for index, (spec, seed) in enumerate(self.variants):
                 if self._out_of_time():
@@ -311,6 +313,14 @@ class OnlineLoop:
             self.result.interrupted |= bool(pressed)
             self.result.wall_seconds = time.perf_counter() - started
         return self.result
+
+    def _time_left(self) -> str:
+        """With ``duration``: ", about H:MM:SS left" at the simulated-to-wall rate so far."""
+        simulated = self.result.sim_seconds
+        if self.cfg.duration is None or simulated <= 0:
+            return ""
+        rate = simulated / max(time.perf_counter() - self._started, 1e-9)
+        return f", about {clock(max(self.cfg.duration - simulated, 0.0) / rate)} left"
 
     def _out_of_time(self) -> bool:
         return self.cfg.duration is not None and self.result.sim_seconds >= self.cfg.duration
@@ -338,7 +348,7 @@ class OnlineLoop:
         self.sink.log_event(self.tick, self.tick * FRAME_SECONDS, f"scenario {index + 1}: {spec}")
         self.log(
             f"[{index + 1}] {spec} (seed {seed}): {budget:.0f} s, memory "
-            f"{self.learner.memory_per_past() or '-'}"
+            f"{self.learner.memory_per_past() or '-'}{self._time_left()}"
         )
         try:
             self._drive(name, spec, params, seed, ticks, score)

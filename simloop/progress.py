@@ -30,7 +30,7 @@ class ProgressBar:
         share = done / total if total else 1.0
         filled = int(share * 30)
         rate = done / max(now - self.started, 1e-9)
-        left = f" ETA {_clock((total - done) / rate)}" if 0 < done < total else ""
+        left = f" ETA {clock((total - done) / rate)}" if 0 < done < total else ""
         self.stream.write(
             f"\r{self.label} [{'#' * filled}{'-' * (30 - filled)}] {done}/{total} "
             f"{rate:,.0f}/s{left}\x1b[K"
@@ -48,7 +48,7 @@ class ProgressBar:
             self.drawn = False
 
 
-def _clock(seconds: float) -> str:
+def clock(seconds: float) -> str:
     """``seconds`` as h:mm:ss."""
     whole = int(round(seconds))
     return f"{whole // 3600}:{whole // 60 % 60:02d}:{whole % 60:02d}"

@@ -104,6 +104,12 @@ def samples_beyond_the_bound(tmp_path: Path, out: Path) -> tuple[list[str], list
     return argv, ["--samples", "1000000000000 is above the bound of 1,000,000 per scenario"]
 
 
+def variants_beyond_the_bound(tmp_path: Path, out: Path) -> tuple[list[str], list[str]]:
+    """--scenarios above scenarios.stream.MAX_ENDLESS_VARIANTS."""
+    argv = ["generate", "fake:lanes", "--endless", "random", "--scenarios", "10001"]
+    return [*argv, "--out", str(out / "x.npz")], ["--scenarios", "10001 is above the bound"]
+
+
 def bad_sim_timeout(tmp_path: Path, out: Path) -> tuple[list[str], list[str]]:
     """--sim-timeout that is no positive number of seconds."""
     argv = ["run", "--stream", "fake:lanes", "--sim-timeout", "-3", "--out", str(out / "run")]
@@ -133,6 +139,7 @@ def missing_option(tmp_path: Path, out: Path) -> tuple[list[str], list[str]]:
         bad_option_value,
         unknown_option,
         samples_beyond_the_bound,
+        variants_beyond_the_bound,
         bad_sim_timeout,
         train_into_a_folder_of_other_files,
         missing_option,

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import asdict
 from types import SimpleNamespace
 
@@ -858,3 +859,10 @@ def test_run_online_reuses_its_folder_and_hands_warnings_to_the_caller(tmp_path,
     assert warned == ["rerun spawn: no display (DISPLAY/WAYLAND_DISPLAY); saving instead"]
     assert metrics["config"]["stream"] == "" and metrics["segments"] == []
     assert (out / "metrics.json").exists() and (out / "checkpoint.pt").exists()
+
+
+def test_with_a_duration_each_later_scenario_says_how_long_is_left():
+    engine, _ = run_loop(("script:a", "script:b", "script:c"), loop={"duration": 45.0})
+    starts = [line for line in engine.logged if line.startswith("[")]
+    assert len(starts) == 3 and "left" not in starts[0]
+    assert all(re.search(r", about \d+:\d\d:\d\d left$", line) for line in starts[1:])
