@@ -210,8 +210,8 @@ def _add_data_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--rebuild",
         action="store_true",
-        help="rebuild cached sample sets (SUMO networks and demand are checked against their "
-        "manifests on every use)",
+        help="rebuild cached sample sets, SUMO networks and demand (these are also checked "
+        "against their manifests on every use)",
     )
     parser.add_argument(
         "--endless",
@@ -582,6 +582,8 @@ def _options(args: argparse.Namespace) -> dict[str, str]:
     timeout = getattr(args, "sim_timeout", _default(SumoConfig, "worker_timeout_s"))
     if timeout != _default(SumoConfig, "worker_timeout_s"):
         options[f"{SUMO_OPTION_PREFIX}worker_timeout_s"] = repr(timeout)
+    if getattr(args, "rebuild", False):
+        options[f"{SUMO_OPTION_PREFIX}rebuild"] = "1"
     return options
 
 

@@ -125,9 +125,16 @@ def flows_xml(layout: Layout, end_s: float) -> str:
 
 
 def build_demand(
-    net_file: Path, layout: Layout, drivers: Drivers, bodies: Bodies, seed: int, end_s: float
+    net_file: Path,
+    layout: Layout,
+    drivers: Drivers,
+    bodies: Bodies,
+    seed: int,
+    end_s: float,
+    rebuild: bool = False,
 ) -> tuple[Path, Path]:
-    """Paths (vehicle-type additional file, route file) of the cached demand of a layout."""
+    """Paths (vehicle-type additional file, route file) of the cached demand of a layout (drawn
+    again with ``rebuild``)."""
     inputs = {VTYPES_FILE: vehicle_types_xml(drivers, bodies), "net.source": str(net_file)}
     random_flows = layout.random_flows
     if random_flows is None:
@@ -173,6 +180,6 @@ def build_demand(
         )
 
     folder = cached_build(
-        DEMAND_FOLDER, inputs, draw_random_flows if randomtrips_args else lambda _: None
+        DEMAND_FOLDER, inputs, draw_random_flows if randomtrips_args else lambda _: None, rebuild
     )
     return folder / VTYPES_FILE, folder / ROUTES_FILE

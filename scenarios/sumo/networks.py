@@ -86,31 +86,36 @@ def run_tool(command: list[str], where: str) -> None:
         raise ScenarioError(f"{where}: {Path(command[0]).name} failed: {reason}")
 
 
-def cached_build(folder: str, inputs: Mapping[str, str], build: Callable[[Path], None]) -> Path:
+def cached_build(
+    folder: str, inputs: Mapping[str, str], build: Callable[[Path], None], rebuild: bool = False
+) -> Path:
     """The cache folder holding ``inputs`` (file name -> text) and what ``build`` made from them.
 
     The key hashes the inputs and the SUMO version. A missing folder is built in a temporary
     sibling and renamed into place, so readers never see a half-built one; its ``MANIFEST``
     records every file's SHA-256, and a folder whose files no longer match it (truncated,
-    edited, missing, or written before manifests) is moved aside and built again.
+    edited, missing, or written before manifests) is moved aside and built again, and so is an
+    intact one with ``rebuild``.
     """
     digest = hashlib.sha256(sumo_version().encode())
     for name in sorted(inputs):
         digest.update(f"\0{name}\0{inputs[name]}".encode())
     key = digest.hexdigest()[:24]
     target = cache_root() / folder / key
-    if target.is_dir() and _intact(target):
+    if target.is_dir() and _intact(target) and not rebuild:
         return target
     try:
-        return _build_into(target, inputs, build)
+        return _build_into(target, inputs, build, rebuild)
     except OSError as exc:  # an unwritable cache: build where this process may write
-        return _build_into(uncached(exc) / folder / key, inputs, build)
+        return _build_into(uncached(exc) / folder / key, inputs, build, rebuild)
 
 
-def _build_into(target: Path, inputs: Mapping[str, str], build: Callable[[Path], None]) -> Path:
+def _build_into(
+    target: Path, inputs: Mapping[str, str], build: Callable[[Path], None], rebuild: bool
+) -> Path:
     """``target`` built from ``inputs`` (see cached_build), replacing a damaged one."""
     if target.is_dir():
-        if _intact(target):
+        if _intact(target) and not rebuild:
             return target
         broken = _sibling(target, "broken")
         with contextlib.suppress(FileNotFoundError):  # another process moved it first
@@ -283,8 +288,9 @@ def xml_number(value: float) -> str:
     return f"{value + 0.0:.3f}".rstrip("0").rstrip(".")
 
 
-def build_network(network: PlainNetwork) -> Path:
-    """Path of the cached .net.xml for ``network``, running netconvert only on a cache miss."""
+def build_network(network: PlainNetwork, rebuild: bool = False) -> Path:
+    """Path of the cached .net.xml for ``network``, running netconvert only on a cache miss (or
+    with ``rebuild``)."""
 
     def convert(folder: Path) -> None:
         run_tool(
@@ -310,7 +316,7 @@ def build_network(network: PlainNetwork) -> Path:
         )
 
     sumo_binary("netconvert")
-    return cached_build(NETS_FOLDER, network.plain_files(), convert) / NET_FILE
+    return cached_build(NETS_FOLDER, network.plain_files(), convert, rebuild) / NET_FILE
 
 
 def _arc(radius: float, start: float, stop: float, points: int) -> tuple[tuple[float, float], ...]:

@@ -42,6 +42,9 @@ class SumoConfig:
     """Seconds a worker may go without an answer (a chunk) before it counts as hung: it is
     killed, restarted and counted as a fault (``simloop --sim-timeout``)."""
     max_consecutive_faults: int = 3
+    rebuild: bool = False
+    """Build networks and demand again even where their cache entries are intact
+    (``simloop --rebuild``)."""
     start_method: str = "forkserver"
     arc_points: int = 12
     random_flows: int = 40
@@ -335,7 +338,7 @@ class SumoSource:
         config = self.config.with_options(options)
         networks.require_libsumo()
         layout = recipe.layout(values, config)
-        net_file = networks.build_network(layout.network)
+        net_file = networks.build_network(layout.network, config.rebuild)
         vtypes_file, routes_file = build_demand(
             net_file,
             layout,
@@ -343,6 +346,7 @@ class SumoSource:
             config.bodies,
             derive_seed(seed, SUMO_DEMAND, bits=SUMO_SEED_BITS),
             config.demand_end_s,
+            config.rebuild,
         )
         return RunPlan(net_file, vtypes_file, routes_file, seed, chunk_frames, config)
 

@@ -331,3 +331,17 @@ def test_a_script_without_a_main_guard_runs_sumo(tmp_path, start_method):
     )
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.splitlines() == ["samples 20"]
+
+
+def test_rebuild_builds_an_intact_network_again(tmp_path, monkeypatch):
+    monkeypatch.setenv("SIMLOOP_CACHE", str(tmp_path))
+    layout = networks.roundabout(20.0, 4, 1, 1, 100.0, 8.0, 13.9, 400.0, arc_points=8)
+    net = networks.build_network(layout.network)
+    calls = counted_tools(monkeypatch)
+    assert networks.build_network(layout.network) == net and calls == []
+    assert networks.build_network(layout.network, rebuild=True) == net
+    assert calls == ["netconvert"] and [p.name for p in net.parent.parent.iterdir()] == [
+        net.parent.name
+    ]
+    assert SOURCE.config.with_options({"sumo.rebuild": "1"}).rebuild
+    assert not SOURCE.config.with_options({}).rebuild
