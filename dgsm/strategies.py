@@ -7,6 +7,7 @@ gradient is formed from the current batch and the memories (``backward``).
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -196,7 +197,28 @@ STRATEGIES: dict[str, type[Strategy]] = {
 
 
 def make_strategy(name: str) -> Strategy:
-    """The strategy registered as ``name``; DgsmError listing the valid names otherwise."""
+    """The strategy registered as ``name``, or a user's named ``package.module:Class`` (a
+    subclass of Strategy, made with no arguments); DgsmError saying what is wrong otherwise."""
+    if ":" in name:
+        return _user_strategy(name)
     if name not in STRATEGIES:
-        raise DgsmError(f"unknown strategy {name!r}; valid strategies: {', '.join(STRATEGIES)}")
+        raise DgsmError(
+            f"unknown strategy {name!r}; valid strategies: {', '.join(STRATEGIES)}, or "
+            f"package.module:Class"
+        )
     return STRATEGIES[name]()
+
+
+def _user_strategy(name: str) -> Strategy:
+    """The Strategy subclass ``package.module:Class`` names, made with no arguments."""
+    module_name, _, class_name = name.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise DgsmError(f"strategy {name!r}: cannot import {module_name} ({exc})") from None
+    found = getattr(module, class_name, None)
+    if not (isinstance(found, type) and issubclass(found, Strategy)):
+        raise DgsmError(
+            f"strategy {name!r}: {module_name} has no Strategy subclass named {class_name!r}"
+        )
+    return found()

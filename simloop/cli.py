@@ -287,7 +287,8 @@ def _add_learner_options(
         parser.add_argument(
             "--strategy",
             default=_default(learner, "strategy"),
-            help=f"one of {', '.join(STRATEGIES)}",
+            help=f"one of {', '.join(STRATEGIES)}, or a Strategy subclass of yours as "
+            f"package.module:Class",
         )
     _config_option(
         parser,

@@ -236,3 +236,29 @@ def test_experiments_write_their_reports(tmp_path, which, extra):
     report = (out / "report.md").read_text()
     assert "|" in report
     assert list(out.glob("*.png"))
+
+
+def test_a_user_s_strategy_class_trains_through_the_command(tmp_path, capsys):
+    from tests.dgsm.user_strategy import CountingStrategy
+
+    CountingStrategy.batches.clear()
+    name = "tests.dgsm.user_strategy:CountingStrategy"
+    out = tmp_path / "run"
+    assert main(["train", "--stream", STREAM, "--strategy", name, "--out", str(out), *TINY]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["config"]["strategy"] == name and metrics["ade"][2][0] is not None
+    assert len(CountingStrategy.batches) > 0 and max(CountingStrategy.batches) <= 16
+
+
+@pytest.mark.parametrize(
+    "name, message",
+    [
+        ("tests.nosuch:Thing", "cannot import tests.nosuch"),
+        ("tests.dgsm.user_strategy:NotAStrategy", "has no Strategy subclass named 'NotAStrategy'"),
+    ],
+)
+def test_a_bad_strategy_class_is_one_line(tmp_path, capsys, name, message):
+    argv = ["train", "--stream", STREAM, "--strategy", name, "--out", str(tmp_path / "r"), *TINY]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1 and not (tmp_path / "r").exists()
