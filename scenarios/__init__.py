@@ -22,6 +22,7 @@ __all__ = [
     "make_samples",
     "parse_spec",
     "parse_stream",
+    "register_source",
     "stream_sample_set",
     "stream_samples",
 ]
@@ -30,6 +31,7 @@ _HOMES = {
     "SimulatorError": "scenarios.errors",
     "Spec": "scenarios.spec",
     "parse_spec": "scenarios.spec",
+    "register_source": "scenarios.spec",
     "Source": "scenarios.spec",
     "Run": "scenarios.spec",
     "SOURCES": "scenarios.spec",

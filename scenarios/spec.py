@@ -240,6 +240,18 @@ SOURCES: dict[str, str] = {
 """Registry: source name -> module that holds its ``SOURCE`` object."""
 
 
+def register_source(name: str, module: str) -> None:
+    """Make the ``SOURCE`` object of ``module`` (a module name, e.g. ``"mypackage.ring"`` or, in
+    a script, ``__name__``) available as source ``name`` in specs (``name:scenario``)."""
+    if not name.isidentifier():
+        raise ScenarioError(f"source name {quoted(name)}: want letters, digits and _")
+    if name in SOURCES and SOURCES[name] != module:
+        raise ScenarioError(f"source {quoted(name)} is already {SOURCES[name]}")
+    if not hasattr(importlib.import_module(module), "SOURCE"):
+        raise ScenarioError(f"source module {quoted(module)} has no SOURCE object")
+    SOURCES[name] = module
+
+
 def get_source(name: str) -> Source:
     """The source registered as ``name``; ScenarioError listing valid sources otherwise."""
     if name not in SOURCES:

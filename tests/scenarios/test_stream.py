@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from scenarios import spec as spec_module
 from scenarios import stream as stream_module
 from scenarios.errors import ScenarioError
 from scenarios.spec import parse_spec
@@ -152,3 +153,16 @@ def test_the_stream_file_example_in_the_docs_parses(tmp_path):
         "sumo:roundabout",
     ]
     assert stream.endless == "cycle" and stream.items[0].seed == 3
+
+
+def test_a_registered_source_is_usable_in_specs_and_bad_registrations_are_refused(monkeypatch):
+    monkeypatch.setattr(spec_module, "SOURCES", dict(spec_module.SOURCES))
+    spec_module.register_source("mine", "tests.scenarios.fake_source")
+    assert str(parse_spec("mine:lanes?speed=5")) == "mine:lanes?speed=5.0"
+    for name, module, message in [
+        ("my source", "tests.scenarios.fake_source", "want letters, digits and _"),
+        ("sumo", "tests.scenarios.fake_source", "source 'sumo' is already scenarios.sumo"),
+        ("other", "tests.scenarios.synthetic", "has no SOURCE object"),
+    ]:
+        with pytest.raises(ScenarioError, match=message):
+            spec_module.register_source(name, module)

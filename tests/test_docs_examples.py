@@ -1,0 +1,36 @@
+"""The scripts of docs/examples run as a user runs them, and print what the tour says."""
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "docs" / "examples"
+EXPECTED = {
+    "my_source.py": r"^400 samples of circle$",
+    "my_strategy.py": r"highway:roundabout: test ADE \d+\.\d\d m after the last scenario, "
+    r"constant velocity \d+\.\d\d m",
+    "torch_loader.py": r"^epoch 3: last batch ADE \d+\.\d\d m, constant velocity \d+\.\d\d m$",
+}
+
+
+def test_every_example_is_checked():
+    assert sorted(p.name for p in EXAMPLES.glob("*.py")) == sorted(EXPECTED)
+
+
+@pytest.mark.parametrize("name", sorted(EXPECTED))
+def test_an_example_runs_and_prints_what_the_tour_says(tmp_path, name):
+    done = subprocess.run(
+        [sys.executable, str(EXAMPLES / name)],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        env=os.environ | {"SIMLOOP_CACHE": str(tmp_path / "cache"), "SDL_VIDEODRIVER": "dummy"},
+        timeout=600,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert re.search(EXPECTED[name], done.stdout, re.M), done.stdout
