@@ -261,5 +261,6 @@ def test_an_unknown_strategy_name_lists_the_valid_ones():
     with pytest.raises(DgsmError) as error:
         make_strategy("ewc")
     assert str(error.value) == (
-        "unknown strategy 'ewc'; valid strategies: vanilla, joint, replay, agem, gsm, dgsm"
+        "unknown strategy 'ewc'; valid strategies: vanilla, joint, replay, agem, gsm, dgsm, or "
+        "package.module:Class"
     )
