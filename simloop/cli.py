@@ -611,15 +611,7 @@ def _resolve_stream(args: argparse.Namespace, text: str) -> Stream:
 
 def _samples_of(args: argparse.Namespace, text: str) -> SampleSet:
     """One SampleSet for the whole stream named on the command line."""
-    return stream_sample_set(
-        _resolve_stream(args, text),
-        args.seed,
-        _window_config(args),
-        _options(args),
-        progress_factory(args.quiet),
-        use_cache=not args.no_cache,
-        rebuild=args.rebuild,
-    )
+    return _built(stream_sample_set, args, _resolve_stream(args, text))
 
 
 def summarise(samples: SampleSet) -> dict:
@@ -762,7 +754,13 @@ def _stream_parts(args: argparse.Namespace) -> list[SampleSet]:
 
 def _parts_of(args: argparse.Namespace, stream: Stream) -> list[SampleSet]:
     """One SampleSet per item of ``stream``, through the cache unless --no-cache."""
-    return stream_samples(
+    return _built(stream_samples, args, stream)
+
+
+def _built(build, args: argparse.Namespace, stream: Stream):
+    """``build`` (stream_samples or stream_sample_set) of ``stream`` with the command line's
+    seed, windows, source options, progress bars and cache flags."""
+    return build(
         stream,
         args.seed,
         _window_config(args),

@@ -55,3 +55,17 @@ def sumo_workers(pid: int) -> list[psutil.Process]:
         except (psutil.NoSuchProcess, AttributeError):
             continue
     return workers
+
+
+def run_script(script: Path, cache: Path, timeout: float = 300) -> subprocess.CompletedProcess:
+    """``python SCRIPT`` to completion in the script's folder, as a user runs one (the cache at
+    ``cache``, no display), text output captured."""
+    return subprocess.run(
+        [sys.executable, str(script)],
+        capture_output=True,
+        text=True,
+        cwd=script.parent,
+        env=command_env(cache),
+        timeout=timeout,
+        check=False,
+    )

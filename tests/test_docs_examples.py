@@ -1,12 +1,11 @@
 """The scripts of docs/examples run as a user runs them, and print what the tour says."""
 
-import os
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+
+from tests.command import run_script
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "docs" / "examples"
 EXPECTED = {
@@ -23,14 +22,6 @@ def test_every_example_is_checked():
 
 @pytest.mark.parametrize("name", sorted(EXPECTED))
 def test_an_example_runs_and_prints_what_the_tour_says(tmp_path, name):
-    done = subprocess.run(
-        [sys.executable, str(EXAMPLES / name)],
-        capture_output=True,
-        text=True,
-        cwd=tmp_path,
-        env=os.environ | {"SIMLOOP_CACHE": str(tmp_path / "cache"), "SDL_VIDEODRIVER": "dummy"},
-        timeout=600,
-        check=False,
-    )
+    done = run_script(EXAMPLES / name, tmp_path / "cache", timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     assert re.search(EXPECTED[name], done.stdout, re.M), done.stdout

@@ -7,8 +7,6 @@ import gc
 import importlib.util
 import os
 import signal
-import subprocess
-import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -23,6 +21,7 @@ from scenarios.sumo.networks import Edge, Flow, Layout, Node, PlainNetwork
 from scenarios.sumo.source import DRIVER_PARAMS, Recipe
 from scenarios.sumo.worker import import_libsumo, sumo_command
 from scenarios.tracks import COLUMNS, Tracks
+from tests.command import run_script
 
 CHUNK = 40
 
@@ -320,15 +319,7 @@ def test_a_script_without_a_main_guard_runs_sumo(tmp_path, start_method):
         "samples = build_samples(parse_spec('sumo:merge'), 1, config, options)\n"
         "print('samples', len(samples))\n"
     )
-    done = subprocess.run(
-        [sys.executable, str(script)],
-        capture_output=True,
-        text=True,
-        cwd=tmp_path,
-        env=os.environ | {"SIMLOOP_CACHE": str(tmp_path / "cache")},
-        timeout=300,
-        check=False,
-    )
+    done = run_script(script, tmp_path / "cache")
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.splitlines() == ["samples 20"]
 

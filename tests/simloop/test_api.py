@@ -1,9 +1,6 @@
 """The Python API gives what the command gives, from a script or a notebook."""
 
 import json
-import os
-import subprocess
-import sys
 
 import pytest
 
@@ -14,6 +11,7 @@ from scenarios.samples import SampleSet
 from simloop.cli import main
 from simloop.errors import SimloopError
 from simloop.metrics import OnlineMetrics
+from tests.command import run_script
 
 STREAM = "fake:lanes,fake:weave"
 SETTINGS = {"epochs": 1, "batch_size": 16, "memory_cl": 20}
@@ -68,14 +66,6 @@ def test_a_script_without_a_main_guard_generates_sumo_scenarios(tmp_path):
         "samples = simloop.generate('sumo:merge', samples=20, seed=1)\n"
         "print(len(samples), simloop.__version__)\n"
     )
-    done = subprocess.run(
-        [sys.executable, str(script)],
-        capture_output=True,
-        text=True,
-        cwd=tmp_path,
-        env=os.environ | {"SIMLOOP_CACHE": str(tmp_path / "cache")},
-        timeout=300,
-        check=False,
-    )
+    done = run_script(script, tmp_path / "cache")
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.split() == ["20", simloop.__version__]
