@@ -25,3 +25,16 @@ def test_an_example_runs_and_prints_what_the_tour_says(tmp_path, name):
     done = run_script(EXAMPLES / name, tmp_path / "cache", timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     assert re.search(EXPECTED[name], done.stdout, re.M), done.stdout
+
+
+def test_the_tour_s_first_block_runs_as_written(tmp_path):
+    """The API block of docs/tour.md, pasted into a script without a __main__ guard."""
+    tour = (EXAMPLES.parent / "tour.md").read_text()
+    block = tour.split("```python\n", 1)[1].split("```", 1)[0]
+    script = tmp_path / "tour.py"
+    script.write_text(block)
+    done = run_script(script, tmp_path / "cache", timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split("[[", 1)[0].strip() == "400"
+    assert done.stdout.rstrip().endswith("['highway:merge', 'sumo:roundabout']")
+    assert (tmp_path / "runs" / "tour" / "recording.rrd").exists()
