@@ -680,7 +680,6 @@ def run_online(
     finally:
         with held_interrupts() as pressed:  # a second Ctrl-C still gets the results written
             sink.close()
-            sink.check_recording()
             save_learner(out, loop)
             config: OnlineRunConfig = {
                 "loop": asdict(loop_cfg),

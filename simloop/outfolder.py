@@ -15,12 +15,13 @@ from pathlib import Path
 
 from dgsm.trainer import CHECKPOINT
 from simloop.errors import SimloopError, shown
+from simloop.report.common import METRICS_FILE
 
 RUN_MARKER = ".simloop-run"
 """The lock file that makes a folder a simloop run folder."""
 PREVIOUS = ".simloop-previous"
 """Where ``--overwrite`` keeps the earlier run until the new one is complete."""
-EARLIER_RUN_FILES = ("metrics.json", CHECKPOINT)
+EARLIER_RUN_FILES = (METRICS_FILE, CHECKPOINT)
 """Files that mark a run folder written before ``RUN_MARKER`` existed."""
 
 

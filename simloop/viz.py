@@ -681,12 +681,14 @@ class RerunSink:
         self._at(tick, sim_time).log("events", rr.TextLog(text, level=level))
 
     def close(self) -> None:
-        """Flush and close the sink (the .rrd is complete afterwards); later calls are no-ops.
+        """Flush and close the sink (the .rrd is complete afterwards, or renamed
+        ``recording.rrd.incomplete``: see ``_check_recording``); later calls are no-ops.
         A sink a fault disabled gets up to ``flush_timeout_s`` for its stream to finish closing
         (on its own thread), so a process that exits right after does not tear it down midway."""
         _guarded(RerunSink._flush_and_disconnect, "close")(self)
         if self._release is not None:
             self._release.join(self.config.flush_timeout_s)
+        self._check_recording()
 
     def _flush_and_disconnect(self) -> None:
         stream = self._stream
@@ -699,14 +701,14 @@ class RerunSink:
         else:
             stream.disconnect()
 
-    def check_recording(self) -> None:
-        """After ``close``: a recording without its footer (the disk filled up, or the writer
+    def _check_recording(self) -> None:
+        """After closing: a recording without its footer (the disk filled up, or the writer
         stopped after a fault) is renamed to ``NAME.incomplete`` and warned about, so no
         half-written ``recording.rrd`` is left behind; ``path`` is then None."""
         path = self.path
         if path is None or not self.config.write_footer or not path.exists():
             return
-        if _has_footer(path):
+        if self._held is not None or _has_footer(path):  # a held stream writes it later
             return
         incomplete = path.with_name(f"{path.name}.incomplete")
         os.replace(path, incomplete)

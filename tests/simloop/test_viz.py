@@ -230,9 +230,10 @@ def test_a_full_disk_disables_the_sink_once_and_the_run_goes_on(tmp_path):
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout.splitlines()[-1])
     assert report["ticks"] == 400 and report["failures"] == 1
-    (warning,) = report["warnings"]
-    assert "log_tick" in warning
-    assert (tmp_path / "recording.rrd").stat().st_size > 0
+    off, incomplete = report["warnings"]
+    assert "log_tick" in off and "recording.rrd has no footer" in incomplete
+    assert not (tmp_path / "recording.rrd").exists()
+    assert (tmp_path / "recording.rrd.incomplete").stat().st_size > 0
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="display detection by environment")
