@@ -1,11 +1,12 @@
 # make demo: set up .venv and run the main job.  make test: set up .venv and run the tests.
+# make docs: docs/cli.md from the parser.
 # make screenshot: docs/demo.png, the demo's recording in Rerun's web viewer (needs Chromium).
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export SDL_VIDEODRIVER := dummy
 
-.PHONY: demo test screenshot bench mutants pretrained lint clean
+.PHONY: demo test docs screenshot bench mutants pretrained lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -23,6 +24,9 @@ test: $(STAMP)
 runs/demo/recording.rrd: | $(STAMP)
 	@echo "no runs/demo/recording.rrd yet: running the demo first"
 	$(VENV)/bin/simloop demo --out runs/demo --overwrite
+
+docs: $(STAMP)
+	$(PY) -m simloop.clidoc --write
 
 screenshot: $(STAMP) runs/demo/recording.rrd
 	$(PY) -m tests.simloop.browser runs/demo/recording.rrd docs/demo.png

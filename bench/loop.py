@@ -29,7 +29,7 @@ TRAIN = TrainConfig(strategy="dgsm", learning_rate=0.05, clip_norm=1.0)
 def realtime(spec: str, seconds: float, out: Path) -> dict:
     """One online run of ``seconds`` simulated seconds: its metrics of interest."""
     stream = Stream((StreamItem(parse_spec(spec)),))
-    variants = iter(list(zip((i.spec for i in stream.items), stream.seeds(0), strict=True)))
+    variants = stream.variants(0)
     metrics, _ = run_online(
         variants,
         LoopConfig(seconds_per_scenario=seconds),

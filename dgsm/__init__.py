@@ -6,6 +6,8 @@ Its public names load on first use (``dgsm.NAME``), so importing one submodule s
 import importlib
 
 __all__ = [
+    "ConstantVelocityPredictor",
+    "Constraints",
     "ContinualRunner",
     "DgsmError",
     "DivergenceConfig",
@@ -14,12 +16,17 @@ __all__ = [
     "ONLINE_TRAINING",
     "OfflineMetrics",
     "OnlineConfig",
+    "PREDICTORS",
     "Prediction",
+    "Predictor",
+    "PredictorSetup",
     "STRATEGIES",
     "ScenarioData",
     "SocialSTGCNN",
+    "StgcnnPredictor",
     "Strategy",
     "TrainConfig",
+    "make_predictor",
     "make_strategy",
     "measure_divergence",
 ]
@@ -39,6 +46,13 @@ _HOMES = {
     "DivergenceConfig": "dgsm.divergence",
     "measure_divergence": "dgsm.divergence",
     "OnlineConfig": "dgsm.online",
+    "Constraints": "dgsm.predictor",
+    "ConstantVelocityPredictor": "dgsm.predictor",
+    "PREDICTORS": "dgsm.predictor",
+    "Predictor": "dgsm.predictor",
+    "PredictorSetup": "dgsm.predictor",
+    "StgcnnPredictor": "dgsm.predictor",
+    "make_predictor": "dgsm.predictor",
     "ONLINE_TRAINING": "dgsm.online",
 }
 """Each public name and the module that defines it."""

@@ -136,6 +136,20 @@ class Prediction:
     sigma: torch.Tensor
     rho: torch.Tensor
 
+    @classmethod
+    def of_paths(cls, mean: torch.Tensor, scenes: Scenes) -> Prediction:
+        """A point prediction: the paths ``mean`` [S, A, Tf, 2] (absolute m) of ``scenes``'
+        agents as the one sample, with no spread (``sigma`` and ``rho`` zero)."""
+        mean = torch.as_tensor(mean, dtype=torch.float32, device=scenes.device)
+        if mean.shape[:2] != scenes.obs.shape[:2] or mean.ndim != 4 or mean.shape[-1] != 2:
+            raise ValueError(
+                f"Prediction.of_paths: mean of shape {tuple(mean.shape)}, want "
+                f"[{scenes.obs.shape[0]}, {scenes.obs.shape[1]}, Tf, 2]"
+            )
+        mean = torch.where(scenes.mask[:, :, None, None], mean, 0.0)
+        mu = torch.diff(mean, dim=2, prepend=scenes.obs[:, :, -1:])
+        return cls(mean, mean[None], mu, torch.zeros_like(mean), torch.zeros_like(mean[..., 0]))
+
 
 def observed_displacements(scenes: Scenes) -> torch.Tensor:
     """Per-step displacements of the observed positions [S, A, To, 2] (m); step 0 is zero."""

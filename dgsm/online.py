@@ -19,6 +19,7 @@ Differences from the offline runner, on purpose:
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -34,12 +35,20 @@ from dgsm.data import Scenes
 from dgsm.errors import DgsmError
 from dgsm.gem import GemConfig, ProjectionCounters
 from dgsm.memory import MemoryPlan, plan_memory
-from dgsm.metrics import EvalConfig, evaluate
-from dgsm.model import ModelConfig, Prediction, SocialSTGCNN
+from dgsm.metrics import agent_errors, constant_velocity
+from dgsm.model import Prediction
+from dgsm.predictor import (
+    Constraints,
+    Predictor,
+    PredictorSetup,
+    check_predictor_name,
+    checked_predictor,
+    make_predictor,
+)
 from dgsm.repository import ScenarioRepository
 from dgsm.seeds import derived_seed
 from dgsm.strategies import StepContext, concat_scenes, make_strategy
-from dgsm.trainer import TrainConfig, guarded_step, load_model_weights, make_optimizer
+from dgsm.trainer import TrainConfig
 
 
 @dataclass(frozen=True)
@@ -59,7 +68,9 @@ class OnlineConfig:
     reallocate_every: int = 500
     max_agents: int = 16
     """Agents per window at most: the online loop predicts the ego's nearest this many."""
-    eval_samples: int = 5
+    predictor: str = "social-stgcnn"
+    """The predictor (``dgsm.predictor.PREDICTORS``: ``social-stgcnn``, ``cv``) or a user's
+    ``package.module:Class``."""
 
     def __post_init__(self) -> None:
         for name in (
@@ -70,10 +81,10 @@ class OnlineConfig:
             "holdout_windows",
             "reallocate_every",
             "max_agents",
-            "eval_samples",
         ):
             if getattr(self, name) < 1:
                 raise DgsmError(f"online option {name.replace('_', '-')} must be at least 1")
+        check_predictor_name(self.predictor)
 
 
 ONLINE_TRAINING = TrainConfig(
@@ -88,6 +99,14 @@ from the paper's offline ones: a model that starts at constant velocity, and Ada
 per-parameter step sizes move the mean residual within a few hundred steps where SGD (at 0.05
 with the gradient clipped to 1, or 0.5) stayed at constant velocity; ``ProjectedAdam``
 projects Adam's own step, so GEM's guarantee holds for the step taken."""
+
+
+def online_predictor(
+    cfg: TrainConfig, online: OnlineConfig, obs_frames: int, fut_frames: int
+) -> Predictor:
+    """The predictor ``online.predictor`` names, made for windows of these lengths."""
+    setup = PredictorSetup(obs_frames, fut_frames, cfg.seed, cfg.device, cfg)
+    return make_predictor(online.predictor, setup)
 
 
 class _WindowBuffer:
@@ -171,23 +190,17 @@ class OnlineLearner:
         obs_frames: int = 20,
         fut_frames: int = 40,
         log: Callable[[str], None] | None = None,
+        predictor: Predictor | None = None,
     ) -> None:
         self.cfg, self.online = cfg, online
         self.obs_frames, self.fut_frames = obs_frames, fut_frames
         self.log = log or (lambda message: None)
         self.strategy = make_strategy(cfg.strategy)
-        self.model = SocialSTGCNN(
-            ModelConfig(
-                obs_frames=obs_frames,
-                fut_frames=fut_frames,
-                variant=cfg.model,
-            ),
-            seed=derived_seed(cfg.seed, seeds.MODEL_INIT),
-            device=cfg.device,
+        self.predictor = (
+            online_predictor(cfg, online, obs_frames, fut_frames)
+            if predictor is None
+            else checked_predictor(predictor, type(predictor).__name__)
         )
-        if cfg.init_from:
-            load_model_weights(cfg.init_from, self.model)
-        self.optimizer = make_optimizer(cfg, self.model)
         self.repository = ScenarioRepository(cfg.memory, derived_seed(cfg.seed, seeds.REPOSITORY))
         self.div_cfg = cfg.divergence.for_windows(obs_frames, fut_frames)
         self.gem = GemConfig(cfg.margin, cfg.eps, cfg.solver)
@@ -360,14 +373,14 @@ class OnlineLearner:
         past_train = self._past_training_minibatches()
         batch = self.strategy.training_set(batch, past_train)
         ctx = StepContext(memories, self.gem, self.counters, self.generator, len(batch))
-        self.model.train()
-        self.optimizer.zero_grad(set_to_none=True)
-        loss = self.strategy.backward(self.model, batch, ctx)
-        if not guarded_step(self.cfg, self.model, self.optimizer, loss, ctx):
+        loss = self.predictor.update(batch, Constraints(self.strategy, ctx))
+        if loss is None:
+            return None
+        if not math.isfinite(loss):
             self.skipped_steps += 1
             return None
         self.train_steps += 1
-        self.last_loss = float(loss.detach())
+        self.last_loss = float(loss)
         return self.last_loss
 
     def _minibatch(self, memory: Scenes) -> Scenes:
@@ -377,30 +390,37 @@ class OnlineLearner:
 
     @torch.no_grad()
     def predict(self, obs: np.ndarray) -> Prediction:
-        """The model's Gaussian future of every agent of one scene obs [A, To, 2] (metres)."""
+        """The predictor's future of every agent of one scene obs [A, To, 2] (metres)."""
         scenes = Scenes.from_arrays(
             obs[None],
             np.zeros((1, len(obs), self.fut_frames, 2), dtype=np.float32),
             np.ones((1, len(obs)), dtype=bool),
             self.cfg.device,
         )
-        return self.model.predict(scenes, k=0)
+        return self.predictor.predict(scenes)
 
-    def evaluate_holdout(self, seed: int) -> dict[str, dict[str, float]]:
-        """Held-out ADE (m) of the mean prediction (``ade``) and of constant velocity
+    @torch.no_grad()
+    def evaluate_holdout(self) -> dict[str, dict[str, float]]:
+        """Held-out ADE (m) of the predictor's mean paths (``ade``) and of constant velocity
         (``cv_ade``) on every scenario's held-out windows seen so far: figure -> scenario -> m."""
         result: dict[str, dict[str, float]] = {"ade": {}, "cv_ade": {}}
         for name, buffer in self.holdout.items():
             if len(buffer) == 0:
                 continue
             positions, mask = buffer.arrays()
-            scores = evaluate(
-                self.model,
-                _scenes(positions, mask, self.obs_frames, self.cfg.device),
-                EvalConfig(n_samples=self.online.eval_samples, seed=seed),
-            )
-            for key, by_scenario in result.items():
-                by_scenario[name] = round(float(scores[key]), 4)
+            scenes = _scenes(positions, mask, self.obs_frames, self.cfg.device)
+            totals = np.zeros(2)
+            for batch in scenes.minibatches(self.cfg.eval_batch, 0, shuffle=False):
+                paths = (
+                    self.predictor.predict(batch).mean,
+                    constant_velocity(batch.obs, batch.fut_frames),
+                )
+                for i, path in enumerate(paths):
+                    ade, _ = agent_errors(path.to(batch.device), batch.fut)
+                    totals[i] += float(ade[batch.mask].sum())
+            agents = int(scenes.mask.sum())
+            for key, total in zip(result, totals, strict=True):
+                result[key][name] = round(total / agents, 4)
         return result
 
     def memory_per_past(self) -> dict[str, int]:
@@ -425,13 +445,12 @@ class OnlineLearner:
         }
 
     def state_dict(self) -> dict:
-        """Model and repository state for a checkpoint."""
-        return {
-            "model": {k: v.detach().cpu() for k, v in self.model.state_dict().items()},
-            "variant": self.model.config.variant,
-            "repository": self.repository.state_dict(),
-            "current": self.current,
-        }
+        """Predictor (when it has a ``state_dict``), repository and scenario for a checkpoint."""
+        state = {"repository": self.repository.state_dict(), "current": self.current}
+        saved = getattr(self.predictor, "state_dict", None)
+        if callable(saved):
+            state |= saved()
+        return state
 
 
 @contextmanager

@@ -34,8 +34,6 @@ RECENT_WINDOWS = 11
 """Which recent training windows an online step keeps."""
 TRAFFIC_RESERVOIR = 12
 """The reservoir of the current scenario's divergence cases online."""
-HOLDOUT_EVALUATION = 13
-"""Sampled paths of one online held-out evaluation."""
 
 
 def derived_seed(seed: int, *path: int, bits: int = 32) -> int:

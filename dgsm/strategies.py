@@ -7,7 +7,6 @@ gradient is formed from the current batch and the memories (``backward``).
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -28,6 +27,7 @@ from dgsm.gem import (
 )
 from dgsm.memory import allocate_memory, equal_memory
 from dgsm.model import SocialSTGCNN
+from dgsm.plugins import named_class
 
 
 def concat_scenes(parts: Sequence[Scenes]) -> Scenes:
@@ -211,14 +211,7 @@ def make_strategy(name: str) -> Strategy:
 
 def _user_strategy(name: str) -> Strategy:
     """The Strategy subclass ``package.module:Class`` names, made with no arguments."""
-    module_name, _, class_name = name.partition(":")
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as exc:
-        raise DgsmError(f"strategy {name!r}: cannot import {module_name} ({exc})") from None
-    found = getattr(module, class_name, None)
-    if not (isinstance(found, type) and issubclass(found, Strategy)):
-        raise DgsmError(
-            f"strategy {name!r}: {module_name} has no Strategy subclass named {class_name!r}"
-        )
+    found = named_class(name, "strategy")
+    if not issubclass(found, Strategy):
+        raise DgsmError(f"strategy {name!r}: {found.__name__} is not a dgsm.strategies.Strategy")
     return found()

@@ -63,6 +63,14 @@ class Stream:
             for i, item in enumerate(self.items)
         ]
 
+    def variants(self, seed: int, endless: str | None = None) -> Iterator[tuple[Spec, int]]:
+        """(spec, seed) of each scenario to drive: the items once, or forever in the endless
+        mode given (else the file's own, ``self.endless``; see ``endless_variants``)."""
+        mode = endless or self.endless
+        if mode:
+            return endless_variants(self, mode, seed)
+        return iter(list(zip((i.spec for i in self.items), self.seeds(seed), strict=True)))
+
 
 def parse_stream(text: str, options: Mapping[str, str] | None = None) -> Stream:
     """A Stream from a comma-separated spec list or a ``.toml`` file path."""

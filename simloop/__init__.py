@@ -5,7 +5,9 @@ The Python API (``simloop.api``; names load on first use, so ``import simloop`` 
 - ``simloop.stream(specs_or_toml)``: a stream of scenarios;
 - ``simloop.generate(stream, samples=..., seed=...)``: its scene windows, a ``SampleSet``;
 - ``simloop.train(stream, strategy=..., **settings)``: ``simloop train``, as ``Results``;
-- ``simloop.run(stream, strategy=..., rerun=..., **settings)``: ``simloop run``, as ``Results``;
+- ``simloop.run(stream, predictor=..., strategy=..., rerun=..., **settings)``: ``simloop run``,
+  as ``Results``; ``predictor`` a name (``"cv"``) or your own ``Predictor`` (``predict`` and
+  ``update``: ``dgsm.predictor``), ``strategy`` a name or ``package.module:Class``;
 - ``simloop.TorchDataset`` and ``simloop.collate``: a SampleSet for a torch ``DataLoader``.
 """
 
@@ -15,6 +17,10 @@ import tomllib
 from pathlib import Path
 
 __all__ = [
+    "Constraints",
+    "Prediction",
+    "Predictor",
+    "PredictorSetup",
     "Results",
     "TorchDataset",
     "__version__",
@@ -33,6 +39,10 @@ _LAZY = {
     "train": "simloop.api",
     "TorchDataset": "simloop.data",
     "collate": "simloop.data",
+    "Constraints": "dgsm.predictor",
+    "Prediction": "dgsm.model",
+    "Predictor": "dgsm.predictor",
+    "PredictorSetup": "dgsm.predictor",
 }
 
 

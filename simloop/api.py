@@ -8,6 +8,7 @@
     samples = simloop.generate(stream, samples=2000, seed=0)       # a SampleSet
     offline = simloop.train(stream, strategy="dgsm", samples=2000)  # simloop.Results
     online = simloop.run(stream, strategy="dgsm", seconds_per_scenario=60)
+    baseline = simloop.run(stream, predictor="cv")                 # constant velocity
     print(offline["ade"], online["online"], online.to_json()[:80])
 
 Each call takes the command's defaults from the same config dataclasses (``WindowConfig``,
@@ -29,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from dgsm.online import ONLINE_TRAINING, OnlineConfig
+from dgsm.predictor import Predictor, PredictorSetup, checked_predictor
 from dgsm.trainer import TrainConfig
 from scenarios.samples import SampleSet
 from scenarios.stream import Stream, parse_stream, stream_sample_set, stream_samples
@@ -124,6 +126,7 @@ def train(
 
 def run(
     stream_or_specs: Stream | str | Path,
+    predictor: str | type | Predictor = OnlineConfig.predictor,
     strategy: str = ONLINE_TRAINING.strategy,
     seed: int = ONLINE_TRAINING.seed,
     rerun: str = "off",
@@ -132,7 +135,9 @@ def run(
     **settings: Any,
 ) -> Results:
     """``simloop run``: drive through the stream's scenarios, predicting and learning online;
-    the results of ``metrics.json``. ``rerun``: a ``VizConfig.mode`` (``"save"`` writes
+    the results of ``metrics.json``. ``predictor``: a name (``"social-stgcnn"``, ``"cv"``,
+    ``"package.module:Class"``), a predictor class (made as ``Class(PredictorSetup)``) or a
+    predictor object (``dgsm.predictor``). ``rerun``: a ``VizConfig.mode`` (``"save"`` writes
     ``out/recording.rrd``). ``settings``: ``LoopConfig``, ``OnlineConfig`` and ``TrainConfig``
     fields (``seconds_per_scenario=60``, ``batch_size=32``, ``model="paper"``)."""
     parsed = _stream_of(stream_or_specs)
@@ -140,12 +145,23 @@ def run(
         settings, LoopConfig, OnlineConfig, TrainConfig
     )
     loop_cfg = LoopConfig(**loop_settings)
-    online_cfg = OnlineConfig(**online_settings)
     train_cfg = replace(ONLINE_TRAINING, strategy=strategy, seed=seed, **train_settings)
-    variants = iter(list(zip((i.spec for i in parsed.items), parsed.seeds(seed), strict=True)))
+    made = None
+    if not isinstance(predictor, str):
+        if isinstance(predictor, type):
+            setup = PredictorSetup(
+                loop_cfg.obs_frames, loop_cfg.fut_frames, seed, train_cfg.device, train_cfg
+            )
+            predictor = predictor(setup)
+        made = checked_predictor(predictor, type(predictor).__name__)
+        predictor = f"{type(made).__module__}:{type(made).__qualname__}"
+    online_cfg = OnlineConfig(predictor=predictor, **online_settings)
+    variants = parsed.variants(seed)
     with _folder(out) as folder:
         viz_cfg = VizConfig(mode=rerun, out_dir=folder, seed=seed)
-        metrics, _ = run_online(variants, loop_cfg, train_cfg, online_cfg, viz_cfg, options)
+        metrics, _ = run_online(
+            variants, loop_cfg, train_cfg, online_cfg, viz_cfg, options, predictor=made
+        )
     return Results(metrics, out)
 
 

@@ -35,6 +35,7 @@ from dgsm.divergence import DivergenceConfig, DivergenceWarning
 from dgsm.errors import DgsmError
 from dgsm.model import MODEL_VARIANTS, ModelConfig, SocialSTGCNN
 from dgsm.online import ONLINE_TRAINING, OnlineConfig
+from dgsm.predictor import PREDICTORS, predictor_class
 from dgsm.strategies import STRATEGIES, make_strategy
 from dgsm.trainer import OPTIMIZERS, TrainConfig, load_model_weights
 from scenarios.cache import cache_folder
@@ -414,6 +415,15 @@ def _add_run_options(parser: argparse.ArgumentParser, out_required: bool = True)
         "seconds_per_scenario",
         "simulated seconds in each scenario",
         type=float,
+    )
+    _config_option(
+        parser,
+        "--predictor",
+        OnlineConfig,
+        "predictor",
+        f"what predicts: {', '.join(PREDICTORS)} (constant velocity, the baseline: it never "
+        f"learns), or a predictor class of yours as package.module:Class",
+        metavar="NAME",
     )
     _add_learner_options(parser, ONLINE_TRAINING, strategy=True)
     for flag, kind, config, name, text in _LOOP_OPTIONS:
@@ -946,7 +956,9 @@ def _online_configs(args: argparse.Namespace) -> tuple[LoopConfig, TrainConfig, 
     )
     train_cfg = _train_config(args, args.strategy, epochs=1)
     _check_init_from(train_cfg, loop_cfg.obs_frames, loop_cfg.fut_frames)
+    predictor_class(args.predictor)  # a user's class that does not import fails here, early
     online_cfg = OnlineConfig(
+        predictor=args.predictor,
         batch_size=args.batch_size,
         warmup_windows=args.warmup_windows,
         reallocate_every=args.reallocate_every,
@@ -963,11 +975,7 @@ def _online_run(args: argparse.Namespace, stream_text: str) -> int:
     """Run the online loop over a stream and write metrics, report and recording."""
     stream = parse_stream(stream_text, _options(args))
     mode = args.endless or stream.endless
-    variants = (
-        endless_variants(stream, mode, args.seed)
-        if mode
-        else iter(list(zip((i.spec for i in stream.items), stream.seeds(args.seed), strict=True)))
-    )
+    variants = stream.variants(args.seed, args.endless)
     if mode and args.duration is None:
         _warn("endless stream without --duration: stop it with Ctrl-C")
     loop_cfg, train_cfg, online_cfg = _online_configs(args)
@@ -1055,7 +1063,10 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    """``simloop demo``: the online loop over the embedded demo stream."""
+    """``simloop demo``: the online loop over the embedded demo stream (its pretrained weights
+    are the Social-STGCNN's: another predictor starts without them)."""
+    if args.predictor != OnlineConfig.predictor and args.init_from == demo_spec.PRETRAINED:
+        args.init_from = None
     if args.init_from == demo_spec.PRETRAINED and not args.quiet:
         print(
             f"starting from {args.init_from}: cv-residual weights pretrained offline on other "

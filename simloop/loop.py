@@ -22,6 +22,7 @@ held-out frames.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import math
 import time
@@ -34,10 +35,9 @@ import numpy as np
 import psutil
 import torch
 
-from dgsm import seeds
 from dgsm.metrics import constant_velocity
-from dgsm.online import OnlineConfig, OnlineLearner
-from dgsm.seeds import derived_seed
+from dgsm.online import OnlineConfig, OnlineLearner, online_predictor
+from dgsm.predictor import Predictor
 from dgsm.trainer import CHECKPOINT, TrainConfig
 from scenarios.cache import write_atomic, write_json
 from scenarios.errors import ScenarioError, SimulatorError
@@ -61,7 +61,7 @@ from simloop.viz import AgentsFrame, PredictionsFrame, RerunSink, VizConfig
 Log = Callable[[str], None]
 
 
-def _ticks(seconds: float) -> int:
+def ticks_of(seconds: float) -> int:
     """Whole ticks in ``seconds`` of simulated time (at least 1)."""
     return max(1, int(round(seconds / FRAME_SECONDS)))
 
@@ -117,7 +117,7 @@ class LoopConfig:
                 f"block_ticks {self.block_ticks}: must be at least {self.min_block} (one window "
                 f"plus min_holdout_windows - 1)"
             )
-        if _ticks(self.seconds_per_scenario) < 2 * self.min_block:
+        if ticks_of(self.seconds_per_scenario) < 2 * self.min_block:
             raise SimloopError(
                 f"--seconds-per-scenario {self.seconds_per_scenario:g}: at least "
                 f"{2 * self.min_block * FRAME_SECONDS:.1f} s are needed to hold out "
@@ -178,7 +178,7 @@ class ScenarioScore:
 
 
 @dataclass
-class _Pending:
+class Pending:
     """A prediction waiting for its future: the agents' ids, slots, mean and CV paths."""
 
     track_ids: np.ndarray
@@ -187,7 +187,7 @@ class _Pending:
     cv: np.ndarray
 
 
-class _History:
+class History:
     """The last ``window`` frames of every agent: a ring of positions, NaN where absent."""
 
     def __init__(self, window: int, slots: int = 256) -> None:
@@ -253,6 +253,138 @@ def _frames(run: Iterator[Tracks], spec: Spec) -> Iterator[tuple[Tracks, np.ndar
             yield chunk, rows
 
 
+def scenario_frames(
+    spec: Spec,
+    params: dict,
+    seed: int,
+    options: dict[str, str],
+    cfg: LoopConfig,
+    count_faults: Callable[[int], None],
+    log: Log,
+) -> Iterator[tuple[Tracks, np.ndarray, bool]]:
+    """Every frame of one scenario as (chunk, row indices, fresh); ``fresh`` marks the first
+    frame of a run or of a recording, whose agents are new ones. A simulator whose run raises
+    is reopened with a derived seed up to ``cfg.max_restarts`` times, then the scenario ends
+    (SimulatorError when it gave no frame at all). Only the simulator's faults are survived:
+    bad data or a source that gives up (SimloopError, ScenarioError) propagate. Every fault,
+    those a source survives inside its run included, goes to ``count_faults``."""
+    source = get_source(spec.source)
+    run_seed, restarts, given = seed, 0, 0
+    while True:
+        run = source.open(spec.name, params, run_seed, options, cfg.chunk_frames)
+        frames = _frames(run, spec)
+        recording: object = _NEW_RUN
+        survived = 0
+        try:
+            while True:
+                try:
+                    chunk, rows = next(frames)
+                except StopIteration:  # a recording that ends ends its scenario
+                    return
+                except (SimloopError, ScenarioError):  # bad data or a source giving up
+                    raise
+                except Exception as exc:  # noqa: BLE001 - a simulator fault of any kind
+                    restarts += 1
+                    count_faults(1)
+                    log(f"    simulator fault ({type(exc).__name__}: {exc}); restart {restarts}")
+                    if restarts <= cfg.max_restarts:
+                        run_seed = derive_seed(run_seed, restarts)
+                        break
+                    if given == 0:
+                        raise SimulatorError(
+                            f"{spec}: the simulator failed {restarts} times in a row and "
+                            f"simulated nothing, last: {type(exc).__name__}: {exc}"
+                        ) from None
+                    log(f"    {spec}: {restarts} faults, moving on to the next scenario")
+                    return
+                if run.faults > survived:
+                    survived = run.faults
+                    cause = getattr(run, "last_fault", None) or "cause not given"
+                    log(f"    simulator fault ({cause}); restarted inside {spec}")
+                fresh = chunk.recording != recording
+                recording = chunk.recording
+                given += 1
+                yield chunk, rows, fresh
+        finally:
+            count_faults(run.faults)
+            run.close()
+
+
+_NEW_RUN = object()
+"""The recording before a run's first frame: no chunk's, so that frame is fresh."""
+
+
+@dataclass
+class Perceived:
+    """One tick's agents as the ego perceives them: every agent of the frame (``ids``, ``xy``
+    [n, 2] m, history ``slots``, the ``ego``'s index), their observed paths [n, To, 2] (NaN
+    before an agent was seen), the complete windows of the traffic ending now [k, T, 2] and
+    ``order``: the agents to predict (within the perception radius, observed over every
+    frame), nearest the ego first, at most ``max_agents``."""
+
+    ids: np.ndarray
+    xy: np.ndarray
+    slots: np.ndarray
+    ego: int
+    observed: np.ndarray
+    traffic: np.ndarray
+    order: np.ndarray
+
+
+def perceive(
+    chunk: Tracks,
+    rows: np.ndarray,
+    history: History,
+    tick: int,
+    ego_id: int | None,
+    cfg: LoopConfig,
+    max_agents: int,
+) -> Perceived:
+    """Record the frame's agents in ``history`` at ``tick`` and perceive them from the ego: the
+    flagged agent, else the last tick's ego while it is there, else the first agent."""
+    ids = chunk.track_id[rows]
+    xy = np.stack([chunk.x[rows], chunk.y[rows]], axis=1)
+    slots = history.write(tick, ids, xy)
+    traffic = history.paths(tick, slots, cfg.window)
+    ego_rows = np.flatnonzero(chunk.ego[rows])
+    if len(ego_rows):
+        ego = int(ego_rows[0])
+    elif ego_id is not None and ego_id in ids:
+        ego = int(np.flatnonzero(ids == ego_id)[0])
+    else:
+        ego = 0
+    within = np.hypot(*(xy - xy[ego]).T) <= cfg.perception_radius
+    observed = history.paths(tick, slots, cfg.obs_frames)
+    candidates = np.flatnonzero(within & np.isfinite(observed).all(axis=(1, 2)))
+    order = candidates[np.argsort(np.hypot(*(xy[candidates] - xy[ego]).T))][:max_agents]
+    return Perceived(
+        ids,
+        xy,
+        slots,
+        ego,
+        observed,
+        traffic[np.isfinite(traffic).all(axis=(1, 2))],
+        order,
+    )
+
+
+def due_futures(
+    pending: deque[tuple[int, Pending]], history: History, tick: int, cfg: LoopConfig
+) -> Iterator[tuple[int, Pending, np.ndarray, np.ndarray]]:
+    """The predictions whose future has just become known at ``tick``, taken off ``pending``:
+    (tick made, prediction, which of its agents were there throughout [m], their windows
+    [m, T, 2]); predictions none of whose agents stayed are dropped."""
+    while pending and pending[0][0] <= tick - cfg.fut_frames:
+        made, item = pending.popleft()
+        if made != tick - cfg.fut_frames:
+            continue
+        window = history.paths(tick, item.slots, cfg.window)
+        same_track = history.track_of[item.slots] == item.track_ids
+        complete = same_track & np.isfinite(window).all(axis=(1, 2))
+        if complete.any():
+            yield made, item, complete, window
+
+
 @dataclass
 class LoopResult:
     """What a run measured; ``as_metrics`` gives metrics.json."""
@@ -280,6 +412,7 @@ class OnlineLoop:
         sink: RerunSink,
         options: dict[str, str] | None = None,
         log: Log | None = None,
+        predictor: Predictor | None = None,
     ) -> None:
         self.variants = variants
         self.cfg = loop
@@ -287,7 +420,9 @@ class OnlineLoop:
         self.sink = sink
         self.options = options or {}
         self.log = log or (lambda message: None)
-        self.learner = OnlineLearner(train, online, loop.obs_frames, loop.fut_frames, self.log)
+        self.learner = OnlineLearner(
+            train, online, loop.obs_frames, loop.fut_frames, self.log, predictor
+        )
         self.result = LoopResult()
         self.tick = 0
         self.segment_start = 0
@@ -333,7 +468,7 @@ class OnlineLoop:
         budget = self.cfg.seconds_per_scenario
         if self.cfg.duration is not None:
             budget = min(budget, self.cfg.duration - self.result.sim_seconds)
-        ticks = _ticks(budget)
+        ticks = ticks_of(budget)
         self.segment_start = self.tick
         self.block = self.cfg.block_length(ticks)
         segment = {
@@ -369,77 +504,36 @@ class OnlineLoop:
     def _drive(
         self, name: str, spec: Spec, params: dict, seed: int, ticks: int, score: ScenarioScore
     ) -> None:
-        """Run ``ticks`` ticks of ``spec``, reopening a simulator whose run raises (a fresh
-        history: the reopened run's agents are new) up to ``max_restarts`` times. Only the
-        simulator's faults are survived: a data error or a source that gives up
-        (ScenarioError), and any error of the learner or the loop, propagate."""
-        history = _History(self.cfg.window)
-        pending: deque[tuple[int, _Pending]] = deque()
+        """Run ``ticks`` ticks of ``spec`` (``scenario_frames``: a fresh history for each run
+        or recording, simulator faults survived and counted)."""
+        history = History(self.cfg.window)
+        pending: deque[tuple[int, Pending]] = deque()
         ego_id: int | None = None
-        done = 0
-        restarts = 0
-        source = get_source(spec.source)
-        run_seed = seed
-        map_logged = False
-        while done < ticks:
-            run = source.open(spec.name, params, run_seed, self.options, self.cfg.chunk_frames)
-            frames = _frames(run, spec)
-            recording = None
-            survived = 0
-            try:
-                while done < ticks:
-                    try:
-                        chunk, rows = next(frames)
-                    except StopIteration:  # a recording that ends ends its scenario
-                        return
-                    except (SimloopError, ScenarioError):  # bad data or a source giving up
-                        raise
-                    except Exception as exc:  # noqa: BLE001 - a simulator fault of any kind
-                        restarts += 1
-                        if self._fault(spec, exc, restarts):
-                            if done == 0:
-                                raise SimulatorError(
-                                    f"{spec}: the simulator failed {restarts} times in a row "
-                                    f"and simulated nothing, last: {type(exc).__name__}: {exc}"
-                                ) from None
-                            return
-                        run_seed = derive_seed(run_seed, restarts)
-                        break
-                    if run.faults > survived:
-                        survived = run.faults
-                        cause = getattr(run, "last_fault", None) or "cause not given"
-                        self.log(f"    simulator fault ({cause}); restarted inside {spec}")
-                    if not map_logged:
-                        sim_time = self.tick * FRAME_SECONDS
-                        self.sink.log_map(self.tick, sim_time, name, list(chunk.map_lines))
-                        map_logged = True
-                    if chunk.recording != recording:
-                        recording = chunk.recording
-                        history, ego_id = _History(self.cfg.window), None
-                        pending.clear()
-                    last = done + 1 >= ticks
-                    ego_id = self._tick(name, chunk, rows, history, pending, ego_id, score, last)
-                    done += 1
-            finally:
-                self.result.simulator_restarts += run.faults
-                run.close()
+        frames = scenario_frames(
+            spec, params, seed, self.options, self.cfg, self._count_faults, self.log
+        )
+        with contextlib.closing(frames):
+            for done, (chunk, rows, fresh) in enumerate(frames):
+                if done == 0:
+                    sim_time = self.tick * FRAME_SECONDS
+                    self.sink.log_map(self.tick, sim_time, name, list(chunk.map_lines))
+                if fresh:
+                    history, ego_id = History(self.cfg.window), None
+                    pending.clear()
+                last = done + 1 >= ticks
+                ego_id = self._tick(name, chunk, rows, history, pending, ego_id, score, last)
+                if last:
+                    return
 
-    def _fault(self, spec: Spec, exc: Exception, restarts: int) -> bool:
-        """Count and log a simulator fault; True once it is more than ``max_restarts`` (the
-        scenario ends there; SimulatorError if it simulated nothing)."""
-        self.result.simulator_restarts += 1
-        self.log(f"    simulator fault ({type(exc).__name__}: {exc}); restart {restarts}")
-        if restarts <= self.cfg.max_restarts:
-            return False
-        self.log(f"    {spec}: {restarts} faults, moving on to the next scenario")
-        return True
+    def _count_faults(self, n: int) -> None:
+        self.result.simulator_restarts += n
 
     def _tick(
         self,
         name: str,
         chunk: Tracks,
         rows: np.ndarray,
-        history: _History,
+        history: History,
         pending: deque,
         ego_id: int | None,
         score: ScenarioScore,
@@ -447,32 +541,16 @@ class OnlineLoop:
     ) -> int | None:
         cfg, tick = self.cfg, self.tick
         sim_time = tick * FRAME_SECONDS
-        ids = chunk.track_id[rows]
-        xy = np.stack([chunk.x[rows], chunk.y[rows]], axis=1)
-        slots = history.write(tick, ids, xy)
-        traffic = history.paths(tick, slots, cfg.window)
-        self.learner.add_traffic(traffic[np.isfinite(traffic).all(axis=(1, 2))])
-        ego_rows = np.flatnonzero(chunk.ego[rows])
-        if len(ego_rows):
-            ego = int(ego_rows[0])
-        elif ego_id is not None and ego_id in ids:
-            ego = int(np.flatnonzero(ids == ego_id)[0])
-        else:
-            ego = 0
-        ego_id = int(ids[ego])
-        within = np.hypot(*(xy - xy[ego]).T) <= cfg.perception_radius
-        observed = history.paths(tick, slots, cfg.obs_frames)
-        predictable = within & np.isfinite(observed).all(axis=(1, 2))
-        candidates = np.flatnonzero(predictable)
+        seen = perceive(chunk, rows, history, tick, ego_id, cfg, self.learner.online.max_agents)
+        self.learner.add_traffic(seen.traffic)
+        ids, order = seen.ids, seen.order
         prediction_frame = None
-        if len(candidates):
-            order = candidates[np.argsort(np.hypot(*(xy[candidates] - xy[ego]).T))]
-            order = order[: self.learner.online.max_agents]
-            obs = observed[order].astype(np.float32)
+        if len(order):
+            obs = seen.observed[order].astype(np.float32)
             predicted = self.learner.predict(obs)
             mean = predicted.mean[0].cpu().numpy()
             cv = constant_velocity(torch.from_numpy(obs[None]), cfg.fut_frames)[0].numpy()
-            pending.append((tick, _Pending(ids[order], slots[order], mean, cv)))
+            pending.append((tick, Pending(ids[order], seen.slots[order], mean, cv)))
             score.predictions += 1
             prediction_frame = PredictionsFrame(
                 ids[order],
@@ -483,13 +561,13 @@ class OnlineLoop:
             )
         agents = AgentsFrame(
             ids,
-            xy,
+            seen.xy,
             chunk.heading[rows],
             chunk.length[rows],
             chunk.width[rows],
-            np.arange(len(ids)) == ego,
+            np.arange(len(ids)) == seen.ego,
         )
-        self.sink.log_tick(tick, sim_time, agents, observed, prediction_frame)
+        self.sink.log_tick(tick, sim_time, agents, seen.observed, prediction_frame)
         self._resolve(pending, history, score)
         if tick % cfg.train_every == 0:
             if self.learner.train_step() is not None:
@@ -505,21 +583,13 @@ class OnlineLoop:
             self._plan_event()
         self.tick += 1
         self.result.sim_seconds = self.tick * FRAME_SECONDS
-        return ego_id
+        return int(ids[seen.ego])
 
-    def _resolve(self, pending: deque, history: _History, score: ScenarioScore) -> None:
+    def _resolve(self, pending: deque, history: History, score: ScenarioScore) -> None:
         """Score the prediction whose future has just become known, and CV on the same agents
         and future; learn from it (or hold it out)."""
         cfg, tick = self.cfg, self.tick
-        while pending and pending[0][0] <= tick - cfg.fut_frames:
-            made, item = pending.popleft()
-            if made != tick - cfg.fut_frames:
-                continue
-            window = history.paths(tick, item.slots, cfg.window)
-            same_track = history.track_of[item.slots] == item.track_ids
-            complete = same_track & np.isfinite(window).all(axis=(1, 2))
-            if not complete.any():
-                continue
+        for made, item, complete, window in due_futures(pending, history, tick, cfg):
             future = window[complete, cfg.obs_frames :]
             paths = np.stack([item.mean[complete], item.cv[complete]])
             errors = np.linalg.norm(paths - future, axis=-1)
@@ -547,9 +617,7 @@ class OnlineLoop:
     def _evaluate(self, name: str) -> None:
         """A point of the forgetting curve: held-out ADE (m) of the model and of CV on every
         scenario seen so far."""
-        scores = self.learner.evaluate_holdout(
-            derived_seed(self.train_cfg.seed, seeds.HOLDOUT_EVALUATION, self.tick)
-        )
+        scores = self.learner.evaluate_holdout()
         point: HoldoutPoint = {
             "tick": self.tick,
             "sim_time": round(self.tick * FRAME_SECONDS, 1),
@@ -668,13 +736,18 @@ def run_online(
     log: Log | None = None,
     label: str = "",
     warn: Log | None = None,
+    predictor: Predictor | None = None,
 ) -> tuple[OnlineMetrics, RerunSink]:
     """Run the loop and, whatever happens (Ctrl-C included), write checkpoint, recording,
-    ``metrics.json`` and ``report.md`` into ``viz_cfg.out_dir``; returns the metrics and sink."""
+    ``metrics.json`` and ``report.md`` into ``viz_cfg.out_dir``; returns the metrics and sink.
+    ``predictor``: an object to predict with instead of ``online_cfg.predictor``'s."""
+    if predictor is None:  # made first: a predictor that cannot be made writes nothing
+        frames = (loop_cfg.obs_frames, loop_cfg.fut_frames)
+        predictor = online_predictor(train_cfg, online_cfg, *frames)
     out = Path(viz_cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     sink = RerunSink(viz_cfg, warn=warn)
-    loop = OnlineLoop(variants, loop_cfg, train_cfg, online_cfg, sink, options, log)
+    loop = OnlineLoop(variants, loop_cfg, train_cfg, online_cfg, sink, options, log, predictor)
     try:
         loop.run()
     finally:

@@ -35,6 +35,7 @@ from matplotlib.figure import Figure
 
 from dgsm.metrics import backward_transfer
 from dgsm.metrics import forgetting as metrics_forgetting
+from dgsm.online import OnlineConfig
 from scenarios.tracks import FRAME_SECONDS
 from simloop.errors import SimloopError
 from simloop.metrics import OnlineMetrics, StressFigures
@@ -137,6 +138,19 @@ class _Holdout:
 def online_strategy(metrics: Mapping) -> str:
     """The run's strategy name (config.train.strategy)."""
     return metrics["config"]["train"]["strategy"]
+
+
+def online_predictor(metrics: Mapping) -> str:
+    """The run's predictor (config.online.predictor; the default one for runs written before
+    it was an option)."""
+    return metrics["config"].get("online", {}).get("predictor", OnlineConfig.predictor)
+
+
+def online_label(metrics: Mapping) -> str:
+    """The run's strategy, and its predictor where that is not the default one."""
+    predictor = online_predictor(metrics)
+    strategy = online_strategy(metrics)
+    return strategy if predictor == OnlineConfig.predictor else f"{strategy}, predictor {predictor}"
 
 
 def online_names(metrics: Mapping) -> list[str]:
@@ -326,7 +340,7 @@ def _finish_timeline(ax, metrics: Mapping, found: Sequence[Span], ylabel: str, t
     ax.set_xlabel("simulated time (s)")
     ax.set_ylabel(ylabel)
     ax.set_ylim(bottom=0.0)
-    ax.set_title(f"{title}: {online_strategy(metrics)}", fontsize=10)
+    ax.set_title(f"{title}: {online_label(metrics)}", fontsize=10)
     ax.legend(fontsize=7, loc="best")
 
 
@@ -456,7 +470,7 @@ def _segment_memory_figure(metrics: Mapping, names: Sequence[str], style: Report
     )
     ax.set_xlabel("segment (current scenario)")
     ax.set_ylabel("memory allocated to the past scenario (samples)")
-    ax.set_title(f"Memory per past scenario: {online_strategy(metrics)}", fontsize=10)
+    ax.set_title(f"Memory per past scenario: {online_label(metrics)}", fontsize=10)
     ax.legend(fontsize=7, title="past scenario", title_fontsize=7)
     return figure
 
@@ -507,6 +521,7 @@ def _online_summary_rows(metrics: Mapping, figures: Mapping, style: ReportStyle)
     faults = metrics["faults"]
     rows = [
         ["strategy", online_strategy(metrics)],
+        ["predictor", online_predictor(metrics)],
         [
             "stream",
             stream_label(
@@ -722,7 +737,7 @@ def write_online_report(metrics: dict, out_dir: Path, style: ReportStyle = DEFAU
     out_dir = Path(out_dir)
     plots = _online_plots(metrics, names, out_dir, style)
     sections = [
-        f"# Online run report: {online_strategy(metrics)}",
+        f"# Online run report: {online_label(metrics)}",
         ONLINE_UNITS_NOTE + " " + ONLINE_FORGETTING_NOTE,
     ]
     if metrics["interrupted"]:
@@ -787,7 +802,7 @@ def online_summary(metrics: dict, style: ReportStyle = DEFAULT_STYLE) -> str:
         "windows, held-out = last evaluation"
     )
     title = (
-        f"{online_strategy(metrics)} online: "
+        f"{online_label(metrics)} online: "
         + (stream_label([s["scenario"] for s in metrics["segments"]]) or "no segment finished")
         + (" (interrupted)" if metrics["interrupted"] else "")
     )

@@ -303,17 +303,17 @@ def test_held_out_windows_never_reach_training_and_are_all_the_holdout_scores(
     assert highest_y(backward_memories[-1][0].fut) < 100
 
     # the held-out windows move at constant velocity: CV's error on them is exactly 0
-    scores = model.evaluate_holdout(seed=0)
+    scores = model.evaluate_holdout()
     assert scores["cv_ade"] == {"a": 0.0, "b": 0.0}
     accelerating = held_out_windows(1, seed=2, accel=0.01)[0]  # CV misses it (below)
     model.add_window(accelerating, two_agents, holdout=False)
-    assert model.evaluate_holdout(seed=0) == scores  # a training window is not scored
+    assert model.evaluate_holdout() == scores  # a training window is not scored
     model.add_window(accelerating, two_agents, holdout=True)
     # x_k = x0 + 0.5 k + 0.01 k^2: CV from frame 19 with velocity x19 - x18 = 0.5 + 0.01 * 37
     # misses future step j by 0.01 ((19 + j)^2 - 19^2 - 37 j) = 0.01 (j^2 + j); over j = 1..40,
     # mean(j^2 + j) = (22140 + 820) / 40 = 574, so 5.74 m for each of its 2 agents; b's held-out
     # buffer now holds 3 * 2 exact agents + 2 of these: (0 * 6 + 5.74 * 2) / 8 = 1.435 m
-    after = model.evaluate_holdout(seed=0)
+    after = model.evaluate_holdout()
     assert after["cv_ade"]["a"] == 0.0
     assert after["cv_ade"]["b"] == pytest.approx(1.435, abs=1e-3)
     assert after["ade"]["a"] == scores["ade"]["a"] and after["ade"]["b"] != scores["ade"]["b"]
@@ -340,12 +340,23 @@ def test_the_held_out_buffer_keeps_a_seeded_uniform_sample_of_holdout_windows():
     assert 10 <= early <= 30 and 10 <= late <= 30  # uniform: about 20 each, not the first 40
 
 
-@pytest.mark.parametrize("name", [f.name for f in dataclasses.fields(OnlineConfig)])
+@pytest.mark.parametrize(
+    "name", [f.name for f in dataclasses.fields(OnlineConfig) if f.type == "int"]
+)
 def test_every_online_count_must_be_at_least_one(name):
     with pytest.raises(DgsmError) as error:
         OnlineConfig(**{name: 0})
     assert str(error.value) == f"online option {name.replace('_', '-')} must be at least 1"
     OnlineConfig(**{name: 1})  # 1 is allowed
+
+
+def test_an_unknown_predictor_is_named_with_the_valid_ones():
+    with pytest.raises(
+        DgsmError,
+        match="unknown predictor 'lstm'; valid predictors: "
+        "social-stgcnn, cv, or package.module:Class",
+    ):
+        OnlineConfig(predictor="lstm")
 
 
 def test_steps_start_at_the_warmup_count_and_are_counted_one_by_one():
@@ -355,11 +366,12 @@ def test_steps_start_at_the_warmup_count_and_are_counted_one_by_one():
     feed(model, windows[:2])
     assert model.train_step() is None and model.train_steps == 0  # 2 < 3 windows
     feed(model, windows[2:3])
-    before = [p.detach().clone() for p in model.model.parameters()]
+    before = [p.detach().clone() for p in model.predictor.model.parameters()]
     loss = model.train_step()
     assert loss is not None and np.isfinite(loss) and model.last_loss == loss
     assert any(
-        (p - b).abs().max() > 0 for p, b in zip(model.model.parameters(), before, strict=True)
+        (p - b).abs().max() > 0
+        for p, b in zip(model.predictor.model.parameters(), before, strict=True)
     )
     model.train_step()
     assert (model.train_steps, model.skipped_steps) == (2, 0)
@@ -378,12 +390,14 @@ def test_a_non_finite_step_is_skipped_counted_and_leaves_the_weights(monkeypatch
     model = learner("vanilla", {"warmup_windows": 2})
     model.begin_scenario("a")
     feed(model, scene_windows(4, 2, 0.0, 0))
-    before = [p.detach().clone() for p in model.model.parameters()]
-    original = type(model.model).loss
-    monkeypatch.setattr(type(model.model), "loss", lambda self, s: original(self, s) * math.nan)
+    before = [p.detach().clone() for p in model.predictor.model.parameters()]
+    original = type(model.predictor.model).loss
+    monkeypatch.setattr(
+        type(model.predictor.model), "loss", lambda self, s: original(self, s) * math.nan
+    )
     assert model.train_step() is None and model.train_step() is None
     assert (model.train_steps, model.skipped_steps) == (0, 2)
-    for p, b in zip(model.model.parameters(), before, strict=True):
+    for p, b in zip(model.predictor.model.parameters(), before, strict=True):
         torch.testing.assert_close(p.detach(), b)
 
 
@@ -391,14 +405,14 @@ def test_a_nan_gradient_with_a_finite_loss_is_skipped_too(monkeypatch):
     model = learner("vanilla", {"warmup_windows": 2})
     model.begin_scenario("a")
     feed(model, scene_windows(4, 2, 0.0, 0))
-    original = type(model.model).loss
+    original = type(model.predictor.model).loss
 
     def poisoned(self, scenes):
         loss = original(self, scenes)
         p = next(self.parameters())
         return loss + torch.sqrt((p - p.detach()).abs().sum())  # adds 0, its gradient is NaN
 
-    monkeypatch.setattr(type(model.model), "loss", poisoned)
+    monkeypatch.setattr(type(model.predictor.model), "loss", poisoned)
     assert model.train_step() is None
     assert (model.train_steps, model.skipped_steps) == (0, 1)
 
@@ -418,7 +432,7 @@ def test_an_empty_held_out_buffer_is_not_scored_and_the_others_still_are():
     model.begin_scenario("b")
     model.add_window(scene_windows(1, 2, 0.0, 0)[0], np.ones(2, bool), holdout=True)
     model.begin_scenario("c")
-    scores = model.evaluate_holdout(seed=0)
+    scores = model.evaluate_holdout()
     assert set(scores["ade"]) == {"b"} and set(scores["cv_ade"]) == {"b"}
 
 
@@ -432,7 +446,7 @@ def test_measured_divergence_and_memory_are_reported_per_past_scenario_by_name(m
     assert model.memory_per_past() == {"a": 9, "b": 3}
     state = model.state_dict()
     assert set(state) == {"model", "variant", "repository", "current"}
-    assert state["current"] == "c" and state["variant"] == model.model.config.variant
+    assert state["current"] == "c" and state["variant"] == model.predictor.model.config.variant
 
 
 def test_joint_keeps_a_seeded_subset_when_a_scenarios_visits_exceed_recent_windows():
@@ -453,15 +467,15 @@ def test_joint_keeps_a_seeded_subset_when_a_scenarios_visits_exceed_recent_windo
 def test_the_learner_starts_from_init_from_weights(tmp_path):
     source = learner("vanilla", {})
     with torch.no_grad():
-        for p in source.model.parameters():
+        for p in source.predictor.model.parameters():
             p.add_(0.5)  # weights no fresh learner starts from
     path = tmp_path / "weights.pt"
-    torch.save({"model": source.model.state_dict(), "variant": "paper"}, path)
+    torch.save({"model": source.predictor.model.state_dict(), "variant": "paper"}, path)
     fresh = learner("vanilla", {})
     started = learner("vanilla", {}, init_from=str(path))
-    state, loaded = source.model.state_dict(), started.model.state_dict()
+    state, loaded = source.predictor.model.state_dict(), started.predictor.model.state_dict()
     assert all(torch.equal(state[k], loaded[k]) for k in state)
-    assert not all(torch.equal(state[k], v) for k, v in fresh.model.state_dict().items())
+    assert not all(torch.equal(state[k], v) for k, v in fresh.predictor.model.state_dict().items())
 
 
 def test_divergence_and_projection_settings_follow_the_learners_config():
@@ -509,7 +523,7 @@ def test_a_constrained_online_step_is_counted(monkeypatch):
 
 
 def test_the_run_seed_sets_the_initial_weights():
-    weights = [learner("vanilla", {}, seed=seed).model.state_dict() for seed in (0, 0, 1)]
+    weights = [learner("vanilla", {}, seed=seed).predictor.model.state_dict() for seed in (0, 0, 1)]
     assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
     assert not all(torch.equal(weights[0][k], weights[2][k]) for k in weights[0])
 
@@ -538,7 +552,7 @@ def test_training_draws_its_batches_from_the_learners_own_seeded_generator():
         torch.manual_seed(global_seed)  # whatever else drew from torch's global generator
         for _ in range(3):
             assert model.train_step() is not None
-        return torch.cat([p.detach().flatten() for p in model.model.parameters()])
+        return torch.cat([p.detach().flatten() for p in model.predictor.model.parameters()])
 
     assert torch.equal(trained(1), trained(2))
 
@@ -548,7 +562,7 @@ def test_held_out_errors_are_reported_to_a_tenth_of_a_millimetre():
     model.begin_scenario("a")
     for window in held_out_windows(3, seed=0, accel=0.01):  # CV misses accelerating agents
         model.add_window(window, np.ones(2, bool), holdout=True)
-    scores = model.evaluate_holdout(seed=0)
+    scores = model.evaluate_holdout()
     values = [scores["ade"]["a"], scores["cv_ade"]["a"]]
     assert all(v > 0 and v == round(v, 4) for v in values)
     assert any(v != round(v, 3) for v in values)

@@ -254,7 +254,8 @@ def test_a_user_s_strategy_class_trains_through_the_command(tmp_path, capsys):
     "name, message",
     [
         ("tests.nosuch:Thing", "cannot import tests.nosuch"),
-        ("tests.dgsm.user_strategy:NotAStrategy", "has no Strategy subclass named 'NotAStrategy'"),
+        ("tests.dgsm.user_strategy:NotAStrategy", "NotAStrategy is not a dgsm.strategies.Strategy"),
+        ("tests.dgsm.user_strategy:Missing", "has no class named 'Missing'"),
     ],
 )
 def test_a_bad_strategy_class_is_one_line(tmp_path, capsys, name, message):

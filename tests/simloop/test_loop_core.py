@@ -27,9 +27,7 @@ import pytest
 import torch
 
 import simloop.loop as loop_module
-from dgsm import seeds
 from dgsm.online import OnlineConfig
-from dgsm.seeds import derived_seed
 from dgsm.trainer import TrainConfig
 from scenarios import spec as spec_module
 from scenarios.errors import ScenarioError, SimulatorError
@@ -170,7 +168,7 @@ SOURCE = ScriptSource()
 class ScriptedLearner:
     """Stands in for OnlineLearner: predicts CV + OFFSET * k sideways, records its inputs."""
 
-    def __init__(self, train, online, obs_frames, fut_frames, log) -> None:
+    def __init__(self, train, online, obs_frames, fut_frames, log, predictor) -> None:
         self.online, self.fut_frames = online, fut_frames
         self.current: str | None = None
         self.events: list[tuple[str, str | None]] = []
@@ -181,7 +179,7 @@ class ScriptedLearner:
         self.counters = SimpleNamespace(projections=0, qp_failures=0)
         self.last_loss = math.nan
         self.train_steps = self.skipped_steps = 0
-        self.evaluations: list[int] = []
+        self.evaluations: list[str] = []
 
     def begin_scenario(self, name: str) -> None:
         self.events.append(("begin", name))
@@ -241,8 +239,8 @@ class ScriptedLearner:
         self.last_loss = 0.5
         return 0.5
 
-    def evaluate_holdout(self, seed: int) -> dict[str, dict[str, float]]:
-        self.evaluations.append(seed)
+    def evaluate_holdout(self) -> dict[str, dict[str, float]]:
+        self.evaluations.append(self.current)
         names = sorted({name for name, _, holdout in self.windows if holdout})
         return {
             "ade": {n: 1.0 + i for i, n in enumerate(names)},
@@ -557,9 +555,7 @@ def test_one_run_of_two_scenarios_by_value():
     # held-out evaluations every 40 ticks and on each scenario's last tick
     curve = result.forgetting_curve
     assert [p["tick"] for p in curve] == [40, 80, 120, 149, 160, 200, 240, 280, 299]
-    assert learner.evaluations == [
-        derived_seed(5, seeds.HOLDOUT_EVALUATION, p["tick"]) for p in curve
-    ]
+    assert learner.evaluations == [p["current"] for p in curve]
     assert curve[3] == {
         "tick": 149,
         "sim_time": 14.9,
