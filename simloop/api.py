@@ -102,9 +102,19 @@ def generate(
     return stream_sample_set(_stream_of(stream_or_specs), seed, cfg, options, use_cache=use_cache)
 
 
+def _class_name(cls: type) -> str:
+    """The ``module:Class`` name a config records for a user's class."""
+    return f"{cls.__module__}:{cls.__qualname__}"
+
+
+def _strategy_name(strategy: str | type) -> str:
+    """A strategy's name: as given, or that of the Strategy subclass given itself."""
+    return strategy if isinstance(strategy, str) else _class_name(strategy)
+
+
 def train(
     stream_or_specs: Stream | str | Path,
-    strategy: str = TrainConfig.strategy,
+    strategy: str | type = TrainConfig.strategy,
     samples: int = WindowConfig.samples_per_scenario,
     seed: int = TrainConfig.seed,
     out: Path | None = None,
@@ -115,7 +125,7 @@ def train(
     results of ``metrics.json``. ``settings``: ``TrainConfig`` and ``WindowConfig`` fields
     (``epochs=3``, ``model="cv-residual"``, ``stride=5``)."""
     train_settings, window_settings = _split(settings, TrainConfig, WindowConfig)
-    cfg = TrainConfig(strategy=strategy, seed=seed, **train_settings)
+    cfg = TrainConfig(strategy=_strategy_name(strategy), seed=seed, **train_settings)
     window = WindowConfig(samples_per_scenario=samples, **window_settings)
     parts = stream_samples(_stream_of(stream_or_specs), seed, window, options)
     scenarios = learner_stream(parts, cfg.device)
@@ -127,7 +137,7 @@ def train(
 def run(
     stream_or_specs: Stream | str | Path,
     predictor: str | type | Predictor = OnlineConfig.predictor,
-    strategy: str = ONLINE_TRAINING.strategy,
+    strategy: str | type = ONLINE_TRAINING.strategy,
     seed: int = ONLINE_TRAINING.seed,
     rerun: str = "off",
     out: Path | None = None,
@@ -145,7 +155,9 @@ def run(
         settings, LoopConfig, OnlineConfig, TrainConfig
     )
     loop_cfg = LoopConfig(**loop_settings)
-    train_cfg = replace(ONLINE_TRAINING, strategy=strategy, seed=seed, **train_settings)
+    train_cfg = replace(
+        ONLINE_TRAINING, strategy=_strategy_name(strategy), seed=seed, **train_settings
+    )
     made = None
     if not isinstance(predictor, str):
         if isinstance(predictor, type):
@@ -154,7 +166,7 @@ def run(
             )
             predictor = predictor(setup)
         made = checked_predictor(predictor, type(predictor).__name__)
-        predictor = f"{type(made).__module__}:{type(made).__qualname__}"
+        predictor = _class_name(type(made))
     online_cfg = OnlineConfig(predictor=predictor, **online_settings)
     variants = parsed.variants(seed)
     with _folder(out) as folder:

@@ -69,3 +69,26 @@ def test_a_script_without_a_main_guard_generates_sumo_scenarios(tmp_path):
     done = run_script(script, tmp_path / "cache")
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.split() == ["20", simloop.__version__]
+
+
+def test_run_takes_a_predictor_class_an_object_and_a_strategy_class():
+    from tests.dgsm.user_predictor import DriftPredictor
+    from tests.dgsm.user_strategy import CountingStrategy
+
+    settings = {"seconds_per_scenario": 20, "warmup_windows": 2}
+    CountingStrategy.batches.clear()
+    by_class = simloop.run(
+        "fake:lanes", predictor=DriftPredictor, strategy=CountingStrategy, **settings
+    )
+    assert by_class["config"]["online"]["predictor"] == "tests.dgsm.user_predictor:DriftPredictor"
+    assert by_class["config"]["train"]["strategy"] == "tests.dgsm.user_strategy:CountingStrategy"
+    steps = by_class["online"]["fake:lanes"]["train_steps"]
+    assert steps > 0 and len(CountingStrategy.batches) == steps
+    made = simloop.PredictorSetup(20, 40, 0, "cpu", simloop.api.ONLINE_TRAINING)
+    by_object = simloop.run("fake:lanes", predictor=DriftPredictor(made), **settings)
+    assert (
+        by_object["online"]
+        == simloop.run("fake:lanes", predictor=DriftPredictor, **settings)["online"]
+    )
+    cv = simloop.run("fake:lanes", predictor="cv", **settings)["online"]["fake:lanes"]
+    assert cv["ade"] == cv["cv_ade"] and cv["train_steps"] == 0

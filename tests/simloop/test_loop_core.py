@@ -36,13 +36,13 @@ from scenarios.spec import Param, ScenarioDef, parse_spec
 from scenarios.tracks import Tracks
 from simloop.errors import SimloopError
 from simloop.loop import (
+    History,
     LoopConfig,
     OnlineLoop,
     ScenarioScore,
-    _History,
-    _ticks,
     loop_metrics,
     run_online,
+    ticks_of,
 )
 from simloop.viz import VizConfig
 from tests.scenarios.fake_source import car_tracks
@@ -319,7 +319,7 @@ def window_frames(positions: np.ndarray) -> np.ndarray:
 
 
 def test_ticks_round_seconds_to_whole_frames_and_never_give_zero():
-    assert [_ticks(s) for s in (15, 0.26, 0.24, 0.01, 60)] == [150, 3, 2, 1, 600]
+    assert [ticks_of(s) for s in (15, 0.26, 0.24, 0.01, 60)] == [150, 3, 2, 1, 600]
 
 
 def test_block_lengths_follow_the_scenario_length():
@@ -402,7 +402,7 @@ def test_a_scenario_score_reports_means_per_scored_agent_rounded_to_a_tenth_of_a
 
 
 def test_history_keeps_the_last_window_of_each_agent_and_nan_where_it_was_absent():
-    history = _History(window=3, slots=2)
+    history = History(window=3, slots=2)
     a = history.write(0, np.array([0, 9]), np.array([[0.0, 0.0], [5.0, 5.0]]))
     b = history.write(1, np.array([9]), np.array([[6.0, 5.0]]))
     assert a.tolist() == [0, 1] and b.tolist() == [1]
@@ -420,7 +420,7 @@ def test_history_keeps_the_last_window_of_each_agent_and_nan_where_it_was_absent
 
 
 def test_history_grows_when_every_slot_is_in_use():
-    history = _History(window=5, slots=2)
+    history = History(window=5, slots=2)
     ids = np.arange(5)
     slots = history.write(0, ids, np.stack([ids, ids], axis=1).astype(float))
     assert sorted(slots.tolist()) == [0, 1, 2, 3, 4] and len(history.last_seen) == 8
