@@ -264,3 +264,9 @@ class ProjectedAdam(torch.optim.Optimizer):
             for p in params:
                 p.add_(flat[offset : offset + p.numel()].view_as(p), alpha=-group["lr"])
                 offset += p.numel()
+
+
+OPTIMIZERS = {"sgd": torch.optim.SGD, "adam": ProjectedAdam}
+"""The paper trains with SGD, whose step is the projected gradient itself. Adam rescales and
+averages gradients, so its step is projected again (``ProjectedAdam``): both keep GEM's and
+A-GEM's constraints for the step actually taken."""

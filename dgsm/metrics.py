@@ -8,11 +8,15 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 
 from dgsm.data import Scenes
 from dgsm.model import SocialSTGCNN
+
+if TYPE_CHECKING:
+    from dgsm.predictor import Predictor
 
 
 def forgetting(errors: Sequence[float]) -> float | None:
@@ -95,21 +99,24 @@ def constant_velocity(obs: torch.Tensor, fut_frames: int) -> torch.Tensor:
 
 
 def evaluate(
-    model: SocialSTGCNN,
+    model: SocialSTGCNN | Predictor,
     scenes: Scenes,
     config: EvalConfig | None = None,
     device: str | torch.device | None = None,
 ) -> dict[str, float]:
     """ADE/FDE of the mean, minADE/minFDE over K samples and CV-baseline ADE/FDE, in metres.
 
-    Runs on ``device`` (the model is moved there; its own when None), in scene batches of
+    ``model``: a SocialSTGCNN, or a predictor (``dgsm.predictor``): the K samples come from its
+    ``sample`` when it has one, else they are its ``predict``'s own. Runs on ``device`` (a
+    module is moved there; the model's own, else the scenes', when None), in scene batches of
     ``config.batch_size``, with one generator seeded by ``config.seed``: the same seed gives
     the same figures.
     """
     config = config or EvalConfig()
     if device is not None:
         model = model.to(device)
-    device = model.device
+    device = getattr(model, "device", scenes.device)
+    draw = getattr(model, "sample", None)
     generator = torch.Generator(device=device).manual_seed(config.seed)
     names = ("ade", "fde", "min_ade", "min_fde", "cv_ade", "cv_fde")
     totals = dict.fromkeys(names, 0.0)
@@ -117,7 +124,9 @@ def evaluate(
     for batch in scenes.to(device).minibatches(config.batch_size, config.seed, shuffle=False):
         mask = batch.focal_mask() if config.focal_only else batch.mask
         weights = mask.to(batch.obs.dtype)
-        prediction = model.predict(batch, config.n_samples, generator=generator)
+        prediction = (
+            draw(batch, config.n_samples, generator) if callable(draw) else model.predict(batch)
+        )
         cv = constant_velocity(batch.obs, batch.fut_frames)
         per_agent = (
             *agent_errors(prediction.mean, batch.fut),

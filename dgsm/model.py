@@ -697,6 +697,10 @@ class SocialSTGCNN(nn.Module):
         return self.scene_losses(scenes).mean()
 
     @torch.no_grad()
+    def sample(self, scenes: Scenes, k: int, generator: torch.Generator) -> Prediction:
+        """``predict`` with ``k`` paths drawn from ``generator`` (the evaluation's call)."""
+        return self.predict(scenes, k, generator=generator)
+
     def predict(
         self,
         scenes: Scenes,

@@ -41,7 +41,7 @@ from dgsm.predictor import (
     Constraints,
     Predictor,
     PredictorSetup,
-    check_predictor_name,
+    StgcnnPredictor,
     checked_predictor,
     make_predictor,
 )
@@ -68,9 +68,6 @@ class OnlineConfig:
     reallocate_every: int = 500
     max_agents: int = 16
     """Agents per window at most: the online loop predicts the ego's nearest this many."""
-    predictor: str = "social-stgcnn"
-    """The predictor (``dgsm.predictor.PREDICTORS``: ``social-stgcnn``, ``cv``) or a user's
-    ``package.module:Class``."""
 
     def __post_init__(self) -> None:
         for name in (
@@ -84,7 +81,6 @@ class OnlineConfig:
         ):
             if getattr(self, name) < 1:
                 raise DgsmError(f"online option {name.replace('_', '-')} must be at least 1")
-        check_predictor_name(self.predictor)
 
 
 ONLINE_TRAINING = TrainConfig(
@@ -101,12 +97,10 @@ with the gradient clipped to 1, or 0.5) stayed at constant velocity; ``Projected
 projects Adam's own step, so GEM's guarantee holds for the step taken."""
 
 
-def online_predictor(
-    cfg: TrainConfig, online: OnlineConfig, obs_frames: int, fut_frames: int
-) -> Predictor:
-    """The predictor ``online.predictor`` names, made for windows of these lengths."""
+def online_predictor(cfg: TrainConfig, obs_frames: int, fut_frames: int) -> Predictor:
+    """The predictor ``cfg.predictor`` names, made for windows of these lengths."""
     setup = PredictorSetup(obs_frames, fut_frames, cfg.seed, cfg.device, cfg)
-    return make_predictor(online.predictor, setup)
+    return make_predictor(cfg.predictor, setup)
 
 
 class _WindowBuffer:
@@ -197,7 +191,7 @@ class OnlineLearner:
         self.log = log or (lambda message: None)
         self.strategy = make_strategy(cfg.strategy)
         self.predictor = (
-            online_predictor(cfg, online, obs_frames, fut_frames)
+            online_predictor(cfg, obs_frames, fut_frames)
             if predictor is None
             else checked_predictor(predictor, type(predictor).__name__)
         )
@@ -445,11 +439,18 @@ class OnlineLearner:
         }
 
     def state_dict(self) -> dict:
-        """Predictor (when it has a ``state_dict``), repository and scenario for a checkpoint."""
-        state = {"repository": self.repository.state_dict(), "current": self.current}
+        """Repository, scenario and predictor name for a checkpoint, the predictor's state as
+        ``model`` when it has one (and the Social-STGCNN's ``variant``)."""
+        state = {
+            "repository": self.repository.state_dict(),
+            "current": self.current,
+            "predictor": self.cfg.predictor,
+        }
         saved = getattr(self.predictor, "state_dict", None)
         if callable(saved):
-            state |= saved()
+            state["model"] = saved()
+        if isinstance(self.predictor, StgcnnPredictor):
+            state["variant"] = self.predictor.model.config.variant
         return state
 
 

@@ -18,26 +18,41 @@ projection for Adam's step: ``optimizer.step(constraints.take_constrain())``).
 
 ``make_predictor`` builds one from a name: ``social-stgcnn`` (the paper's model, the variant
 ``TrainConfig.model`` names), ``cv`` (constant velocity, the baseline: it never learns) or a
-user's ``package.module:Class``, made as ``Class(setup)`` from a ``PredictorSetup``. If the
-predictor has a ``state_dict()`` (torch's convention), checkpoints hold it.
+user's ``package.module:Class``, made as ``Class(setup)`` from a ``PredictorSetup``.
+
+The online loop and the offline runner call nothing else. A predictor may offer more, and the
+shipped Social-STGCNN does; each has a fallback:
+
+- ``state_dict()`` and ``load_state_dict(state)`` (torch's convention): checkpoints hold the
+  state, ``train --resume`` restores it, and the offline runner keeps the epoch of the best
+  validation loss (without them: no state saved, no resume, the last epoch kept);
+- ``validation_loss(scenes) -> float``: the offline runner's criterion for the best epoch
+  (the paper's: the mean negative log-likelihood; without it: the ADE of ``predict``'s mean);
+- ``sample(scenes, k, generator) -> Prediction`` with ``k`` sampled paths: minADE / minFDE
+  over K samples offline (without it: over ``predict``'s own samples).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from pathlib import Path
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import torch
 
 from dgsm import seeds
 from dgsm.data import Scenes
 from dgsm.errors import DgsmError
-from dgsm.metrics import constant_velocity
+from dgsm.gem import OPTIMIZERS, ProjectedAdam
+from dgsm.metrics import agent_errors, constant_velocity
 from dgsm.model import ModelConfig, Prediction, SocialSTGCNN
 from dgsm.plugins import named_class
 from dgsm.seeds import derived_seed
 from dgsm.strategies import StepContext, Strategy
-from dgsm.trainer import TrainConfig, guarded_step, load_model_weights, make_optimizer
+
+if TYPE_CHECKING:
+    from dgsm.trainer import TrainConfig
 
 
 @dataclass
@@ -114,6 +129,31 @@ class StgcnnPredictor:
         """The mean path and marginal Gaussian of every agent (no samples drawn)."""
         return self.model.predict(scenes, k=0)
 
+    @torch.no_grad()
+    def sample(self, scenes: Scenes, k: int, generator: torch.Generator) -> Prediction:
+        """The prediction with ``k`` paths drawn from ``generator``."""
+        return self.model.predict(scenes, k, generator=generator)
+
+    @torch.no_grad()
+    def validation_loss(self, scenes: Scenes, batch_size: int = 512) -> float:
+        """Mean per-scene negative log-likelihood in eval mode (running statistics); inf when
+        it is not finite."""
+        was_training = self.model.training
+        self.model.eval()
+        try:
+            total = sum(
+                float(self.model.scene_losses(batch).sum())
+                for batch in scenes.minibatches(batch_size, 0, shuffle=False)
+            )
+        finally:
+            self.model.train(was_training)
+        return total / len(scenes) if math.isfinite(total) else math.inf
+
+    @property
+    def device(self) -> torch.device:
+        """The model's device."""
+        return self.model.device
+
     def update(self, batch: Scenes, constraints: Constraints) -> float:
         """The strategy's gradient and one optimiser step; NaN when the step was skipped (a
         non-finite loss or gradient)."""
@@ -125,11 +165,12 @@ class StgcnnPredictor:
         return float(loss.detach())
 
     def state_dict(self) -> dict:
-        """The model's weights (on the CPU) and variant, as checkpoints hold them."""
-        return {
-            "model": {k: v.detach().cpu() for k, v in self.model.state_dict().items()},
-            "variant": self.model.config.variant,
-        }
+        """The model's weights, copied to the CPU."""
+        return {k: v.detach().cpu().clone() for k, v in self.model.state_dict().items()}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Load weights ``state_dict`` gave."""
+        self.model.load_state_dict(state)
 
 
 class ConstantVelocityPredictor:
@@ -153,6 +194,25 @@ PREDICTORS: dict[str, type] = {
     "cv": ConstantVelocityPredictor,
 }
 """The shipped predictors by name; ``make_predictor`` also takes ``package.module:Class``."""
+
+
+def validation_loss(predictor: Predictor, scenes: Scenes, batch_size: int) -> float:
+    """The predictor's own ``validation_loss`` of ``scenes``, else the ADE (m) of its mean paths
+    over the present agents; inf when it is not finite."""
+    own = getattr(predictor, "validation_loss", None)
+    if callable(own):
+        return float(own(scenes, batch_size))
+    total, agents = 0.0, 0
+    for batch in scenes.minibatches(batch_size, 0, shuffle=False):
+        ade, _ = agent_errors(predictor.predict(batch).mean.to(batch.device), batch.fut)
+        total += float(ade[batch.mask].sum())
+        agents += int(batch.mask.sum())
+    return total / agents if math.isfinite(total) else math.inf
+
+
+def has_state(predictor: Predictor) -> bool:
+    """Whether the predictor can save and load its state (``state_dict``, ``load_state_dict``)."""
+    return all(callable(getattr(predictor, m, None)) for m in ("state_dict", "load_state_dict"))
 
 
 def check_predictor_name(name: str) -> None:
@@ -193,3 +253,68 @@ def checked_predictor(predictor: object, name: str) -> Predictor:
             f"(a predictor needs predict(scenes) and update(batch, constraints))"
         )
     return predictor  # type: ignore[return-value]
+
+
+def optimizer_step(
+    cfg: TrainConfig, model: torch.nn.Module, optimizer, ctx: StepContext | None = None
+) -> None:
+    """Clip the (projected) gradient's norm when configured, then step under the constraints
+    the strategy left in ``ctx`` (consumed); clipping keeps the direction, so they still hold."""
+    if cfg.clip_norm is not None:
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip_norm)
+    constrain = None
+    if ctx is not None:
+        constrain, ctx.constrain = ctx.constrain, None
+    if isinstance(optimizer, ProjectedAdam):
+        optimizer.step(constrain)
+    else:
+        optimizer.step()
+
+
+def guarded_step(
+    cfg: TrainConfig, model: torch.nn.Module, optimizer, loss: torch.Tensor, ctx: StepContext
+) -> bool:
+    """``optimizer_step`` after ``strategy.backward`` gave ``loss``, unless the loss or a
+    gradient is not finite: then nothing moves, the step's constraints are dropped and the
+    result is False (the caller counts skipped steps)."""
+    grads_ok = all(p.grad is None or torch.isfinite(p.grad).all() for p in model.parameters())
+    if not torch.isfinite(loss) or not grads_ok:
+        ctx.constrain = None
+        return False
+    optimizer_step(cfg, model, optimizer, ctx)
+    return True
+
+
+def make_optimizer(cfg: TrainConfig, model: torch.nn.Module) -> torch.optim.Optimizer:
+    """The optimiser the config names, over all of the model's parameters."""
+    return OPTIMIZERS[cfg.optimizer](model.parameters(), lr=cfg.learning_rate)
+
+
+def load_model_weights(path: str | Path, model: SocialSTGCNN) -> None:
+    """Load the model weights of a train or run checkpoint into ``model``; DgsmError naming
+    the file when it is missing, unreadable, of another variant or of other shapes."""
+    where = f"--init-from {path}"
+    try:
+        raw = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise DgsmError(f"{where}: no such file") from None
+    except Exception as exc:  # noqa: BLE001 - any unreadable file is the same user error
+        raise DgsmError(f"{where}: not a checkpoint ({type(exc).__name__})") from None
+    if not isinstance(raw, dict) or not isinstance(raw.get("model"), dict):
+        raise DgsmError(f"{where}: holds no model weights")
+    results = raw.get("results")
+    config = results.get("config") if isinstance(results, dict) else None
+    if not isinstance(config, dict):
+        config = {}
+    variant = raw.get("variant", config.get("model", "paper"))
+    if variant != model.config.variant:
+        raise DgsmError(
+            f"{where}: weights of the {variant} model; this run uses {model.config.variant} "
+            f"(pass --model {variant})"
+        )
+    try:
+        model.load_state_dict(raw["model"])
+    except RuntimeError:
+        raise DgsmError(
+            f"{where}: weights do not fit the model (other observed/future frames?)"
+        ) from None

@@ -28,10 +28,19 @@ from dgsm import divergence as div
 from dgsm import seeds
 from dgsm.data import Scenes
 from dgsm.errors import DgsmError
-from dgsm.gem import GemConfig, ProjectedAdam, ProjectionCounters
+from dgsm.gem import OPTIMIZERS, GemConfig, ProjectionCounters
 from dgsm.memory import plan_memory
 from dgsm.metrics import EvalConfig, backward_transfer, evaluate, forgetting
-from dgsm.model import MODEL_VARIANTS, ModelConfig, SocialSTGCNN
+from dgsm.model import MODEL_VARIANTS
+from dgsm.predictor import (
+    Constraints,
+    Predictor,
+    PredictorSetup,
+    check_predictor_name,
+    has_state,
+    make_predictor,
+    validation_loss,
+)
 from dgsm.repository import ScenarioRepository
 from dgsm.seeds import derived_seed
 from dgsm.strategies import StepContext, Strategy, make_strategy
@@ -44,9 +53,12 @@ class TrainConfig:
     """Every tunable of a continual run; defaults are the paper's where it gives one."""
 
     strategy: str = "dgsm"
+    predictor: str = "social-stgcnn"
+    """The predictor (``dgsm.predictor.PREDICTORS``: ``social-stgcnn``, ``cv``) or a user's
+    ``package.module:Class``."""
     model: str = "paper"
-    """Base model variant (``dgsm.model.MODEL_VARIANTS``): the paper's Social-STGCNN, or
-    ``cv-residual``, a residual over constant velocity."""
+    """Base model variant of the social-stgcnn predictor (``dgsm.model.MODEL_VARIANTS``): the
+    paper's Social-STGCNN, or ``cv-residual``, a residual over constant velocity."""
     epochs: int = 250
     batch_size: int = 128
     learning_rate: float = 0.001
@@ -73,6 +85,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         make_strategy(self.strategy)
+        check_predictor_name(self.predictor)
         if not isinstance(self.divergence, div.DivergenceConfig):
             given = type(self.divergence).__name__
             raise DgsmError(f"TrainConfig.divergence: want a DivergenceConfig, got {given}")
@@ -98,47 +111,6 @@ class TrainConfig:
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise DgsmError(f"option device {self.device!r}: no CUDA device is available here")
         GemConfig(self.margin, self.eps, self.solver)
-
-
-OPTIMIZERS = {"sgd": torch.optim.SGD, "adam": ProjectedAdam}
-"""The paper trains with SGD, whose step is the projected gradient itself. Adam rescales and
-averages gradients, so its step is projected again (``ProjectedAdam``): both keep GEM's and
-A-GEM's constraints for the step actually taken."""
-
-
-def optimizer_step(
-    cfg: TrainConfig, model: torch.nn.Module, optimizer, ctx: StepContext | None = None
-) -> None:
-    """Clip the (projected) gradient's norm when configured, then step under the constraints
-    the strategy left in ``ctx`` (consumed); clipping keeps the direction, so they still hold."""
-    if cfg.clip_norm is not None:
-        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip_norm)
-    constrain = None
-    if ctx is not None:
-        constrain, ctx.constrain = ctx.constrain, None
-    if isinstance(optimizer, ProjectedAdam):
-        optimizer.step(constrain)
-    else:
-        optimizer.step()
-
-
-def guarded_step(
-    cfg: TrainConfig, model: torch.nn.Module, optimizer, loss: torch.Tensor, ctx: StepContext
-) -> bool:
-    """``optimizer_step`` after ``strategy.backward`` gave ``loss``, unless the loss or a
-    gradient is not finite: then nothing moves, the step's constraints are dropped and the
-    result is False (the caller counts skipped steps)."""
-    grads_ok = all(p.grad is None or torch.isfinite(p.grad).all() for p in model.parameters())
-    if not torch.isfinite(loss) or not grads_ok:
-        ctx.constrain = None
-        return False
-    optimizer_step(cfg, model, optimizer, ctx)
-    return True
-
-
-def make_optimizer(cfg: TrainConfig, model: torch.nn.Module) -> torch.optim.Optimizer:
-    """The optimiser the config names, over all of the model's parameters."""
-    return OPTIMIZERS[cfg.optimizer](model.parameters(), lr=cfg.learning_rate)
 
 
 @dataclass
@@ -333,36 +305,6 @@ def load_checkpoint(out: Path, names: Sequence[str], cfg: TrainConfig) -> RunSta
     return state
 
 
-def load_model_weights(path: str | Path, model: SocialSTGCNN) -> None:
-    """Load the model weights of a train or run checkpoint into ``model``; DgsmError naming
-    the file when it is missing, unreadable, of another variant or of other shapes."""
-    where = f"--init-from {path}"
-    try:
-        raw = torch.load(path, map_location="cpu", weights_only=False)
-    except FileNotFoundError:
-        raise DgsmError(f"{where}: no such file") from None
-    except Exception as exc:  # noqa: BLE001 - any unreadable file is the same user error
-        raise DgsmError(f"{where}: not a checkpoint ({type(exc).__name__})") from None
-    if not isinstance(raw, dict) or not isinstance(raw.get("model"), dict):
-        raise DgsmError(f"{where}: holds no model weights")
-    results = raw.get("results")
-    config = results.get("config") if isinstance(results, dict) else None
-    if not isinstance(config, dict):
-        config = {}
-    variant = raw.get("variant", config.get("model", "paper"))
-    if variant != model.config.variant:
-        raise DgsmError(
-            f"{where}: weights of the {variant} model; this run uses {model.config.variant} "
-            f"(pass --model {variant})"
-        )
-    try:
-        model.load_state_dict(raw["model"])
-    except RuntimeError:
-        raise DgsmError(
-            f"{where}: weights do not fit the model (other observed/future frames?)"
-        ) from None
-
-
 def _check_scenarios(scenarios: Sequence[ScenarioData], cfg: TrainConfig) -> None:
     """A clear error before any training for empty or too-small scenarios."""
     if not scenarios:
@@ -382,7 +324,6 @@ class ContinualRunner:
         self,
         scenarios: Sequence[ScenarioData],
         cfg: TrainConfig,
-        model_config: ModelConfig | None = None,
         log: Log | None = None,
         epoch_progress: Callable[[str], EpochProgress | None] | None = None,
     ) -> None:
@@ -390,11 +331,7 @@ class ContinualRunner:
         self.scenarios = list(scenarios)
         self.cfg = cfg
         first = scenarios[0].train
-        self.model_config = model_config or ModelConfig(
-            variant=cfg.model,
-            obs_frames=first.obs_frames,
-            fut_frames=first.fut_frames,
-        )
+        self.setup = PredictorSetup(first.obs_frames, first.fut_frames, cfg.seed, cfg.device, cfg)
         self.strategy: Strategy = make_strategy(cfg.strategy)
         self.div_cfg = cfg.divergence.for_windows(first.obs_frames, first.fut_frames)
         self.log = log or (lambda message: None)
@@ -415,30 +352,29 @@ class ContinualRunner:
             if resume
             else RunState(results=_empty_results(order, self.cfg))
         )
-        model = SocialSTGCNN(
-            self.model_config,
-            seed=derived_seed(self.cfg.seed, seeds.MODEL_INIT),
-            device=self.cfg.device,
-        )
+        predictor = make_predictor(self.cfg.predictor, self.setup)
         repository = ScenarioRepository(
             self.cfg.memory, derived_seed(self.cfg.seed, seeds.REPOSITORY)
         )
-        if self.cfg.init_from and not state.done:
-            load_model_weights(self.cfg.init_from, model)
         if state.done:
-            model.load_state_dict(state.model)
+            if not has_state(predictor):
+                raise DgsmError(
+                    f"--resume: predictor {self.cfg.predictor} has no state_dict and "
+                    f"load_state_dict, so its run cannot be resumed"
+                )
+            predictor.load_state_dict(state.model)
             repository = ScenarioRepository.from_state_dict(state.repository)
             self.log(f"resuming after scenario {state.done} of {len(self.scenarios)}")
         for c in range(state.done, len(self.scenarios)):
-            self._scenario(c, model, repository, state)
+            self._scenario(c, predictor, repository, state)
             state.done = c + 1
-            state.model = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+            state.model = predictor.state_dict() if has_state(predictor) else {}
             state.repository = repository.state_dict()
             save_checkpoint(out, state)
         return finish_results(state.results)
 
     def _scenario(
-        self, c: int, model: SocialSTGCNN, repository: ScenarioRepository, state: RunState
+        self, c: int, predictor: Predictor, repository: ScenarioRepository, state: RunState
     ) -> None:
         data = self.scenarios[c]
         results = state.results
@@ -488,7 +424,7 @@ class ContinualRunner:
             f"memory {allocation or '-'}"
         )
         started = time.perf_counter()
-        epochs_run, best_epoch = self._train(c, model, train_set, data.val, memories, results)
+        epochs_run, best_epoch = self._train(c, predictor, train_set, data.val, memories, results)
         seconds = time.perf_counter() - started
         results["train_seconds"][c] = round(seconds, 3)
         results["seconds_per_epoch"][c] = round(seconds / max(epochs_run, 1), 4)
@@ -496,7 +432,7 @@ class ContinualRunner:
         results["best_epoch"][c] = best_epoch
         for j in range(c + 1):
             scores = evaluate(
-                model,
+                predictor,
                 self.scenarios[j].test,
                 EvalConfig(
                     n_samples=cfg.k_samples,
@@ -522,15 +458,15 @@ class ContinualRunner:
     def _train(
         self,
         c: int,
-        model: SocialSTGCNN,
+        predictor: Predictor,
         train_set: Scenes,
         val: Scenes,
         memories: list[Scenes],
         results: RunResults,
     ) -> tuple[int, int]:
-        """E epochs of SGD under the strategy; the best validation state is kept."""
+        """E epochs under the strategy; the state of the best validation loss is kept (when the
+        predictor has a state)."""
         cfg = self.cfg
-        optimizer = make_optimizer(cfg, model)
         generator = torch.Generator().manual_seed(derived_seed(cfg.seed, seeds.TRAIN_DRAWS, c))
         counters = ProjectionCounters()
         ctx = StepContext(
@@ -544,15 +480,14 @@ class ContinualRunner:
         best_loss, best_state, best_epoch = math.inf, None, 0
         bad_run = 0
         bar = self.epoch_progress(self.scenarios[c].name) if self.epoch_progress else None
+        keeps_state = has_state(predictor)
         for epoch in range(cfg.epochs):
-            model.train()
             batches = train_set.minibatches(
                 cfg.batch_size, derived_seed(cfg.seed, seeds.MINIBATCHES, c, epoch)
             )
             for batch in batches:
-                optimizer.zero_grad(set_to_none=True)
-                loss = self.strategy.backward(model, batch, ctx)
-                if not guarded_step(cfg, model, optimizer, loss, ctx):
+                loss = predictor.update(batch, Constraints(self.strategy, ctx))
+                if loss is not None and not math.isfinite(loss):
                     results["skipped_steps"] += 1
                     bad_run += 1
                     if bad_run >= cfg.max_bad_steps:
@@ -562,32 +497,17 @@ class ContinualRunner:
                         )
                     continue
                 bad_run = 0
-            val_loss = _mean_loss(model, val, cfg.eval_batch)
+            val_loss = validation_loss(predictor, val, cfg.eval_batch)
             if val_loss < best_loss:
                 best_loss, best_epoch = val_loss, epoch + 1
-                best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+                best_state = predictor.state_dict() if keeps_state else None
             if bar:
                 bar(epoch + 1, cfg.epochs, val_loss)
         if best_state is not None:
-            model.load_state_dict(best_state)
+            predictor.load_state_dict(best_state)
         results["projections"] += counters.projections
         results["qp_failures"] += counters.qp_failures
         return cfg.epochs, best_epoch
-
-
-@torch.no_grad()
-def _mean_loss(model: SocialSTGCNN, scenes: Scenes, batch_size: int) -> float:
-    """Mean per-scene loss over ``scenes`` in eval mode (running statistics)."""
-    was_training = model.training
-    model.eval()
-    try:
-        total = sum(
-            float(model.scene_losses(batch).sum())
-            for batch in scenes.minibatches(batch_size, 0, shuffle=False)
-        )
-    finally:
-        model.train(was_training)
-    return total / len(scenes) if math.isfinite(total) else math.inf
 
 
 def finish_results(results: RunResults) -> OfflineMetrics:

@@ -115,6 +115,7 @@ def _strategy_name(strategy: str | type) -> str:
 def train(
     stream_or_specs: Stream | str | Path,
     strategy: str | type = TrainConfig.strategy,
+    predictor: str | type = TrainConfig.predictor,
     samples: int = WindowConfig.samples_per_scenario,
     seed: int = TrainConfig.seed,
     out: Path | None = None,
@@ -122,10 +123,16 @@ def train(
     **settings: Any,
 ) -> Results:
     """``simloop train``: the strategy over the stream's scenarios one after another; the
-    results of ``metrics.json``. ``settings``: ``TrainConfig`` and ``WindowConfig`` fields
+    results of ``metrics.json``. ``predictor``: a name or a predictor class (see ``run``).
+    ``settings``: ``TrainConfig`` and ``WindowConfig`` fields
     (``epochs=3``, ``model="cv-residual"``, ``stride=5``)."""
     train_settings, window_settings = _split(settings, TrainConfig, WindowConfig)
-    cfg = TrainConfig(strategy=_strategy_name(strategy), seed=seed, **train_settings)
+    cfg = TrainConfig(
+        strategy=_strategy_name(strategy),
+        predictor=predictor if isinstance(predictor, str) else _class_name(predictor),
+        seed=seed,
+        **train_settings,
+    )
     window = WindowConfig(samples_per_scenario=samples, **window_settings)
     parts = stream_samples(_stream_of(stream_or_specs), seed, window, options)
     scenarios = learner_stream(parts, cfg.device)
@@ -136,8 +143,8 @@ def train(
 
 def run(
     stream_or_specs: Stream | str | Path,
-    predictor: str | type | Predictor = OnlineConfig.predictor,
     strategy: str | type = ONLINE_TRAINING.strategy,
+    predictor: str | type | Predictor = TrainConfig.predictor,
     seed: int = ONLINE_TRAINING.seed,
     rerun: str = "off",
     out: Path | None = None,
@@ -155,19 +162,22 @@ def run(
         settings, LoopConfig, OnlineConfig, TrainConfig
     )
     loop_cfg = LoopConfig(**loop_settings)
-    train_cfg = replace(
-        ONLINE_TRAINING, strategy=_strategy_name(strategy), seed=seed, **train_settings
-    )
     made = None
     if not isinstance(predictor, str):
         if isinstance(predictor, type):
-            setup = PredictorSetup(
-                loop_cfg.obs_frames, loop_cfg.fut_frames, seed, train_cfg.device, train_cfg
-            )
-            predictor = predictor(setup)
+            settings = replace(ONLINE_TRAINING, seed=seed, **train_settings)
+            frames = (loop_cfg.obs_frames, loop_cfg.fut_frames)
+            predictor = predictor(PredictorSetup(*frames, seed, settings.device, settings))
         made = checked_predictor(predictor, type(predictor).__name__)
         predictor = _class_name(type(made))
-    online_cfg = OnlineConfig(predictor=predictor, **online_settings)
+    train_cfg = replace(
+        ONLINE_TRAINING,
+        strategy=_strategy_name(strategy),
+        predictor=predictor,
+        seed=seed,
+        **train_settings,
+    )
+    online_cfg = OnlineConfig(**online_settings)
     variants = parsed.variants(seed)
     with _folder(out) as folder:
         viz_cfg = VizConfig(mode=rerun, out_dir=folder, seed=seed)

@@ -33,11 +33,12 @@ import torch
 
 from dgsm.divergence import DivergenceConfig, DivergenceWarning
 from dgsm.errors import DgsmError
+from dgsm.gem import OPTIMIZERS
 from dgsm.model import MODEL_VARIANTS, ModelConfig, SocialSTGCNN
 from dgsm.online import ONLINE_TRAINING, OnlineConfig
-from dgsm.predictor import PREDICTORS, predictor_class
+from dgsm.predictor import PREDICTORS, load_model_weights, predictor_class
 from dgsm.strategies import STRATEGIES, make_strategy
-from dgsm.trainer import OPTIMIZERS, TrainConfig, load_model_weights
+from dgsm.trainer import TrainConfig
 from scenarios.cache import cache_folder
 from scenarios.errors import ScenarioError, SimulatorError
 from scenarios.samples import SPLITS, SampleSet
@@ -293,11 +294,20 @@ def _add_learner_options(
         )
     _config_option(
         parser,
+        "--predictor",
+        learner,
+        "predictor",
+        f"what predicts: {', '.join(PREDICTORS)} (constant velocity, the baseline: it never "
+        f"learns), or a predictor class of yours as package.module:Class",
+        metavar="NAME",
+    )
+    _config_option(
+        parser,
         "--model",
         learner,
         "model",
-        "base model: paper (the paper's Social-STGCNN) or cv-residual (a residual over "
-        "constant velocity that starts at it)",
+        "base model of the social-stgcnn predictor: paper (the paper's Social-STGCNN) or "
+        "cv-residual (a residual over constant velocity that starts at it)",
         choices=MODEL_VARIANTS,
     )
     _config_option(
@@ -415,15 +425,6 @@ def _add_run_options(parser: argparse.ArgumentParser, out_required: bool = True)
         "seconds_per_scenario",
         "simulated seconds in each scenario",
         type=float,
-    )
-    _config_option(
-        parser,
-        "--predictor",
-        OnlineConfig,
-        "predictor",
-        f"what predicts: {', '.join(PREDICTORS)} (constant velocity, the baseline: it never "
-        f"learns), or a predictor class of yours as package.module:Class",
-        metavar="NAME",
     )
     _add_learner_options(parser, ONLINE_TRAINING, strategy=True)
     for flag, kind, config, name, text in _LOOP_OPTIONS:
@@ -787,8 +788,10 @@ def _train_config(
     """The learner's config from the command line."""
     if not args.lr > 0:
         raise CliError(f"--lr {args.lr}: must be positive")
+    predictor_class(args.predictor)  # a user's class that does not import fails here, early
     return TrainConfig(
         strategy=strategy,
+        predictor=args.predictor,
         model=args.model,
         epochs=epochs or args.epochs,
         batch_size=args.batch_size,
@@ -956,9 +959,7 @@ def _online_configs(args: argparse.Namespace) -> tuple[LoopConfig, TrainConfig, 
     )
     train_cfg = _train_config(args, args.strategy, epochs=1)
     _check_init_from(train_cfg, loop_cfg.obs_frames, loop_cfg.fut_frames)
-    predictor_class(args.predictor)  # a user's class that does not import fails here, early
     online_cfg = OnlineConfig(
-        predictor=args.predictor,
         batch_size=args.batch_size,
         warmup_windows=args.warmup_windows,
         reallocate_every=args.reallocate_every,
@@ -1065,7 +1066,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     """``simloop demo``: the online loop over the embedded demo stream (its pretrained weights
     are the Social-STGCNN's: another predictor starts without them)."""
-    if args.predictor != OnlineConfig.predictor and args.init_from == demo_spec.PRETRAINED:
+    if args.predictor != TrainConfig.predictor and args.init_from == demo_spec.PRETRAINED:
         args.init_from = None
     if args.init_from == demo_spec.PRETRAINED and not args.quiet:
         print(

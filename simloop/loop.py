@@ -740,10 +740,10 @@ def run_online(
 ) -> tuple[OnlineMetrics, RerunSink]:
     """Run the loop and, whatever happens (Ctrl-C included), write checkpoint, recording,
     ``metrics.json`` and ``report.md`` into ``viz_cfg.out_dir``; returns the metrics and sink.
-    ``predictor``: an object to predict with instead of ``online_cfg.predictor``'s."""
+    ``predictor``: an object to predict with instead of ``train_cfg.predictor``'s."""
     if predictor is None:  # made first: a predictor that cannot be made writes nothing
         frames = (loop_cfg.obs_frames, loop_cfg.fut_frames)
-        predictor = online_predictor(train_cfg, online_cfg, *frames)
+        predictor = online_predictor(train_cfg, *frames)
     out = Path(viz_cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     sink = RerunSink(viz_cfg, warn=warn)

@@ -52,7 +52,7 @@ results = simloop.run(
     seconds_per_scenario=30,
     warmup_windows=16,
 )
-print("predictor", results["config"]["online"]["predictor"], "projections", results["projections"])
+print("predictor", results["config"]["train"]["predictor"], "projections", results["projections"])
 for name, score in results["online"].items():
     print(
         f"  {name}: online ADE {score['ade']:.2f} m, constant velocity {score['cv_ade']:.2f} m, "

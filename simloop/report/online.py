@@ -35,7 +35,7 @@ from matplotlib.figure import Figure
 
 from dgsm.metrics import backward_transfer
 from dgsm.metrics import forgetting as metrics_forgetting
-from dgsm.online import OnlineConfig
+from dgsm.trainer import TrainConfig
 from scenarios.tracks import FRAME_SECONDS
 from simloop.errors import SimloopError
 from simloop.metrics import OnlineMetrics, StressFigures
@@ -141,16 +141,16 @@ def online_strategy(metrics: Mapping) -> str:
 
 
 def online_predictor(metrics: Mapping) -> str:
-    """The run's predictor (config.online.predictor; the default one for runs written before
+    """The run's predictor (config.train.predictor; the default one for runs written before
     it was an option)."""
-    return metrics["config"].get("online", {}).get("predictor", OnlineConfig.predictor)
+    return metrics["config"]["train"].get("predictor", TrainConfig.predictor)
 
 
 def online_label(metrics: Mapping) -> str:
     """The run's strategy, and its predictor where that is not the default one."""
     predictor = online_predictor(metrics)
     strategy = online_strategy(metrics)
-    return strategy if predictor == OnlineConfig.predictor else f"{strategy}, predictor {predictor}"
+    return strategy if predictor == TrainConfig.predictor else f"{strategy}, predictor {predictor}"
 
 
 def online_names(metrics: Mapping) -> list[str]:

@@ -340,9 +340,7 @@ def test_the_held_out_buffer_keeps_a_seeded_uniform_sample_of_holdout_windows():
     assert 10 <= early <= 30 and 10 <= late <= 30  # uniform: about 20 each, not the first 40
 
 
-@pytest.mark.parametrize(
-    "name", [f.name for f in dataclasses.fields(OnlineConfig) if f.type == "int"]
-)
+@pytest.mark.parametrize("name", [f.name for f in dataclasses.fields(OnlineConfig)])
 def test_every_online_count_must_be_at_least_one(name):
     with pytest.raises(DgsmError) as error:
         OnlineConfig(**{name: 0})
@@ -356,7 +354,7 @@ def test_an_unknown_predictor_is_named_with_the_valid_ones():
         match="unknown predictor 'lstm'; valid predictors: "
         "social-stgcnn, cv, or package.module:Class",
     ):
-        OnlineConfig(predictor="lstm")
+        TrainConfig(predictor="lstm")
 
 
 def test_steps_start_at_the_warmup_count_and_are_counted_one_by_one():
@@ -445,7 +443,7 @@ def test_measured_divergence_and_memory_are_reported_per_past_scenario_by_name(m
     assert model.weighted_ckld_per_past() == {"a": 3.0, "b": 1.0}
     assert model.memory_per_past() == {"a": 9, "b": 3}
     state = model.state_dict()
-    assert set(state) == {"model", "variant", "repository", "current"}
+    assert set(state) == {"model", "variant", "repository", "current", "predictor"}
     assert state["current"] == "c" and state["variant"] == model.predictor.model.config.variant
 
 

@@ -100,4 +100,4 @@ def test_the_learner_predicts_and_checkpoints_with_the_predictor_it_was_given():
     obs = np.zeros((2, 20, 2), dtype=np.float32)
     mean = learner.predict(obs).mean[0]
     assert torch.allclose(mean[:, -1], torch.tensor([0.0, 12.0]))  # 3 m/s for 4 s
-    assert torch.equal(learner.state_dict()["drift"], torch.tensor([0.0, 3.0]))
+    assert torch.equal(learner.state_dict()["model"]["drift"], torch.tensor([0.0, 3.0]))

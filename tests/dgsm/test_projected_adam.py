@@ -13,8 +13,9 @@ from dgsm.gem import (
     trainable_parameters,
 )
 from dgsm.model import ModelConfig, SocialSTGCNN
+from dgsm.predictor import optimizer_step
 from dgsm.strategies import StepContext, make_strategy
-from dgsm.trainer import TrainConfig, optimizer_step
+from dgsm.trainer import TrainConfig
 
 
 def _scenes(n: int, seed: int, turn: float) -> Scenes:

@@ -14,8 +14,9 @@ from dgsm.gem import (
     trainable_parameters,
 )
 from dgsm.model import ModelConfig, SocialSTGCNN
+from dgsm.predictor import make_optimizer, optimizer_step
 from dgsm.strategies import StepContext, concat_scenes, make_strategy
-from dgsm.trainer import TrainConfig, make_optimizer, optimizer_step
+from dgsm.trainer import TrainConfig
 from tests.dgsm.test_projected_adam import _scenes
 from tests.dgsm.test_trainer import sample_keys
 

@@ -11,6 +11,7 @@ from dgsm import trainer as trainer_module
 from dgsm.data import Scenes
 from dgsm.errors import DgsmError
 from dgsm.model import ModelConfig, SocialSTGCNN
+from dgsm.predictor import load_model_weights
 from dgsm.strategies import STRATEGIES, make_strategy
 from dgsm.trainer import (
     ContinualRunner,
@@ -250,4 +251,4 @@ def test_weights_without_a_readable_variant_count_as_paper_and_are_refused_by_na
     path = tmp_path / "hand-made.pt"
     torch.save({"model": model.state_dict(), "results": {"config": "cv-residual"}}, path)
     with pytest.raises(DgsmError, match=f"--init-from {path}: weights of the paper model"):
-        trainer_module.load_model_weights(path, model)
+        load_model_weights(path, model)

@@ -59,6 +59,9 @@ class DriftPredictor:
     def state_dict(self) -> dict:
         return {"drift": self.net.drift.detach().clone()}
 
+    def load_state_dict(self, state: dict) -> None:
+        self.net.drift.data = state["drift"].clone()
+
 
 class PredictOnly:
     """Predicts, but has no update: not a predictor."""

@@ -80,7 +80,7 @@ def test_run_takes_a_predictor_class_an_object_and_a_strategy_class():
     by_class = simloop.run(
         "fake:lanes", predictor=DriftPredictor, strategy=CountingStrategy, **settings
     )
-    assert by_class["config"]["online"]["predictor"] == "tests.dgsm.user_predictor:DriftPredictor"
+    assert by_class["config"]["train"]["predictor"] == "tests.dgsm.user_predictor:DriftPredictor"
     assert by_class["config"]["train"]["strategy"] == "tests.dgsm.user_strategy:CountingStrategy"
     steps = by_class["online"]["fake:lanes"]["train_steps"]
     assert steps > 0 and len(CountingStrategy.batches) == steps

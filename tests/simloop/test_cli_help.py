@@ -48,6 +48,7 @@ DATA = {
 def _learner(config) -> dict:
     """The learner's options (offline TrainConfig, online ONLINE_TRAINING) and their fields."""
     fields = {
+        "predictor": "predictor",
         "model": "model",
         "init_from": "init_from",
         "lr": "learning_rate",

@@ -3,10 +3,13 @@ and a class that is no predictor (one line, nothing written)."""
 
 import json
 
+import pytest
 import torch
 
+from scenarios import spec as spec_module
 from simloop.cli import main
 from tests.command import run_simloop
+from tests.dgsm.user_predictor import DriftPredictor
 
 FAST = [
     "--seconds-per-scenario",
@@ -26,7 +29,7 @@ def test_run_with_the_cv_predictor_is_the_constant_velocity_baseline(tmp_path, c
     assert main([*argv, "--out", str(out), *FAST]) == 0
     assert "dgsm, predictor cv online" in capsys.readouterr().out
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["config"]["online"]["predictor"] == "cv"
+    assert metrics["config"]["train"]["predictor"] == "cv"
     assert set(metrics["online"]) == {"highway:merge", "highway:roundabout"}
     for score in metrics["online"].values():
         assert score["predictions"] > 0 and score["train_steps"] == 0
@@ -45,10 +48,12 @@ def test_a_users_predictor_class_is_driven_and_checkpointed(tmp_path):
     argv = ["run", "--stream", "highway:merge", "--predictor", name, "--strategy", "vanilla"]
     assert main([*argv, "--out", str(out), *FAST]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["config"]["online"]["predictor"] == name
+    assert metrics["config"]["train"]["predictor"] == name
     score = metrics["online"]["highway:merge"]
     assert score["train_steps"] > 0 and score["ade"] != score["cv_ade"]
-    drift = torch.load(out / "checkpoint.pt", weights_only=False)["drift"]
+    checkpoint = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert checkpoint["predictor"] == name and "variant" not in checkpoint
+    drift = checkpoint["model"]["drift"]
     assert drift.shape == (2,) and drift.abs().sum() > 0  # it learnt a drift
 
 
@@ -63,3 +68,46 @@ def test_a_class_that_is_no_predictor_is_one_line_and_writes_nothing(tmp_path):
         f"predict(scenes) and update(batch, constraints))\n"
     )
     assert not out.exists()
+
+
+OFFLINE = ["--stream", "fake:weave,fake:lanes?speed=25", "--samples", "80", "--epochs", "2"]
+OFFLINE += ["--batch-size", "16", "--memory-cl", "20", "--min-cases", "0", "--mdn-epochs", "2"]
+
+
+@pytest.fixture
+def fake(monkeypatch, tmp_path):
+    monkeypatch.setitem(spec_module.SOURCES, "fake", "tests.scenarios.fake_source")
+    monkeypatch.setenv("SIMLOOP_CACHE", str(tmp_path / "cache"))
+
+
+def test_train_with_the_cv_predictor_scores_constant_velocity_and_cannot_resume(
+    fake, tmp_path, capsys
+):
+    out = tmp_path / "cv"
+    assert main(["train", *OFFLINE, "--predictor", "cv", "--quiet", "--out", str(out)]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["config"]["predictor"] == "cv"
+    for c in range(2):
+        assert metrics["ade"][c][c] == metrics["cv_ade"][c] == metrics["min_ade"][c][c]
+    assert metrics["forgetting"] == [0.0]  # nothing learnt, nothing forgotten
+    capsys.readouterr()
+    argv = ["train", *OFFLINE, "--predictor", "cv", "--quiet", "--out", str(out), "--resume"]
+    assert main(argv) == 2
+    assert capsys.readouterr().err == (
+        "simloop: error: --resume: predictor cv has no state_dict and load_state_dict, so its "
+        "run cannot be resumed\n"
+    )
+
+
+def test_train_drives_a_users_predictor_under_gsm_and_keeps_its_best_epoch(fake, tmp_path):
+    DriftPredictor.steps.clear()
+    out = tmp_path / "mine"
+    name = "tests.dgsm.user_predictor:DriftPredictor"
+    argv = ["train", *OFFLINE, "--predictor", name, "--strategy", "gsm", "--lr", "0.05"]
+    assert main([*argv, "--quiet", "--out", str(out)]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["config"]["predictor"] == name and metrics["ade"][1][0] is not None
+    assert any(past for _, _, past in DriftPredictor.steps)  # the second scenario's memory
+    checkpoint = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert set(checkpoint["model"]) == {"drift"}
+    assert main([*argv, "--quiet", "--out", str(out), "--resume"]) == 0  # it has a state

@@ -7,7 +7,7 @@ from dgsm.data import Scenes
 from dgsm.divergence import DivergenceConfig
 from dgsm.metrics import constant_velocity
 from dgsm.model import ModelConfig, SocialSTGCNN
-from dgsm.trainer import load_model_weights
+from dgsm.predictor import load_model_weights
 from simloop import demo
 from simloop.cli import build_parser
 

@@ -85,7 +85,7 @@ def first_weights_of_runs(monkeypatch) -> list[dict]:
 
     def spy(self, *args, **kwargs):
         original(self, *args, **kwargs)
-        seen.append({k: v.detach().clone() for k, v in self.model.state_dict().items()})
+        seen.append(self.predictor.state_dict())
 
     monkeypatch.setattr(OnlineLearner, "__init__", spy)
     return seen
@@ -96,10 +96,10 @@ def first_weights_of_training(monkeypatch) -> list[dict]:
     seen = []
     original = ContinualRunner._scenario
 
-    def spy(self, c, model, repository, state):
+    def spy(self, c, predictor, repository, state):
         if c == 0:
-            seen.append({k: v.detach().clone() for k, v in model.state_dict().items()})
-        return original(self, c, model, repository, state)
+            seen.append(predictor.state_dict())
+        return original(self, c, predictor, repository, state)
 
     monkeypatch.setattr(ContinualRunner, "_scenario", spy)
     return seen

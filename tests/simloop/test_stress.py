@@ -94,7 +94,7 @@ CV = {"fake:lanes": 0.125, "fake:weave": 0.5}
 def test_stress_reports_forgetting_and_bwt_of_the_held_out_curve(tmp_path, monkeypatch):
     left = {name: list(values) for name, values in SCRIPT.items()}
 
-    def scripted(self, seed):
+    def scripted(self):
         ade = {name: left[name].pop(0) for name, buffer in self.holdout.items() if len(buffer)}
         return {"ade": ade, "cv_ade": {name: CV[name] for name in ade}}
 
