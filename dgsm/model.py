@@ -696,11 +696,11 @@ class SocialSTGCNN(nn.Module):
         """Training loss: the mean of the per-scene losses (equals scenes one by one, averaged)."""
         return self.scene_losses(scenes).mean()
 
-    @torch.no_grad()
     def sample(self, scenes: Scenes, k: int, generator: torch.Generator) -> Prediction:
         """``predict`` with ``k`` paths drawn from ``generator`` (the evaluation's call)."""
         return self.predict(scenes, k, generator=generator)
 
+    @torch.no_grad()
     def predict(
         self,
         scenes: Scenes,
