@@ -22,29 +22,12 @@ from simloop import clidoc
 from simloop.cli import main
 from simloop.clidoc import REGENERATE, cli_reference
 from simloop.viz import VizStyle
+from tests.simloop.test_loop import FAST
 from tests.typed_keys import key_mismatches
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 STREAM = "fake:lanes,fake:weave"
-FAST_ONLINE = [
-    "--seconds-per-scenario",
-    "13",
-    "--eval-every",
-    "40",
-    "--train-every",
-    "4",
-    "--min-cases",
-    "20",
-    "--reallocate-every",
-    "20",
-    "--warmup-windows",
-    "2",
-    "--mdn-epochs",
-    "2",
-    "--divergence-repeats",
-    "1",
-    "--quiet",
-]
+FAST_ONLINE = [*FAST, "--mdn-epochs", "2", "--divergence-repeats", "1"]
 """Online options that keep a two-scenario run of the fake source to a few seconds, with
 every kind of entity and figure in it (memory allocations and weighted CKLDs included)."""
 
