@@ -1,13 +1,27 @@
-"""Training throughput: batched Social-STGCNN vs the reference's one-scene-per-forward loop.
+"""Training throughput against the machine's limit and the reference's own per-scene loop.
 
 Run: ``python -m bench train [--seconds 20] [--json]``.
-Both trainers start from the same weights and see the same sequence of batches of the same
-synthetic scenes; their steps are interleaved (each gets about half the wall time), so load
-from other processes hits both alike. The per-scene loop gets its inputs (graph kernels)
-precomputed, as the reference's data loader does; the batched trainer builds them inside its
-timed steps. ``loss_max_abs_diff`` compares the two trainers' losses step by step over the
-steps both ran, so it also checks that one batched step moves the weights as 128 one-scene
-forward passes do.
+
+Measured in one run, on torch's current threads:
+
+- the GEMM peak of each precision (``bench.machine.gemm_gflops``: 2048-square products, fp32
+  and bf16), before and after the trainers;
+- the model's FLOPs per scene of one training step (forward and backward), counted by
+  ``torch.utils.flop_counter`` on one batched step: matrix products and convolutions, the
+  work a GEMM peak bounds (elementwise work is not counted);
+- batched training (``SocialSTGCNN.loss`` on 128-scene batches, SGD) in fp32 and in bf16
+  (``dgsm.precision.autocast``: bf16 matrix products, fp32 weights, loss and gradients):
+  samples/s, achieved GFLOP/s (FLOPs per scene x samples/s) and its fraction of the GEMM peak
+  of its precision;
+- the reference's own loop (``ReferenceStack``): the upstream Social-STGCNN layer stack
+  (``Conv2d``, the einsum graph product, ``BatchNorm2d``, ``nn.PReLU``) with the same weights,
+  one unpadded scene per forward, no masks, graph kernels precomputed as the reference's data
+  loader does, 128 scene losses summed per step, fp32 (the reference has no other).
+
+The trainers start from the same weights, see the same batches of the same synthetic scenes and
+take turns (each trainer's timed steps add up to about the same wall time), so load from other
+processes hits them alike. ``loss_max_abs_diff`` compares the fp32 batched losses with the
+reference's step by step: one batched step moves the weights as 128 one-scene passes do.
 """
 
 from __future__ import annotations
@@ -20,7 +34,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from torch import nn
+from torch.utils.flop_counter import FlopCounterMode
 
+from bench.machine import gemm_gflops
 from dgsm.data import Scenes
 from dgsm.model import (
     ModelConfig,
@@ -29,6 +46,12 @@ from dgsm.model import (
     model_inputs,
     scene_nll,
 )
+from dgsm.precision import autocast
+
+BATCH_SIZE = 128
+"""Scenes per step: the paper's batch size (``TrainConfig.batch_size``)."""
+LEARNING_RATE = 0.001
+PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}
 
 
 @dataclass(frozen=True)
@@ -63,6 +86,88 @@ def synthetic_scenes(config: BenchConfig, model: ModelConfig) -> Scenes:
     return Scenes.from_positions(positions.astype(np.float32), mask, model.obs_frames)
 
 
+class _ReferenceBlock(nn.Module):
+    """One ST-GCNN layer as the reference builds it: 1x1 ``Conv2d``, the einsum graph product,
+    ``BatchNorm2d``, ``nn.PReLU``, the (k, 1) temporal ``Conv2d``, ``BatchNorm2d``, and a
+    residual 1x1 ``Conv2d`` with ``BatchNorm2d``; on [1, C, T, A]."""
+
+    def __init__(self, block) -> None:
+        super().__init__()
+        out_channels, in_channels = block.graph_conv.weight.shape
+        taps = block.taps
+        self.conv = nn.Conv2d(in_channels, out_channels, 1)
+        self.norm_in = nn.BatchNorm2d(out_channels, block.norm_in.eps, block.norm_in.momentum)
+        self.prelu_in = nn.PReLU()
+        self.temporal = nn.Conv2d(out_channels, out_channels, (taps, 1), padding=(taps // 2, 0))
+        self.norm_out = nn.BatchNorm2d(out_channels, block.norm_out.eps, block.norm_out.momentum)
+        self.residual = None
+        if block.residual_conv is not None:
+            self.residual = nn.Sequential(
+                nn.Conv2d(in_channels, out_channels, 1),
+                nn.BatchNorm2d(out_channels, block.residual_norm.eps, block.residual_norm.momentum),
+            )
+        self.prelu_out = nn.PReLU()
+        with torch.no_grad():
+            self.conv.weight.copy_(block.graph_conv.weight[:, :, None, None])
+            self.conv.bias.copy_(block.graph_conv.bias)
+            stacked = block.temporal_conv.weight.view(out_channels, taps, out_channels)
+            self.temporal.weight.copy_(stacked.permute(0, 2, 1)[..., None])
+            self.temporal.bias.copy_(block.temporal_conv.bias)
+            pairs = [(self.norm_in, block.norm_in), (self.norm_out, block.norm_out)]
+            pairs += [(self.prelu_in, block.prelu_in), (self.prelu_out, block.prelu_out)]
+            if self.residual is not None:
+                self.residual[0].weight.copy_(block.residual_conv.weight[:, :, None, None])
+                self.residual[0].bias.copy_(block.residual_conv.bias)
+                pairs.append((self.residual[1], block.residual_norm))
+            for mine, theirs in pairs:
+                for name, value in theirs.state_dict().items():
+                    getattr(mine, name).copy_(value)
+
+    def forward(self, x: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
+        residual = x if self.residual is None else self.residual(x)
+        h = torch.einsum("nctv,tvw->nctw", self.conv(x), kernel)
+        h = self.norm_out(self.temporal(self.prelu_in(self.norm_in(h))))
+        return self.prelu_out(h + residual)
+
+
+class ReferenceStack(nn.Module):
+    """The reference's Social-STGCNN layer stack for one unpadded scene, with the weights of a
+    ``paper`` SocialSTGCNN (the same function: the real transposes the paper describes).
+    ``forward(features [1, 2, To, A], kernel [To, A, A])`` gives raw Gaussian parameters
+    [1, A, Tf, 5]."""
+
+    def __init__(self, model: SocialSTGCNN) -> None:
+        super().__init__()
+        self.blocks = nn.ModuleList(_ReferenceBlock(block) for block in model.stgcns)
+        self.txpcnns = nn.ModuleList()
+        self.prelus = nn.ModuleList()
+        for conv, prelu in zip(model.txpcnns, model.txp_prelus, strict=True):
+            self.txpcnns.append(_copied_conv(conv))
+            self.prelus.append(nn.PReLU())
+            with torch.no_grad():
+                self.prelus[-1].weight.copy_(prelu.weight)
+        self.output = _copied_conv(model.txp_output)
+
+    def forward(self, features: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
+        x = features
+        for block in self.blocks:
+            x = block(x, kernel)
+        x = x.permute(0, 2, 1, 3)
+        x = self.prelus[0](self.txpcnns[0](x))
+        for conv, prelu in zip(self.txpcnns[1:], self.prelus[1:], strict=True):
+            x = prelu(conv(x)) + x
+        return self.output(x).permute(0, 3, 1, 2)
+
+
+def _copied_conv(conv: nn.Conv2d) -> nn.Conv2d:
+    """A plain ``Conv2d`` (contiguous weights) with ``conv``'s shape and weights."""
+    copy = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, padding=conv.padding)
+    with torch.no_grad():
+        copy.weight.copy_(conv.weight)
+        copy.bias.copy_(conv.bias)
+    return copy
+
+
 class _TimedTrainer:
     """One trainer's step function with its losses and the time spent in timed steps."""
 
@@ -79,15 +184,22 @@ class _TimedTrainer:
             self.seconds += time.perf_counter() - start
             self.timed_steps += 1
 
-    def samples_per_s(self, batch_size: int) -> float:
-        return self.timed_steps * batch_size / self.seconds
+    def samples_per_s(self) -> float:
+        return self.timed_steps * BATCH_SIZE / max(self.seconds, 1e-12)
+
+
+def flops_per_scene(model: SocialSTGCNN, batch: Scenes) -> float:
+    """FLOPs of one training step per scene (forward and backward, matrix products and
+    convolutions), counted on one step over ``batch``; the model's gradients are cleared."""
+    with FlopCounterMode(display=False) as counter:
+        model.loss(batch).backward()
+    model.zero_grad(set_to_none=True)
+    return counter.get_total_flops() / len(batch)
 
 
 def measure(seconds: float = 20.0, threads: int | None = None) -> dict:
-    """Speedup of batched over per-scene training (samples/s ratio) and their loss difference.
-
-    ``threads`` sets torch's intra-op threads for the run (None keeps the current setting).
-    """
+    """The figures of the module docstring; ``threads`` sets torch's intra-op threads for the
+    run (None keeps the current setting)."""
     previous_threads = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(threads)
@@ -97,68 +209,104 @@ def measure(seconds: float = 20.0, threads: int | None = None) -> dict:
         torch.set_num_threads(previous_threads)
 
 
+def _batched_trainer(model: SocialSTGCNN, batches: list[Scenes], dtype: torch.dtype):
+    optimizer = torch.optim.SGD(model.parameters(), lr=LEARNING_RATE)
+
+    def step(i: int) -> float:
+        optimizer.zero_grad()
+        with autocast(dtype, model.device):
+            loss = model.loss(batches[i % len(batches)])
+        loss.backward()
+        optimizer.step()
+        return loss.item()
+
+    return _TimedTrainer(step)
+
+
+def _reference_trainer(model: SocialSTGCNN, batches: list[Scenes], floor: float):
+    stack = ReferenceStack(model)
+    optimizer = torch.optim.SGD(stack.parameters(), lr=LEARNING_RATE)
+    inputs = []
+    for batch in batches:  # the reference's data loader: kernels made once, scene by scene
+        items = []
+        for s in range(len(batch)):
+            scene = batch[s].trimmed()
+            features, kernel = model_inputs(scene)
+            items.append(
+                (features.permute(3, 0, 1, 2), kernel[..., 0], future_displacements(scene))
+            )
+        inputs.append(items)
+
+    def step(i: int) -> float:
+        optimizer.zero_grad()
+        total = torch.zeros(())
+        for features, kernel, target in inputs[i % len(inputs)]:
+            params = stack(features, kernel)
+            total = total + scene_nll(params, target, torch.ones(1, target.shape[1]), floor)[0]
+        loss = total / BATCH_SIZE
+        loss.backward()
+        optimizer.step()
+        return loss.item()
+
+    return _TimedTrainer(step)
+
+
 def _measure(seconds: float) -> dict:
     load_before = os.getloadavg()[0]
+    peaks_before = {name: gemm_gflops(dtype) for name, dtype in PRECISIONS.items()}
     bench, config = BenchConfig(), ModelConfig()
     scenes = synthetic_scenes(bench, config)
-    batch_size = config.batch_size
-    batches = list(scenes.minibatches(batch_size, bench.seed, drop_last=True))
-
-    batched = SocialSTGCNN(config, seed=bench.seed)
-    per_scene = SocialSTGCNN(config, seed=bench.seed)
-    batched_opt = torch.optim.SGD(batched.parameters(), lr=config.learning_rate)
-    per_scene_opt = torch.optim.SGD(per_scene.parameters(), lr=config.learning_rate)
-
-    def batched_step(i: int) -> float:
-        batched_opt.zero_grad()
-        loss = batched.loss(batches[i % len(batches)])
-        loss.backward()
-        batched_opt.step()
-        return loss.item()
-
-    one_scene_inputs = [
-        [
-            (*model_inputs(scene), future_displacements(scene), scene.mask)
-            for scene in (batch[s].trimmed() for s in range(len(batch)))
-        ]
-        for batch in batches
-    ]
-
-    def per_scene_step(i: int) -> float:
-        items = one_scene_inputs[i % len(batches)]
-        per_scene_opt.zero_grad()
-        total = torch.zeros(())
-        for features, kernel, target, mask in items:
-            params = per_scene(features, kernel)
-            total = total + scene_nll(params, target, mask, config.probability_floor).sum()
-        loss = total / len(items)
-        loss.backward()
-        per_scene_opt.step()
-        return loss.item()
-
-    per_scene_trainer = _TimedTrainer(per_scene_step)
-    batched_trainer = _TimedTrainer(batched_step)
-    for _ in range(bench.warmup_steps):
-        per_scene_trainer.run(timed=False)
-        batched_trainer.run(timed=False)
+    batches = list(scenes.minibatches(BATCH_SIZE, bench.seed, drop_last=True))
+    flops = flops_per_scene(SocialSTGCNN(config, seed=bench.seed), batches[0])
+    trainers = {
+        name: _batched_trainer(SocialSTGCNN(config, seed=bench.seed), batches, dtype)
+        for name, dtype in PRECISIONS.items()
+    }
+    reference = _reference_trainer(
+        SocialSTGCNN(config, seed=bench.seed), batches, config.probability_floor
+    )
+    for trainer in (reference, *trainers.values()):
+        for _ in range(bench.warmup_steps):
+            trainer.run(timed=False)
     start = time.perf_counter()
     while time.perf_counter() - start < seconds:
-        per_scene_trainer.run(timed=True)
-        while batched_trainer.seconds < per_scene_trainer.seconds:
-            batched_trainer.run(timed=True)
-    per_scene_rate = per_scene_trainer.samples_per_s(batch_size)
-    batched_rate = batched_trainer.samples_per_s(batch_size)
-    common = min(len(per_scene_trainer.losses), len(batched_trainer.losses))
-    diff = np.abs(np.subtract(batched_trainer.losses[:common], per_scene_trainer.losses[:common]))
-    return {
-        "speedup_vs_per_scene": batched_rate / per_scene_rate,
+        reference.run(timed=True)
+        for trainer in trainers.values():
+            while trainer.seconds < reference.seconds:
+                trainer.run(timed=True)
+    peaks_after = {name: gemm_gflops(dtype) for name, dtype in PRECISIONS.items()}
+    reference_rate = reference.samples_per_s()
+    fp32 = trainers["fp32"]
+    common = min(len(reference.losses), len(fp32.losses))
+    diff = np.abs(np.subtract(fp32.losses[:common], reference.losses[:common]))
+    figures: dict = {
+        "flops_per_scene": round(flops),
+        "reference_samples_per_s": round(reference_rate, 1),
         "loss_max_abs_diff": float(diff.max()),
-        "batched_samples_per_s": batched_rate,
-        "per_scene_samples_per_s": per_scene_rate,
         "compared_steps": common,
+    }
+    for name, trainer in trainers.items():
+        rate = trainer.samples_per_s()
+        achieved = flops * rate / 1e9
+        peak = min(peaks_before[name], peaks_after[name])
+        figures[name] = {
+            "samples_per_s": round(rate, 1),
+            "speedup_vs_reference": round(rate / reference_rate, 2),
+            "achieved_gflops": round(achieved, 1),
+            "gemm_peak_gflops": round(peak, 1),
+            "fraction_of_peak": round(achieved / peak, 4),
+            "final_loss": round(trainer.losses[-1], 5),
+        }
+    both = min(len(trainers["bf16"].losses), len(fp32.losses)) - 1
+    relative = abs(trainers["bf16"].losses[both] / fp32.losses[both] - 1)
+    figures["bf16_loss_rel_diff"] = float(f"{relative:.3g}")
+    figures |= {
+        "gemm_peak_gflops_before": {k: round(v, 1) for k, v in peaks_before.items()},
+        "gemm_peak_gflops_after": {k: round(v, 1) for k, v in peaks_after.items()},
         "torch_threads": torch.get_num_threads(),
         "load_average_1min": [load_before, os.getloadavg()[0]],
     }
+    return figures
 
 
 def run(args: argparse.Namespace) -> dict:

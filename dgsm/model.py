@@ -670,7 +670,8 @@ class SocialSTGCNN(nn.Module):
         self._check_lengths(scenes)
         scenes = scenes.to(self.device)
         features, kernel = model_inputs(scenes)
-        return self(features, kernel, scenes.mask, scenes.obs[:, :, -1])
+        # fp32 out, whatever the matrix products ran in (dgsm.precision): the NLL stays fp32
+        return self(features, kernel, scenes.mask, scenes.obs[:, :, -1]).float()
 
     def output_frame(self, scenes: Scenes) -> torch.Tensor | None:
         """Each agent's heading frame [S, A, 2] the Gaussian is given in; None for world axes."""

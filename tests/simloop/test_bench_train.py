@@ -1,0 +1,47 @@
+"""``python -m bench train``: its reference stack is the batched model's function, its FLOP
+count is the convolutions' and products' own, and a short run reports every figure."""
+
+import torch
+
+from bench import train
+from dgsm.model import ModelConfig, SocialSTGCNN, future_displacements, model_inputs, scene_nll
+
+
+def test_the_reference_stack_computes_the_models_loss_and_gradients_scene_by_scene():
+    config = ModelConfig()
+    scenes = train.synthetic_scenes(train.BenchConfig(n_scenes=4), config)
+    model = SocialSTGCNN(config, seed=3)
+    stack = train.ReferenceStack(model)
+    model.loss(scenes).backward()
+    total = torch.zeros(())
+    for s in range(len(scenes)):
+        scene = scenes[s].trimmed()
+        features, kernel = model_inputs(scene)
+        params = stack(features.permute(3, 0, 1, 2), kernel[..., 0])
+        target = future_displacements(scene)
+        total = total + scene_nll(params, target, torch.ones(1, 5), config.probability_floor)[0]
+    (total / len(scenes)).backward()
+    assert abs(float(total / len(scenes)) - float(model.loss(scenes))) < 1e-5
+    conv = model.txpcnns[1].weight.grad
+    assert torch.allclose(stack.txpcnns[1].weight.grad, conv, atol=1e-5)
+    temporal = model.stgcns[0].temporal_conv.weight.grad.view(5, 3, 5).permute(0, 2, 1)
+    assert torch.allclose(stack.blocks[0].temporal.weight.grad[..., 0], temporal, atol=1e-5)
+
+
+def test_the_flop_count_is_the_convolutions_forward_and_twice_that_backward():
+    config = ModelConfig()
+    scenes = train.synthetic_scenes(train.BenchConfig(n_scenes=8), config)
+    flops = train.flops_per_scene(SocialSTGCNN(config), scenes)
+    # TXP-CNN: 20->40 then four 40->40 3x3 convolutions over 5 x 5 maps, 2 FLOPs a multiply-add
+    forward = 2 * 25 * 9 * 40 * (20 + 4 * 40 + 40)
+    assert forward * 3 <= flops <= forward * 3 * 1.02  # the rest: the small graph products
+
+
+def test_a_short_run_reports_each_precision_against_its_peak_and_the_reference():
+    figures = train.measure(seconds=1.0)
+    assert figures["loss_max_abs_diff"] <= 1e-5 and figures["compared_steps"] >= 3
+    for name in ("fp32", "bf16"):
+        part = figures[name]
+        assert part["samples_per_s"] > 0 and 0 < part["fraction_of_peak"] < 1
+        achieved = figures["flops_per_scene"] * part["samples_per_s"] / 1e9
+        assert abs(part["achieved_gflops"] - achieved) < 0.2
