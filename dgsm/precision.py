@@ -20,6 +20,7 @@ PRECISIONS = ("auto", "fp32", "bf16")
 """``auto``: bf16 where the device multiplies bf16 matrices natively, fp32 elsewhere."""
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 _CPU_BF16_FLAGS = {"amx_bf16", "avx512_bf16"}
+CPUINFO = Path("/proc/cpuinfo")
 
 
 def native_bf16(device: str | torch.device) -> bool:
@@ -29,7 +30,7 @@ def native_bf16(device: str | torch.device) -> bool:
     if device.type == "cuda":
         return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
     try:
-        text = Path("/proc/cpuinfo").read_text()
+        text = CPUINFO.read_text()
     except OSError:
         return False
     flags = next((line for line in text.splitlines() if line.startswith("flags")), "")

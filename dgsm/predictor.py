@@ -48,6 +48,7 @@ from dgsm.gem import OPTIMIZERS, ProjectedAdam
 from dgsm.metrics import agent_errors, constant_velocity
 from dgsm.model import ModelConfig, Prediction, SocialSTGCNN
 from dgsm.plugins import named_class
+from dgsm.precision import DTYPES, autocast, resolve_precision
 from dgsm.seeds import derived_seed
 from dgsm.strategies import StepContext, Strategy
 
@@ -123,16 +124,22 @@ class StgcnnPredictor:
         if cfg.init_from:
             load_model_weights(cfg.init_from, self.model)
         self.optimizer = make_optimizer(cfg, self.model)
+        self.dtype = DTYPES[resolve_precision(cfg.precision, setup.device)]
+
+    def _autocast(self):
+        return autocast(self.dtype, self.model.device)
 
     @torch.no_grad()
     def predict(self, scenes: Scenes) -> Prediction:
         """The mean path and marginal Gaussian of every agent (no samples drawn)."""
-        return self.model.predict(scenes, k=0)
+        with self._autocast():
+            return self.model.predict(scenes, k=0)
 
     @torch.no_grad()
     def sample(self, scenes: Scenes, k: int, generator: torch.Generator) -> Prediction:
         """The prediction with ``k`` paths drawn from ``generator``."""
-        return self.model.predict(scenes, k, generator=generator)
+        with self._autocast():
+            return self.model.predict(scenes, k, generator=generator)
 
     @torch.no_grad()
     def validation_loss(self, scenes: Scenes, batch_size: int = 512) -> float:
@@ -141,10 +148,11 @@ class StgcnnPredictor:
         was_training = self.model.training
         self.model.eval()
         try:
-            total = sum(
-                float(self.model.scene_losses(batch).sum())
-                for batch in scenes.minibatches(batch_size, 0, shuffle=False)
-            )
+            with self._autocast():
+                total = sum(
+                    float(self.model.scene_losses(batch).sum())
+                    for batch in scenes.minibatches(batch_size, 0, shuffle=False)
+                )
         finally:
             self.model.train(was_training)
         return total / len(scenes) if math.isfinite(total) else math.inf
@@ -159,7 +167,8 @@ class StgcnnPredictor:
         non-finite loss or gradient)."""
         self.model.train()
         self.optimizer.zero_grad(set_to_none=True)
-        loss = constraints.backward(self.model, batch)
+        with self._autocast():  # the memories' forward passes too: the gradients stay fp32
+            loss = constraints.backward(self.model, batch)
         if not guarded_step(self.cfg, self.model, self.optimizer, loss, constraints.step):
             return float("nan")
         return float(loss.detach())

@@ -32,6 +32,7 @@ from dgsm.gem import OPTIMIZERS, GemConfig, ProjectionCounters
 from dgsm.memory import plan_memory
 from dgsm.metrics import EvalConfig, backward_transfer, evaluate, forgetting
 from dgsm.model import MODEL_VARIANTS
+from dgsm.precision import resolve_precision
 from dgsm.predictor import (
     Constraints,
     Predictor,
@@ -70,6 +71,9 @@ class TrainConfig:
     k_samples: int = 20
     seed: int = 0
     device: str = "cpu"
+    precision: str = "fp32"
+    """``fp32``, ``bf16`` (matrix products on the matrix units, fp32 weights and loss:
+    ``dgsm.precision``) or ``auto`` (bf16 where the device has them natively)."""
     max_bad_steps: int = 25
     min_train_samples: int = 2
     eval_batch: int = 512
@@ -111,6 +115,7 @@ class TrainConfig:
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise DgsmError(f"option device {self.device!r}: no CUDA device is available here")
         GemConfig(self.margin, self.eps, self.solver)
+        resolve_precision(self.precision, self.device)
 
 
 @dataclass

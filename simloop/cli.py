@@ -36,6 +36,7 @@ from dgsm.errors import DgsmError
 from dgsm.gem import OPTIMIZERS
 from dgsm.model import MODEL_VARIANTS, ModelConfig, SocialSTGCNN
 from dgsm.online import ONLINE_TRAINING, OnlineConfig
+from dgsm.precision import PRECISIONS, resolve_precision
 from dgsm.predictor import PREDICTORS, load_model_weights, predictor_class
 from dgsm.strategies import STRATEGIES, make_strategy
 from dgsm.trainer import TrainConfig
@@ -345,6 +346,15 @@ def _add_learner_options(
     _add_divergence_options(parser, _default(divergence, "min_cases"))
     _config_option(parser, "--solver", learner, "solver", "QP solver: daqp or quadprog")
     _config_option(parser, "--device", learner, "device", "torch device: cpu or cuda")
+    _config_option(
+        parser,
+        "--precision",
+        learner,
+        "precision",
+        "fp32, bf16 (matrix products in bf16 on the matrix units; weights, loss and the "
+        "projection in fp32) or auto (bf16 where the CPU has AMX or AVX512-BF16, or on a GPU)",
+        choices=PRECISIONS,
+    )
 
 
 def _add_train_options(
@@ -789,7 +799,8 @@ def _train_config(
     if not args.lr > 0:
         raise CliError(f"--lr {args.lr}: must be positive")
     predictor_class(args.predictor)  # a user's class that does not import fails here, early
-    return TrainConfig(
+    cfg = TrainConfig(
+        precision=args.precision,
         strategy=strategy,
         predictor=args.predictor,
         model=args.model,
@@ -806,6 +817,11 @@ def _train_config(
         divergence=_divergence_config(args),
         init_from=str(args.init_from) if args.init_from else None,
     )
+    if cfg.precision != "auto":
+        return cfg
+    precision = resolve_precision(cfg.precision, cfg.device)
+    _log(args)(f"precision: {precision} (auto, on {cfg.device})")
+    return dataclasses.replace(cfg, precision=precision)
 
 
 def _divergence_config(args: argparse.Namespace) -> DivergenceConfig:

@@ -58,6 +58,7 @@ def _learner(config) -> dict:
         "memory_cl": "memory_cl",
         "solver": "solver",
         "device": "device",
+        "precision": "precision",
     }
     divergence = config.divergence if isinstance(config, TrainConfig) else DivergenceConfig
     return (
