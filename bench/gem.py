@@ -1,5 +1,19 @@
 """Gradient projection: its share of a continual-learning step, D-GSM vs GSM cost on the same
-stream, and the peak resident memory of a GSM run with M_cl = 3,500."""
+stream, the cost of a constrained step against a plain one, the paper's GSM epoch, and the peak
+resident memory of a GSM run with M_cl = 3,500.
+
+Step costs are measured on steps taken in turns (a constrained step, then a plain one; a D-GSM
+step, then a GSM one), so load from other processes hits both sides alike:
+
+- ``constrained_step_efficiency``: a GSM step (the batch of 128, then each past scenario's
+  memory, M_cl = 3,500 over 3 scenarios, a pass each, and the projection) over a plain step on
+  as many samples (one pass over the batch and the memories pooled): 1.0 would mean the
+  constraints cost nothing beyond their samples;
+- ``dgsm_gsm_step_time_ratio``: a step with D-GSM's last allocation over one with GSM's,
+  beside ``dgsm_gsm_sample_ratio``, the samples each step passes (batch plus memory);
+- ``gsm_epoch_seconds``: one GSM epoch of the paper's size, 7,000 samples in batches of 128
+  with M_cl = 3,500 over 3 past scenarios (the paper reports about 900 s on a GPU).
+"""
 
 from __future__ import annotations
 
@@ -15,6 +29,7 @@ import torch
 from dgsm import gem, strategies
 from dgsm.data import Scenes
 from dgsm.divergence import DivergenceConfig
+from dgsm.model import ModelConfig, SocialSTGCNN
 from dgsm.trainer import ContinualRunner, ScenarioData, TrainConfig
 
 SAMPLES = 5_000
@@ -80,8 +95,81 @@ def run_strategy(name: str, data: list[ScenarioData], out: Path) -> tuple[dict, 
     return metrics, timed.seconds
 
 
+BATCH = 128
+"""Samples of the current scenario per step (the paper's batch size)."""
+M_CL = 3_500
+EPOCH_SAMPLES = 7_000
+"""The paper's GSM epoch: 7,000 training samples of the current scenario."""
+
+
+def _memories(sizes: list[int]) -> list[Scenes]:
+    """A memory of ``sizes[r]`` windows of past scenario r (the stream's turning kinds)."""
+    kinds = [(0.0, 12.0), (0.15, 8.0), (0.6, 5.0)]
+    return [
+        motion_scenes(n, rate, speed, 100 + r)
+        for r, (n, (rate, speed)) in enumerate(zip(sizes, kinds, strict=False))
+    ]
+
+
+def _step(model, optimizer, strategy: strategies.Strategy, batch: Scenes, memories) -> float:
+    """Seconds of one optimiser step of ``strategy`` (SGD) on ``batch`` under ``memories``."""
+    ctx = strategies.StepContext(
+        memories, gem.GemConfig(), gem.ProjectionCounters(), torch.Generator(), len(batch)
+    )
+    started = time.perf_counter()
+    optimizer.zero_grad(set_to_none=True)
+    strategy.backward(model, batch, ctx)
+    optimizer.step()
+    return time.perf_counter() - started
+
+
+def step_costs(
+    repeats: int = 10,
+    dgsm_memory: list[int] | None = None,
+    m_cl: int = M_CL,
+    epoch_samples: int = EPOCH_SAMPLES,
+) -> dict:
+    """The step figures of the module docstring (``repeats`` turns each, medians);
+    ``dgsm_memory``: D-GSM's allocation to compare with GSM's equal one (None: skipped)."""
+    model = SocialSTGCNN(ModelConfig(), seed=0)
+    optimizer = torch.optim.SGD(model.parameters(), lr=0.001)
+    equal = [m_cl // 3] * 3
+    memories = _memories(equal)
+    batch = motion_scenes(BATCH, 0.3, 6.0, 7)
+    pooled = strategies.concat_scenes([batch, *memories])
+    gsm, plain = strategies.Gsm(), strategies.Strategy()
+    pairs = {"constrained": [], "plain": []}
+    for _ in range(repeats + 1):  # the first turn warms up
+        pairs["constrained"].append(_step(model, optimizer, gsm, batch, memories))
+        pairs["plain"].append(_step(model, optimizer, plain, pooled, []))
+    figures = {
+        "constrained_step_seconds": round(float(np.median(pairs["constrained"][1:])), 4),
+        "plain_step_seconds": round(float(np.median(pairs["plain"][1:])), 4),
+    }
+    figures["constrained_step_efficiency"] = round(
+        figures["constrained_step_seconds"] / figures["plain_step_seconds"], 3
+    )
+    if dgsm_memory:
+        dgsm_memories = [m for m in _memories(dgsm_memory) if len(m)]
+        times = {"dgsm": [], "gsm": []}
+        for _ in range(repeats + 1):
+            times["dgsm"].append(_step(model, optimizer, gsm, batch, dgsm_memories))
+            times["gsm"].append(_step(model, optimizer, gsm, batch, memories))
+        ratio = np.median(times["dgsm"][1:]) / np.median(times["gsm"][1:])
+        figures["dgsm_gsm_step_time_ratio"] = round(float(ratio), 4)
+        samples = (BATCH + sum(dgsm_memory)) / (BATCH + sum(equal))
+        figures["dgsm_gsm_sample_ratio"] = round(samples, 4)
+    current = motion_scenes(epoch_samples, 0.3, 6.0, 8)
+    started = time.perf_counter()
+    for part in current.minibatches(BATCH, 0):
+        _step(model, optimizer, gsm, part, memories)
+    figures["gsm_epoch_seconds"] = round(time.perf_counter() - started, 2)
+    return figures
+
+
 def run(args: argparse.Namespace) -> dict:
-    """``python -m bench gem``: projection share, D-GSM/GSM time and memory, peak RSS."""
+    """``python -m bench gem``: projection share, D-GSM/GSM time and memory, step costs, the
+    paper's GSM epoch, peak RSS."""
     torch.manual_seed(0)
     data = stream()
     with tempfile.TemporaryDirectory() as tmp:
@@ -104,4 +192,5 @@ def run(args: argparse.Namespace) -> dict:
         "projections": gsm["projections"],
         "qp_failures": gsm["qp_failures"],
         "peak_rss_mb": round(peak_rss_mb, 1),
+        **step_costs(dgsm_memory=[int(m) for m in dgsm["allocation"][-1]]),
     }
