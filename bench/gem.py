@@ -12,7 +12,8 @@ step, then a GSM one), so load from other processes hits both sides alike:
 - ``dgsm_gsm_step_time_ratio``: a step with D-GSM's last allocation over one with GSM's,
   beside ``dgsm_gsm_sample_ratio``, the samples each step passes (batch plus memory);
 - ``gsm_epoch_seconds``: one GSM epoch of the paper's size, 7,000 samples in batches of 128
-  with M_cl = 3,500 over 3 past scenarios (the paper reports about 900 s on a GPU).
+  with M_cl = 3,500 over 3 past scenarios, in fp32 and in bf16 (the paper reports about 900 s
+  on a GPU).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from dgsm import gem, strategies
 from dgsm.data import Scenes
 from dgsm.divergence import DivergenceConfig
 from dgsm.model import ModelConfig, SocialSTGCNN
+from dgsm.precision import DTYPES, autocast
 from dgsm.trainer import ContinualRunner, ScenarioData, TrainConfig
 
 SAMPLES = 5_000
@@ -111,14 +113,23 @@ def _memories(sizes: list[int]) -> list[Scenes]:
     ]
 
 
-def _step(model, optimizer, strategy: strategies.Strategy, batch: Scenes, memories) -> float:
-    """Seconds of one optimiser step of ``strategy`` (SGD) on ``batch`` under ``memories``."""
+def _step(
+    model,
+    optimizer,
+    strategy: strategies.Strategy,
+    batch: Scenes,
+    memories,
+    dtype: torch.dtype = torch.float32,
+) -> float:
+    """Seconds of one optimiser step of ``strategy`` (SGD) on ``batch`` under ``memories``,
+    matrix products in ``dtype`` (``dgsm.precision.autocast``)."""
     ctx = strategies.StepContext(
         memories, gem.GemConfig(), gem.ProjectionCounters(), torch.Generator(), len(batch)
     )
     started = time.perf_counter()
     optimizer.zero_grad(set_to_none=True)
-    strategy.backward(model, batch, ctx)
+    with autocast(dtype, model.device):
+        strategy.backward(model, batch, ctx)
     optimizer.step()
     return time.perf_counter() - started
 
@@ -160,10 +171,12 @@ def step_costs(
         samples = (BATCH + sum(dgsm_memory)) / (BATCH + sum(equal))
         figures["dgsm_gsm_sample_ratio"] = round(samples, 4)
     current = motion_scenes(epoch_samples, 0.3, 6.0, 8)
-    started = time.perf_counter()
-    for part in current.minibatches(BATCH, 0):
-        _step(model, optimizer, gsm, part, memories)
-    figures["gsm_epoch_seconds"] = round(time.perf_counter() - started, 2)
+    figures["gsm_epoch_seconds"] = {}
+    for name, dtype in DTYPES.items():
+        started = time.perf_counter()
+        for part in current.minibatches(BATCH, 0):
+            _step(model, optimizer, gsm, part, memories, dtype)
+        figures["gsm_epoch_seconds"][name] = round(time.perf_counter() - started, 2)
     return figures
 
 

@@ -16,7 +16,9 @@ Measured in one run, on torch's current threads:
 - the reference's own loop (``ReferenceStack``): the upstream Social-STGCNN layer stack
   (``Conv2d``, the einsum graph product, ``BatchNorm2d``, ``nn.PReLU``) with the same weights,
   one unpadded scene per forward, no masks, graph kernels precomputed as the reference's data
-  loader does, 128 scene losses summed per step, fp32 (the reference has no other).
+  loader does, 128 scene losses summed per step, fp32 (the reference has no other);
+- the accuracy guard ``bf16_val_nll_rel_diff``: the held-out NLL of bf16 training against
+  fp32's after the same 40 steps (target: within 2 %).
 
 The trainers start from the same weights, see the same batches of the same synthetic scenes and
 take turns (each trainer's timed steps add up to about the same wall time), so load from other
@@ -30,7 +32,7 @@ import argparse
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -52,6 +54,9 @@ BATCH_SIZE = 128
 """Scenes per step: the paper's batch size (``TrainConfig.batch_size``)."""
 LEARNING_RATE = 0.001
 PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}
+VALIDATION_STEPS = 40
+VALIDATION_LR = 0.003
+"""The accuracy guard's schedule: enough Adam steps to move the NLL well below its start."""
 
 
 @dataclass(frozen=True)
@@ -251,6 +256,25 @@ def _reference_trainer(model: SocialSTGCNN, batches: list[Scenes], floor: float)
     return _TimedTrainer(step)
 
 
+def validation_gap(config: ModelConfig, bench: BenchConfig, batches: list[Scenes]) -> float:
+    """|NLL_bf16 / NLL_fp32 - 1| on held-out scenes after the same ``VALIDATION_STEPS`` steps
+    (Adam, from the same weights, on the same batches), each model evaluated in its precision."""
+    held_out = synthetic_scenes(replace(bench, n_scenes=512, seed=bench.seed + 1), config)
+    nll = {}
+    for name, dtype in PRECISIONS.items():
+        model = SocialSTGCNN(config, seed=bench.seed)
+        optimizer = torch.optim.Adam(model.parameters(), lr=VALIDATION_LR)
+        for i in range(VALIDATION_STEPS):
+            optimizer.zero_grad()
+            with autocast(dtype, model.device):
+                loss = model.loss(batches[i % len(batches)])
+            loss.backward()
+            optimizer.step()
+        with torch.no_grad(), autocast(dtype, model.device):
+            nll[name] = float(model.loss(held_out))
+    return float(f"{abs(nll['bf16'] / nll['fp32'] - 1):.3g}")
+
+
 def _measure(seconds: float) -> dict:
     load_before = os.getloadavg()[0]
     peaks_before = {name: gemm_gflops(dtype) for name, dtype in PRECISIONS.items()}
@@ -300,6 +324,7 @@ def _measure(seconds: float) -> dict:
     both = min(len(trainers["bf16"].losses), len(fp32.losses)) - 1
     relative = abs(trainers["bf16"].losses[both] / fp32.losses[both] - 1)
     figures["bf16_loss_rel_diff"] = float(f"{relative:.3g}")
+    figures["bf16_val_nll_rel_diff"] = validation_gap(config, bench, batches)
     figures |= {
         "gemm_peak_gflops_before": {k: round(v, 1) for k, v in peaks_before.items()},
         "gemm_peak_gflops_after": {k: round(v, 1) for k, v in peaks_after.items()},

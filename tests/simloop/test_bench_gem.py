@@ -11,4 +11,6 @@ def test_step_costs_compare_a_constrained_step_with_a_plain_one_on_as_many_sampl
     )
     assert figures["constrained_step_seconds"] > 0 and figures["plain_step_seconds"] > 0
     assert figures["dgsm_gsm_sample_ratio"] == round((128 + 60) / (128 + 90), 4)
-    assert figures["dgsm_gsm_step_time_ratio"] > 0 and figures["gsm_epoch_seconds"] > 0
+    assert figures["dgsm_gsm_step_time_ratio"] > 0
+    assert set(figures["gsm_epoch_seconds"]) == {"fp32", "bf16"}
+    assert all(seconds > 0 for seconds in figures["gsm_epoch_seconds"].values())

@@ -21,7 +21,7 @@ def test_the_reference_stack_computes_the_models_loss_and_gradients_scene_by_sce
         target = future_displacements(scene)
         total = total + scene_nll(params, target, torch.ones(1, 5), config.probability_floor)[0]
     (total / len(scenes)).backward()
-    assert abs(float(total / len(scenes)) - float(model.loss(scenes))) < 1e-5
+    assert abs(float(total.detach()) / len(scenes) - float(model.loss(scenes).detach())) < 1e-5
     conv = model.txpcnns[1].weight.grad
     assert torch.allclose(stack.txpcnns[1].weight.grad, conv, atol=1e-5)
     temporal = model.stgcns[0].temporal_conv.weight.grad.view(5, 3, 5).permute(0, 2, 1)
