@@ -356,7 +356,11 @@ class SceneNorm(nn.Module):
         self.register_buffer("running_var", torch.ones(channels))
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-        """Normalised ``x`` [C, T, A, S]; ``mask`` [1, 1, A, S] float, or None for one scene."""
+        """Normalised ``x`` [C, T, A, S]; ``mask`` [1, 1, A, S] float, or None for one scene.
+        Computed in fp32 whatever ``x`` is: with its statistics in bf16 (and the output layer,
+        which ``forward`` keeps in fp32 too) bf16 training's held-out NLL was 2.4 % off fp32's
+        (``bench train``'s ``bf16_val_nll_rel_diff``), 0.8 % with both in fp32."""
+        x = x.float()
         scene_stats = self.training or self.scene_at_inference
         if mask is None:
             return F.batch_norm(
@@ -658,11 +662,14 @@ class SocialSTGCNN(nn.Module):
         for conv, prelu in zip(self.txpcnns[1:], self.txp_prelus[1:], strict=True):
             x = _masked(prelu(conv(x)) + x, txp_mask)
         if self.head is None:
-            return self.txp_output(x).permute(0, 3, 1, 2)
+            with _full_precision(x):  # the Gaussian's parameters in fp32 (dgsm.precision)
+                return self.txp_output(x.float()).permute(0, 3, 1, 2)
         context = x.permute(0, 3, 1, 2).reshape(n_scenes, n_agents, -1)
         if last_positions is None:
             raise ValueError("SocialSTGCNN.forward: cv-residual needs last_positions")
-        return self.head(context, features.permute(3, 2, 1, 0), last_positions, mask)
+        with _full_precision(context):
+            steps = features.permute(3, 2, 1, 0)
+            return self.head(context.float(), steps, last_positions, mask)
 
     def gaussian(self, scenes: Scenes) -> torch.Tensor:
         """Raw Gaussian parameters [S, A, Tf, 5] for every agent and future step of ``scenes``,
@@ -762,6 +769,11 @@ class SocialSTGCNN(nn.Module):
                 f"ModelConfig has obs_frames={self.config.obs_frames}, "
                 f"fut_frames={self.config.fut_frames}"
             )
+
+
+def _full_precision(x: torch.Tensor):
+    """Autocast off on ``x``'s device for the block: its layers run in fp32."""
+    return torch.autocast(x.device.type, enabled=False)
 
 
 def _masked(x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
