@@ -89,12 +89,15 @@ ONLINE_TRAINING = TrainConfig(
     optimizer="adam",
     clip_norm=1.0,
     model="cv-residual",
+    precision="fp32",
 )
 """The learner's defaults online (``simloop run``, ``demo``, ``stress``), where they differ
 from the paper's offline ones: a model that starts at constant velocity, and Adam, whose
 per-parameter step sizes move the mean residual within a few hundred steps where SGD (at 0.05
 with the gradient clipped to 1, or 0.5) stayed at constant velocity; ``ProjectedAdam``
-projects Adam's own step, so GEM's guarantee holds for the step taken."""
+projects Adam's own step, so GEM's guarantee holds for the step taken. fp32: online steps are
+small (32 windows), where bf16's casts cost more than its matrix units give (``simloop run``
+over highway merge and roundabout: realtime factor 6.2x in fp32, 5.2x in bf16)."""
 
 
 def online_predictor(cfg: TrainConfig, obs_frames: int, fut_frames: int) -> Predictor:

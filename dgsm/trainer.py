@@ -71,9 +71,11 @@ class TrainConfig:
     k_samples: int = 20
     seed: int = 0
     device: str = "cpu"
-    precision: str = "fp32"
+    precision: str = "auto"
     """``fp32``, ``bf16`` (matrix products on the matrix units, fp32 weights and loss:
-    ``dgsm.precision``) or ``auto`` (bf16 where the device has them natively)."""
+    ``dgsm.precision``) or ``auto``: bf16 where the device has them natively (AMX or
+    AVX512-BF16, a GPU), fp32 elsewhere. Resolved when the config is made, so the config
+    (and metrics.json) holds the precision in force."""
     max_bad_steps: int = 25
     min_train_samples: int = 2
     eval_batch: int = 512
@@ -115,7 +117,7 @@ class TrainConfig:
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise DgsmError(f"option device {self.device!r}: no CUDA device is available here")
         GemConfig(self.margin, self.eps, self.solver)
-        resolve_precision(self.precision, self.device)
+        object.__setattr__(self, "precision", resolve_precision(self.precision, self.device))
 
 
 @dataclass
@@ -370,6 +372,7 @@ class ContinualRunner:
             predictor.load_state_dict(state.model)
             repository = ScenarioRepository.from_state_dict(state.repository)
             self.log(f"resuming after scenario {state.done} of {len(self.scenarios)}")
+        self.log(f"{self.cfg.predictor} in {self.cfg.precision} on {self.cfg.device}")
         for c in range(state.done, len(self.scenarios)):
             self._scenario(c, predictor, repository, state)
             state.done = c + 1

@@ -36,7 +36,7 @@ from dgsm.errors import DgsmError
 from dgsm.gem import OPTIMIZERS
 from dgsm.model import MODEL_VARIANTS, ModelConfig, SocialSTGCNN
 from dgsm.online import ONLINE_TRAINING, OnlineConfig
-from dgsm.precision import PRECISIONS, resolve_precision
+from dgsm.precision import PRECISIONS
 from dgsm.predictor import PREDICTORS, load_model_weights, predictor_class
 from dgsm.strategies import STRATEGIES, make_strategy
 from dgsm.trainer import TrainConfig
@@ -817,11 +817,7 @@ def _train_config(
         divergence=_divergence_config(args),
         init_from=str(args.init_from) if args.init_from else None,
     )
-    if cfg.precision != "auto":
-        return cfg
-    precision = resolve_precision(cfg.precision, cfg.device)
-    _log(args)(f"precision: {precision} (auto, on {cfg.device})")
-    return dataclasses.replace(cfg, precision=precision)
+    return cfg
 
 
 def _divergence_config(args: argparse.Namespace) -> DivergenceConfig:

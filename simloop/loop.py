@@ -434,6 +434,8 @@ class OnlineLoop:
     def run(self) -> LoopResult:
         """Run until the stream or ``duration`` ends, or Ctrl-C; the learner ends consolidated."""
         started = self._started = time.perf_counter()
+        train = self.train_cfg
+        self.log(f"{train.predictor} in {train.precision} on {train.device}")
         try:
             for index, (spec, seed) in enumerate(self.variants):
                 if self._out_of_time():

@@ -619,8 +619,9 @@ def test_one_run_of_two_scenarios_by_value():
         (150, 15.0, "memory script:a 16: split equally, divergence not measured yet", "WARN"),
         (233, 23.3, "memory script:a 16 (weighted CKLD 1.5 nats, 1.2-1.9)", "INFO"),
     ]
-    assert engine.logged[0] == "[1] script:a?label=a (seed 11): 15 s, memory -"
-    assert engine.logged[1] == "[2] script:b?label=b (seed 12): 15 s, memory {'script:a': 16}"
+    assert engine.logged[0] == f"social-stgcnn in {engine.train_cfg.precision} on cpu"
+    assert engine.logged[1] == "[1] script:a?label=a (seed 11): 15 s, memory -"
+    assert engine.logged[2] == "[2] script:b?label=b (seed 12): 15 s, memory {'script:a': 16}"
 
 
 def test_blocks_are_counted_from_each_scenario_start():
@@ -728,7 +729,7 @@ def test_a_crashed_simulator_is_reopened_with_a_derived_seed_and_a_fresh_history
     assert OPENED == [("x", 11), ("x", derive_seed(11, 1))]
     assert engine.result.simulator_restarts == 1
     assert (
-        engine.logged[1]
+        engine.logged[2]
         == "    simulator fault (RuntimeError: scripted simulator crash); restart 1"
     )
     predicted = [tick for tick, _, _, _, p in sink.ticks if p is not None]
