@@ -17,6 +17,10 @@ Measured in one run, on torch's current threads:
   (``Conv2d``, the einsum graph product, ``BatchNorm2d``, ``nn.PReLU``) with the same weights,
   one unpadded scene per forward, no masks, graph kernels precomputed as the reference's data
   loader does, 128 scene losses summed per step, fp32 (the reference has no other);
+- the same batched trainers with ``torch.compile`` of the loss (``*_compiled``: inductor fuses
+  the elementwise work between the convolutions; the trainers do not compile, as batches of
+  other agent counts would each compile again), their losses against the reference's
+  (``compiled_loss_max_abs_diff``) and the warm-up time, compilation included;
 - the accuracy guard ``bf16_val_nll_rel_diff``: the held-out NLL of bf16 training against
   fp32's after the same 40 steps (target: within 2 %).
 
@@ -29,6 +33,7 @@ reference's step by step: one batched step moves the weights as 128 one-scene pa
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import time
 from collections.abc import Callable
@@ -202,25 +207,28 @@ def flops_per_scene(model: SocialSTGCNN, batch: Scenes) -> float:
     return counter.get_total_flops() / len(batch)
 
 
-def measure(seconds: float = 20.0, threads: int | None = None) -> dict:
+def measure(seconds: float = 20.0, threads: int | None = None, compiled: bool = True) -> dict:
     """The figures of the module docstring; ``threads`` sets torch's intra-op threads for the
-    run (None keeps the current setting)."""
+    run (None keeps the current setting); ``compiled``: measure the compiled trainers too."""
     previous_threads = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(threads)
     try:
-        return _measure(seconds)
+        return _measure(seconds, compiled)
     finally:
         torch.set_num_threads(previous_threads)
 
 
-def _batched_trainer(model: SocialSTGCNN, batches: list[Scenes], dtype: torch.dtype):
+def _batched_trainer(
+    model: SocialSTGCNN, batches: list[Scenes], dtype: torch.dtype, compiled: bool = False
+):
     optimizer = torch.optim.SGD(model.parameters(), lr=LEARNING_RATE)
+    loss_of = torch.compile(model.loss, dynamic=False) if compiled else model.loss
 
     def step(i: int) -> float:
         optimizer.zero_grad()
         with autocast(dtype, model.device):
-            loss = model.loss(batches[i % len(batches)])
+            loss = loss_of(batches[i % len(batches)])
         loss.backward()
         optimizer.step()
         return loss.item()
@@ -275,7 +283,8 @@ def validation_gap(config: ModelConfig, bench: BenchConfig, batches: list[Scenes
     return float(f"{abs(nll['bf16'] / nll['fp32'] - 1):.3g}")
 
 
-def _measure(seconds: float) -> dict:
+def _measure(seconds: float, compiled: bool) -> dict:
+    logging.getLogger("torch._dynamo").setLevel(logging.ERROR)  # graph-break notes, not faults
     load_before = os.getloadavg()[0]
     peaks_before = {name: gemm_gflops(dtype) for name, dtype in PRECISIONS.items()}
     bench, config = BenchConfig(), ModelConfig()
@@ -283,15 +292,20 @@ def _measure(seconds: float) -> dict:
     batches = list(scenes.minibatches(BATCH_SIZE, bench.seed, drop_last=True))
     flops = flops_per_scene(SocialSTGCNN(config, seed=bench.seed), batches[0])
     trainers = {
-        name: _batched_trainer(SocialSTGCNN(config, seed=bench.seed), batches, dtype)
+        f"{name}{suffix}": _batched_trainer(
+            SocialSTGCNN(config, seed=bench.seed), batches, dtype, compiled=bool(suffix)
+        )
+        for suffix in (("", "_compiled") if compiled else ("",))
         for name, dtype in PRECISIONS.items()
     }
     reference = _reference_trainer(
         SocialSTGCNN(config, seed=bench.seed), batches, config.probability_floor
     )
+    compile_started = time.perf_counter()
     for trainer in (reference, *trainers.values()):
         for _ in range(bench.warmup_steps):
             trainer.run(timed=False)
+    warm_seconds = time.perf_counter() - compile_started
     start = time.perf_counter()
     while time.perf_counter() - start < seconds:
         reference.run(timed=True)
@@ -312,7 +326,8 @@ def _measure(seconds: float) -> dict:
     for name, trainer in trainers.items():
         rate = trainer.samples_per_s()
         achieved = flops * rate / 1e9
-        peak = min(peaks_before[name], peaks_after[name])
+        precision = name.removesuffix("_compiled")
+        peak = min(peaks_before[precision], peaks_after[precision])
         figures[name] = {
             "samples_per_s": round(rate, 1),
             "speedup_vs_reference": round(rate / reference_rate, 2),
@@ -324,6 +339,13 @@ def _measure(seconds: float) -> dict:
     both = min(len(trainers["bf16"].losses), len(fp32.losses)) - 1
     relative = abs(trainers["bf16"].losses[both] / fp32.losses[both] - 1)
     figures["bf16_loss_rel_diff"] = float(f"{relative:.3g}")
+    if compiled:
+        fused = trainers["fp32_compiled"]
+        both = min(len(fused.losses), len(reference.losses))
+        figures["compiled_loss_max_abs_diff"] = float(
+            np.abs(np.subtract(fused.losses[:both], reference.losses[:both])).max()
+        )
+    figures["warm_up_seconds"] = round(warm_seconds, 1)
     figures["bf16_val_nll_rel_diff"] = validation_gap(config, bench, batches)
     figures |= {
         "gemm_peak_gflops_before": {k: round(v, 1) for k, v in peaks_before.items()},
