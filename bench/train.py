@@ -327,7 +327,7 @@ def _measure(seconds: float, compiled: bool) -> dict:
         rate = trainer.samples_per_s()
         achieved = flops * rate / 1e9
         precision = name.removesuffix("_compiled")
-        peak = min(peaks_before[precision], peaks_after[precision])
+        peak = max(peaks_before[precision], peaks_after[precision])  # the machine at its best
         figures[name] = {
             "samples_per_s": round(rate, 1),
             "speedup_vs_reference": round(rate / reference_rate, 2),

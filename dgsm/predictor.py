@@ -125,6 +125,8 @@ class StgcnnPredictor:
             load_model_weights(cfg.init_from, self.model)
         self.optimizer = make_optimizer(cfg, self.model)
         self.dtype = DTYPES[resolve_precision(cfg.precision, setup.device)]
+        if cfg.compile:
+            self.model.compile()
 
     def _autocast(self):
         return autocast(self.dtype, self.model.device)

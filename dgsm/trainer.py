@@ -71,6 +71,12 @@ class TrainConfig:
     k_samples: int = 20
     seed: int = 0
     device: str = "cpu"
+    compile: bool = False
+    """Compile the model's forward pass with ``torch.compile``: inductor fuses the elementwise
+    work between the convolutions, 1.4x per step on the bench's batches (``bench train``'s
+    ``*_compiled``), but every new batch shape (agent count, the last batch, evaluation)
+    compiles again: ``simloop train`` of two scenarios, 1,000 samples, 3 epochs trained 117 s
+    with it against 5 s without. For long runs only."""
     precision: str = "auto"
     """``fp32``, ``bf16`` (matrix products on the matrix units, fp32 weights and loss:
     ``dgsm.precision``) or ``auto``: bf16 where the device has them natively (AMX or

@@ -346,6 +346,13 @@ def _add_learner_options(
     _add_divergence_options(parser, _default(divergence, "min_cases"))
     _config_option(parser, "--solver", learner, "solver", "QP solver: daqp or quadprog")
     _config_option(parser, "--device", learner, "device", "torch device: cpu or cuda")
+    parser.add_argument(
+        "--compile",
+        action="store_true",
+        default=_default(learner, "compile"),
+        help="compile the model with torch.compile: 1.4x faster steps, but every new batch "
+        "shape compiles again (minutes per run): for long runs only",
+    )
     _config_option(
         parser,
         "--precision",
@@ -800,6 +807,7 @@ def _train_config(
         raise CliError(f"--lr {args.lr}: must be positive")
     predictor_class(args.predictor)  # a user's class that does not import fails here, early
     cfg = TrainConfig(
+        compile=args.compile,
         precision=args.precision,
         strategy=strategy,
         predictor=args.predictor,

@@ -69,3 +69,20 @@ def test_auto_is_bf16_only_on_a_cpu_with_native_bf16(tmp_path, monkeypatch, flag
     assert precision.resolve_precision("fp32", "cpu") == "fp32"
     with pytest.raises(DgsmError, match="option precision 'fp16' not one of auto, fp32, bf16"):
         TrainConfig(precision="fp16")
+
+
+def test_a_compiled_model_gives_the_eager_models_loss_and_gradients():
+    scenes = synthetic_scenes(BenchConfig(n_scenes=64), ModelConfig())
+    made = [
+        StgcnnPredictor(PredictorSetup(20, 40, 0, "cpu", TrainConfig(compile=compiled)))
+        for compiled in (False, True)
+    ]
+    losses, grads = [], []
+    for predictor in made:
+        loss = predictor.model.loss(scenes)
+        loss.backward()
+        losses.append(float(loss.detach()))
+        grads.append(flat_gradient(trainable_parameters(predictor.model)))
+    assert abs(losses[0] - losses[1]) < 1e-5
+    assert torch.allclose(grads[0], grads[1], atol=1e-5)
+    assert set(made[1].state_dict()) == set(made[0].state_dict())  # checkpoints unchanged

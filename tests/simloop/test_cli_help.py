@@ -59,6 +59,7 @@ def _learner(config) -> dict:
         "solver": "solver",
         "device": "device",
         "precision": "precision",
+        "compile": "compile",
     }
     divergence = config.divergence if isinstance(config, TrainConfig) else DivergenceConfig
     return (
@@ -218,7 +219,7 @@ def test_help_shows_each_options_default_from_its_config(command, capsys, monkey
     }
     for dest in HOMES[command]:
         value = _expected(command, dest)
-        if value is not None:
+        if value is not None and value is not False:  # a flag that is off shows no default
             assert f"(default: {value})" in entries[options[dest]], entries[options[dest]]
     assert "(default: None)" not in text and "(default: False)" not in text
 
