@@ -16,6 +16,7 @@ scenario that recurs is a fresh variant of the same task.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import tomllib
@@ -30,7 +31,7 @@ from scenarios.cache import cache_root, uncached
 from scenarios.errors import ScenarioError
 from scenarios.samples import FORMAT_VERSION, SampleSet
 from scenarios.seeds import derive_seed
-from scenarios.spec import Spec, Value, get_source, parse_spec, scenario_def
+from scenarios.spec import SOURCES, Spec, Value, get_source, parse_spec, scenario_def
 from scenarios.tracks import Tracks
 from scenarios.windows import WindowConfig, make_samples, split_counts
 
@@ -261,6 +262,22 @@ def _stats(recordings: list[Tracks]) -> dict:
     }
 
 
+def _cache_path(spec: Spec, seed: int, cfg: WindowConfig, options: Mapping[str, str]) -> Path:
+    return (
+        cache_root()
+        / "samples"
+        / f"{cache_key(spec, spec.resolve(seed, options), seed, cfg, options)}.npz"
+    )
+
+
+def _store(samples: SampleSet, path: Path) -> None:
+    """Write ``samples`` to the cache entry ``path``; an unwritable cache is one warning."""
+    try:
+        samples.save(path)
+    except OSError as exc:
+        uncached(exc)
+
+
 def cached_samples(
     spec: Spec,
     seed: int,
@@ -277,8 +294,7 @@ def cached_samples(
     options = options or {}
     if not use_cache:
         return build_samples(spec, seed, cfg, options, progress), "built"
-    key = cache_key(spec, spec.resolve(seed, options), seed, cfg, options)
-    path = cache_root() / "samples" / f"{key}.npz"
+    path = _cache_path(spec, seed, cfg, options)
     origin = "built"
     if path.exists() and not rebuild:
         try:
@@ -286,11 +302,23 @@ def cached_samples(
         except ScenarioError:
             origin = "rebuilt"
     samples = build_samples(spec, seed, cfg, options, progress)
-    try:
-        samples.save(path)
-    except OSError as exc:
-        uncached(exc)
+    _store(samples, path)
     return samples, origin
+
+
+def sample_set_bytes(
+    spec: Spec, seed: int, cfg: WindowConfig, options: Mapping[str, str], source_module: str
+) -> bytes:
+    """``build_samples`` of one scenario as file bytes: a job for a worker process, which
+    learns the spec's source from ``source_module`` (a source registered in the driver)."""
+    SOURCES[spec.source] = source_module
+    return build_samples(spec, seed, cfg, dict(options)).to_bytes()
+
+
+SampleJob = tuple[Spec, int, WindowConfig, dict[str, str], str]
+"""The arguments of one ``sample_set_bytes`` job."""
+BuildMany = Callable[[list[SampleJob]], list[bytes]]
+"""Runs ``sample_set_bytes`` on each of a list of jobs, results in order."""
 
 
 def stream_samples(
@@ -301,14 +329,35 @@ def stream_samples(
     progress: Callable[[str], Progress | None] | None = None,
     use_cache: bool = True,
     rebuild: bool = False,
+    build_many: BuildMany | None = None,
 ) -> list[SampleSet]:
-    """One SampleSet per stream item, in order (a recurring scenario gives its own set)."""
-    result = []
-    for item, item_seed in zip(stream.items, stream.seeds(seed), strict=False):
-        bar = progress(str(item.spec)) if progress else None
-        samples, _ = cached_samples(item.spec, item_seed, cfg, options, bar, use_cache, rebuild)
-        result.append(samples)
-    return result
+    """One SampleSet per stream item, in order (a recurring scenario gives its own set).
+    ``build_many``: how the sets missing from the cache are built (several at once, in worker
+    processes); None: one after another here, each with its progress bar."""
+    jobs = list(zip((item.spec for item in stream.items), stream.seeds(seed), strict=True))
+    if build_many is None:
+        result = []
+        for spec, item_seed in jobs:
+            bar = progress(str(spec)) if progress else None
+            samples, _ = cached_samples(spec, item_seed, cfg, options, bar, use_cache, rebuild)
+            result.append(samples)
+        return result
+    options = dict(options or {})
+    found: dict[int, SampleSet] = {}
+    for i, (spec, item_seed) in enumerate(jobs):
+        if not use_cache or rebuild:
+            break
+        path = _cache_path(spec, item_seed, cfg, options)
+        if path.exists():
+            with contextlib.suppress(ScenarioError):  # a corrupt entry is built again
+                found[i] = SampleSet.load(path)
+    missing = [i for i in range(len(jobs)) if i not in found]
+    built = build_many([(*jobs[i], cfg, options, SOURCES[jobs[i][0].source]) for i in missing])
+    for i, data in zip(missing, built, strict=True):
+        found[i] = SampleSet.from_bytes(data, str(jobs[i][0]))
+        if use_cache:
+            _store(found[i], _cache_path(*jobs[i], cfg, options))
+    return [found[i] for i in range(len(jobs))]
 
 
 def stream_sample_set(
@@ -319,10 +368,11 @@ def stream_sample_set(
     progress: Callable[[str], Progress | None] | None = None,
     use_cache: bool = True,
     rebuild: bool = False,
+    build_many: BuildMany | None = None,
 ) -> SampleSet:
     """The whole stream as one SampleSet (``stream_samples`` concatenated), its ``config``
     saying how it was made: stream seed, windowing, the stream's specs and each part's own."""
-    parts = stream_samples(stream, seed, cfg, options, progress, use_cache, rebuild)
+    parts = stream_samples(stream, seed, cfg, options, progress, use_cache, rebuild, build_many)
     merged = SampleSet.concat(parts)
     merged.config = {
         "seed": seed,

@@ -51,6 +51,7 @@ from scenarios.stream import (
     StreamItem,
     endless_variants,
     parse_stream,
+    sample_set_bytes,
     stream_sample_set,
     stream_samples,
 )
@@ -60,6 +61,7 @@ from scenarios.windows import WindowConfig
 from simloop import demo as demo_spec
 from simloop import package_version, report
 from simloop.errors import INTERRUPTED, SimloopError, os_error_line
+from simloop.executor import ExecutorConfig, run_jobs
 from simloop.learn import (
     divergence_between,
     experiment_compare,
@@ -209,6 +211,21 @@ def _add_data_options(parser: argparse.ArgumentParser) -> None:
             default=_default(WindowConfig, option),
             help=help_text,
         )
+    parser.add_argument(
+        "--workers",
+        type=_positive_int,
+        default=ExecutorConfig.workers,
+        help="worker processes building the scenarios' sample sets at once (default: the "
+        "machine's cores; 1: one after another in this process)",
+    )
+    _config_option(
+        parser,
+        "--retries",
+        ExecutorConfig,
+        "retries",
+        "runs more of a job whose worker process died",
+        type=lambda text: _integer(text, 0),
+    )
     parser.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
     parser.add_argument(
         "--rebuild",
@@ -787,7 +804,8 @@ def _parts_of(args: argparse.Namespace, stream: Stream) -> list[SampleSet]:
 
 def _built(build, args: argparse.Namespace, stream: Stream):
     """``build`` (stream_samples or stream_sample_set) of ``stream`` with the command line's
-    seed, windows, source options, progress bars and cache flags."""
+    seed, windows, source options, progress bars, cache flags and workers."""
+    executor = ExecutorConfig(args.workers, args.retries)
     return build(
         stream,
         args.seed,
@@ -796,7 +814,21 @@ def _built(build, args: argparse.Namespace, stream: Stream):
         progress_factory(args.quiet),
         use_cache=not args.no_cache,
         rebuild=args.rebuild,
+        build_many=None if executor.processes == 1 else _build_many(executor, _log(args)),
     )
+
+
+def _build_many(executor: ExecutorConfig, log):
+    """Sample-set jobs on ``executor``'s workers; one after another here when a job's source
+    lives in the caller's script (``__main__``), which a worker process cannot import."""
+
+    def build_many(jobs: list) -> list[bytes]:
+        in_script = any(job[-1] == "__main__" for job in jobs)
+        cfg = dataclasses.replace(executor, workers=1) if in_script else executor
+        names = [f"{spec} (seed {seed})" for spec, seed, *_ in jobs]
+        return run_jobs(sample_set_bytes, jobs, names, cfg, log)
+
+    return build_many
 
 
 def _train_config(

@@ -43,7 +43,7 @@ def _stop_worker(process: BaseProcess, conn: Connection) -> None:
 
 
 @contextlib.contextmanager
-def _caller_hidden() -> Iterator[None]:
+def caller_hidden() -> Iterator[None]:
     """Start processes without re-importing the caller's script in them.
 
     multiprocessing's spawn and forkserver import the parent's ``__main__`` module in the new
@@ -75,7 +75,7 @@ class Worker:
         self.process = context.Process(
             target=serve, args=(child_end, request), name="sumo-worker", daemon=True
         )
-        with _caller_hidden():
+        with caller_hidden():
             self.process.start()
         child_end.close()
         self._timeout_s = timeout_s

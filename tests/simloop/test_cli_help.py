@@ -17,6 +17,7 @@ from scenarios.sumo.source import SumoConfig
 from scenarios.windows import WindowConfig
 from simloop import demo
 from simloop.cli import build_parser, main
+from simloop.executor import ExecutorConfig
 from simloop.loop import LoopConfig
 from simloop.viz import VizConfig
 from tests.command import simloop_command
@@ -42,6 +43,8 @@ DATA = {
     "max_agents": (WindowConfig, "max_agents"),
     "samples": (WindowConfig, "samples_per_scenario"),
     "sim_timeout": (SumoConfig, "worker_timeout_s"),
+    "workers": (ExecutorConfig, "workers"),
+    "retries": (ExecutorConfig, "retries"),
 }
 
 

@@ -1,0 +1,100 @@
+"""Jobs on worker processes: results in job order and the same bytes as a serial run, a job
+whose process dies retried and then named, a job's own error raised as a serial run raises it."""
+
+import os
+import signal
+import warnings
+from pathlib import Path
+
+import pytest
+
+from scenarios.errors import ScenarioError
+from simloop.errors import SimloopError
+from simloop.executor import ExecutorConfig, run_jobs
+from tests.command import run_simloop
+
+
+def pid_and_value(value: int) -> tuple[int, int]:
+    return os.getpid(), value * value
+
+
+def dies_once(marker: str) -> str:
+    """Kills its own process the first time (no marker yet), answers the second time."""
+    path = Path(marker)
+    if not path.exists():
+        path.write_text("died")
+        os.kill(os.getpid(), signal.SIGKILL)
+    return path.name
+
+
+def dies_or_not(dies: bool) -> bool:
+    if dies:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return dies
+
+
+def warns(text: str) -> str:
+    warnings.warn(text, UserWarning, stacklevel=1)
+    return text
+
+
+def bad_input(name: str) -> str:
+    if "nosuch" in name:
+        raise ScenarioError(f"{name}: no such scenario")
+    return name
+
+
+def test_jobs_run_in_worker_processes_and_come_back_in_job_order():
+    results = run_jobs(pid_and_value, [(i,) for i in range(5)], list("abcde"), ExecutorConfig(2))
+    assert [value for _, value in results] == [0, 1, 4, 9, 16]
+    assert os.getpid() not in {pid for pid, _ in results}
+    serial = run_jobs(pid_and_value, [(3,)], ["a"], ExecutorConfig(1))
+    assert serial == [(os.getpid(), 9)]
+
+
+def test_a_job_whose_process_dies_is_retried_and_logged(tmp_path):
+    logged = []
+    jobs = [(str(tmp_path / "one"),), (str(tmp_path / "two"),)]
+    results = run_jobs(dies_once, jobs, ["one", "two"], ExecutorConfig(2, retries=1), logged.append)
+    assert results == ["one", "two"]
+    assert sum("its process died (exit code -9); retry 1" in line for line in logged) == 2
+
+
+def test_a_job_that_keeps_dying_is_named_after_its_retries_and_the_others_finish():
+    with pytest.raises(SimloopError) as error:
+        run_jobs(dies_or_not, [(True,), (False,)], ["sumo:merge (seed 3)", "b"], ExecutorConfig(2))
+    assert str(error.value) == (
+        "1 of 2 jobs failed after 2 retries: sumo:merge (seed 3) (its process died (exit code -9))"
+    )
+
+
+def test_a_jobs_warnings_are_warned_in_the_driver_each_once():
+    with pytest.warns(UserWarning) as caught:
+        assert run_jobs(warns, [("same",), ("same",), ("other",)], "abc", ExecutorConfig(2))
+    assert sorted(str(w.message) for w in caught) == ["other", "same"]
+
+
+def test_a_jobs_own_error_is_raised_in_the_driver():
+    with pytest.raises(ScenarioError, match="highway:nosuch: no such scenario"):
+        run_jobs(bad_input, [("ok",), ("highway:nosuch",)], ["a", "b"], ExecutorConfig(2))
+
+
+def test_generate_with_two_workers_writes_the_same_bytes_as_one(tmp_path):
+    stream = "highway:merge,highway:roundabout,sumo:roundabout"
+    outputs = []
+    for workers in ("1", "2"):
+        out = tmp_path / f"w{workers}.npz"
+        argv = ["generate", stream, "--samples", "120", "--workers", workers, "--out", str(out)]
+        done = run_simloop(argv, tmp_path / f"cache{workers}")
+        assert done.returncode == 0, done.stderr
+        outputs.append(out.read_bytes())
+    assert outputs[0] == outputs[1]
+    assert "[3/3]" in done.stderr  # the pool's progress lines
+
+
+def test_workers_and_retries_are_checked():
+    with pytest.raises(SimloopError, match="--workers 0: must be at least 1"):
+        ExecutorConfig(0)
+    with pytest.raises(SimloopError, match="--retries -1: must be at least 0"):
+        ExecutorConfig(2, retries=-1)
+    assert ExecutorConfig().processes == (os.cpu_count() or 1)
