@@ -146,7 +146,10 @@ class _Pool:
             raise payload
         self.results[index] = payload
         self.done += 1
-        self.log(f"    [{self.done}/{len(self.jobs)}] {self.names[index]} done")
+        self.log(
+            f"    {self.names[index]}: done ({self.done} of {len(self.jobs)}, "
+            f"{len(self.running)} running)"
+        )
         return index, None
 
     def _stop_all(self) -> None:

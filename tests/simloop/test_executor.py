@@ -89,7 +89,7 @@ def test_generate_with_two_workers_writes_the_same_bytes_as_one(tmp_path):
         assert done.returncode == 0, done.stderr
         outputs.append(out.read_bytes())
     assert outputs[0] == outputs[1]
-    assert "[3/3]" in done.stderr  # the pool's progress lines
+    assert "done (3 of 3, 0 running)" in done.stderr  # the pool's progress lines
 
 
 def test_workers_and_retries_are_checked():
