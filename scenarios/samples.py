@@ -183,15 +183,19 @@ class SampleSet:
                 first.dt,
             ):
                 raise ScenarioError("cannot concatenate sample sets with different windows")
-        scenarios = list(dict.fromkeys(s for p in parts for s in p.scenarios))
+        names = [
+            [_qualified(name, spec) for name, spec in zip(p.scenarios, p.specs, strict=False)]
+            for p in parts
+        ]
+        scenarios = list(dict.fromkeys(name for part_names in names for name in part_names))
         specs = [""] * len(scenarios)
         recordings: list[str] = []
         columns: dict[str, list[np.ndarray]] = {name: [] for name in cls.ARRAYS}
         row_base = sample_base = map_base = 0
-        for part in parts:
-            code = np.array([scenarios.index(s) for s in part.scenarios], dtype=np.int32)
-            for s, spec in zip(part.scenarios, part.specs, strict=False):
-                specs[scenarios.index(s)] = specs[scenarios.index(s)] or spec
+        for part, part_names in zip(parts, names, strict=True):
+            code = np.array([scenarios.index(name) for name in part_names], dtype=np.int32)
+            for name, spec in zip(part_names, part.specs, strict=False):
+                specs[scenarios.index(name)] = specs[scenarios.index(name)] or spec
             columns["row_xy"].append(part.row_xy)
             columns["row_vel"].append(part.row_vel)
             columns["row_heading"].append(part.row_heading)
@@ -388,3 +392,13 @@ def _pruned(base: SampleSet, **samples: np.ndarray) -> SampleSet:
         config=base.config,
         **samples,
     )
+
+
+def _qualified(name: str, spec: str) -> str:
+    """A scenario's name in a concatenated set: ``source:name`` from its spec, so scenarios of
+    the same name from two sources (highway-env's merge, SUMO's) stay apart; as it is when the
+    spec names no source or the name has it already."""
+    source, colon, _ = spec.partition(":")
+    if not colon or name.startswith(f"{source}:"):
+        return name
+    return f"{source}:{name}"

@@ -431,3 +431,12 @@ def test_pinned_content_hash_of_a_tiny_sample_set():
     ]
     assert FORMAT_VERSION == 1
     assert digest.hexdigest() == PINNED_SHA256
+
+
+def test_scenarios_of_one_name_from_two_sources_stay_apart_when_concatenated():
+    highway = make_samples([_two_cars(20)], SPLIT_CFG, seed=0, spec="highway:tiny")
+    sumo = make_samples([_two_cars(20)], SPLIT_CFG, seed=0, spec="sumo:tiny?flow=900")
+    both = SampleSet.concat([highway, sumo, highway])
+    assert both.scenarios == ("highway:tiny", "sumo:tiny")
+    assert both.specs == ("highway:tiny", "sumo:tiny?flow=900")
+    assert np.bincount(both.sample_scenario).tolist() == [2 * len(highway), len(sumo)]
