@@ -36,6 +36,7 @@ from scenarios.samples import SampleSet
 from scenarios.stream import Stream, parse_stream, stream_sample_set, stream_samples
 from scenarios.windows import WindowConfig
 from simloop.errors import SimloopError
+from simloop.executor import ExecutorConfig, sample_set_builder
 from simloop.learn import learner_stream, train_stream
 from simloop.loop import LoopConfig, run_online
 from simloop.outfolder import claim_output
@@ -93,13 +94,18 @@ def generate(
     seed: int = TrainConfig.seed,
     options: Mapping[str, str] | None = None,
     use_cache: bool = True,
+    workers: int | None = ExecutorConfig.workers,
     **window: Any,
 ) -> SampleSet:
     """The stream's scene windows, ``samples`` per scenario, as one SampleSet (through the
-    cache unless ``use_cache`` is False); ``window``: further ``WindowConfig`` fields."""
+    cache unless ``use_cache`` is False), built on ``workers`` processes (None: the machine's
+    cores, as the command); ``window``: further ``WindowConfig`` fields."""
     (window_settings,) = _split(window, WindowConfig)
     cfg = WindowConfig(samples_per_scenario=samples, **window_settings)
-    return stream_sample_set(_stream_of(stream_or_specs), seed, cfg, options, use_cache=use_cache)
+    build_many = sample_set_builder(ExecutorConfig(workers))
+    return stream_sample_set(
+        _stream_of(stream_or_specs), seed, cfg, options, use_cache=use_cache, build_many=build_many
+    )
 
 
 def _class_name(cls: type) -> str:
@@ -120,10 +126,12 @@ def train(
     seed: int = TrainConfig.seed,
     out: Path | None = None,
     options: Mapping[str, str] | None = None,
+    workers: int | None = ExecutorConfig.workers,
     **settings: Any,
 ) -> Results:
     """``simloop train``: the strategy over the stream's scenarios one after another; the
-    results of ``metrics.json``. ``predictor``: a name or a predictor class (see ``run``).
+    results of ``metrics.json``. ``predictor``: a name or a predictor class (see ``run``);
+    ``workers``: processes building the sample sets (see ``generate``).
     ``settings``: ``TrainConfig`` and ``WindowConfig`` fields
     (``epochs=3``, ``model="cv-residual"``, ``stride=5``)."""
     train_settings, window_settings = _split(settings, TrainConfig, WindowConfig)
@@ -134,7 +142,8 @@ def train(
         **train_settings,
     )
     window = WindowConfig(samples_per_scenario=samples, **window_settings)
-    parts = stream_samples(_stream_of(stream_or_specs), seed, window, options)
+    built = sample_set_builder(ExecutorConfig(workers))
+    parts = stream_samples(_stream_of(stream_or_specs), seed, window, options, build_many=built)
     scenarios = learner_stream(parts, cfg.device)
     with _folder(out) as folder:
         metrics = train_stream(scenarios, cfg, folder)

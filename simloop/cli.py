@@ -51,7 +51,6 @@ from scenarios.stream import (
     StreamItem,
     endless_variants,
     parse_stream,
-    sample_set_bytes,
     stream_sample_set,
     stream_samples,
 )
@@ -61,7 +60,7 @@ from scenarios.windows import WindowConfig
 from simloop import demo as demo_spec
 from simloop import package_version, report
 from simloop.errors import INTERRUPTED, SimloopError, os_error_line
-from simloop.executor import ExecutorConfig, run_jobs
+from simloop.executor import ExecutorConfig, sample_set_builder
 from simloop.learn import (
     divergence_between,
     experiment_compare,
@@ -814,21 +813,8 @@ def _built(build, args: argparse.Namespace, stream: Stream):
         progress_factory(args.quiet),
         use_cache=not args.no_cache,
         rebuild=args.rebuild,
-        build_many=None if executor.processes == 1 else _build_many(executor, _log(args)),
+        build_many=sample_set_builder(executor, _log(args)),
     )
-
-
-def _build_many(executor: ExecutorConfig, log):
-    """Sample-set jobs on ``executor``'s workers; one after another here when a job's source
-    lives in the caller's script (``__main__``), which a worker process cannot import."""
-
-    def build_many(jobs: list) -> list[bytes]:
-        in_script = any(job[-1] == "__main__" for job in jobs)
-        cfg = dataclasses.replace(executor, workers=1) if in_script else executor
-        names = [f"{spec} (seed {seed})" for spec, seed, *_ in jobs]
-        return run_jobs(sample_set_bytes, jobs, names, cfg, log)
-
-    return build_many
 
 
 def _train_config(

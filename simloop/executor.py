@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from multiprocessing.connection import Connection, wait
 from typing import Any
 
+from scenarios.stream import BuildMany, SampleJob, sample_set_bytes
 from scenarios.sumo.stream import caller_hidden
 from simloop.errors import SimloopError
 
@@ -62,6 +63,21 @@ def run_jobs(
     if cfg.processes == 1 or len(jobs) == 1:  # one job gains nothing from a process
         return [fn(*job) for job in jobs]
     return _Pool(fn, jobs, names, cfg, log).run()
+
+
+def sample_set_builder(cfg: ExecutorConfig, log: Log | None = None) -> BuildMany | None:
+    """The ``build_many`` of ``scenarios.stream.stream_samples`` on ``cfg``'s workers (None
+    with one worker). Jobs whose source lives in the caller's script (``__main__``, which a
+    worker process cannot import) run one after another here."""
+    if cfg.processes == 1:
+        return None
+
+    def build_many(jobs: list[SampleJob]) -> list[bytes]:
+        in_script = any(source_module == "__main__" for *_, source_module in jobs)
+        names = [f"{spec} (seed {seed})" for spec, seed, *_ in jobs]
+        return run_jobs(sample_set_bytes, jobs, names, ExecutorConfig(1) if in_script else cfg, log)
+
+    return build_many
 
 
 def _job_main(conn: Connection, fn: Callable[..., Any], job: tuple) -> None:

@@ -13,7 +13,7 @@ EXPECTED = {
     r"constant velocity -\d+\.\d\d$",
     "my_predictor.py": r"^predictor __main__:CorrectedVelocity projections [1-9]\d*\n"
     r"  highway:merge: online ADE \d+\.\d\d m, constant velocity \d+\.\d\d m, [1-9]\d* steps$",
-    "my_source.py": r"^400 samples of circle$",
+    "my_source.py": r"^400 samples of ring:circle$",
     "my_strategy.py": r"highway:roundabout: test ADE \d+\.\d\d m after the last scenario, "
     r"constant velocity \d+\.\d\d m",
     "torch_loader.py": r"^epoch 3: last batch ADE \d+\.\d\d m, constant velocity \d+\.\d\d m$",
