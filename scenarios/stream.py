@@ -343,11 +343,9 @@ def stream_samples(
             result.append(samples)
         return result
     options = dict(options or {})
+    paths = [_cache_path(spec, s, cfg, options) for spec, s in jobs] if use_cache else []
     found: dict[int, SampleSet] = {}
-    for i, (spec, item_seed) in enumerate(jobs):
-        if not use_cache or rebuild:
-            break
-        path = _cache_path(spec, item_seed, cfg, options)
+    for i, path in enumerate(paths if not rebuild else []):
         if path.exists():
             with contextlib.suppress(ScenarioError):  # a corrupt entry is built again
                 found[i] = SampleSet.load(path)
@@ -355,8 +353,8 @@ def stream_samples(
     built = build_many([(*jobs[i], cfg, options, SOURCES[jobs[i][0].source]) for i in missing])
     for i, data in zip(missing, built, strict=True):
         found[i] = SampleSet.from_bytes(data, str(jobs[i][0]))
-        if use_cache:
-            _store(found[i], _cache_path(*jobs[i], cfg, options))
+        if paths:
+            _store(found[i], paths[i])
     return [found[i] for i in range(len(jobs))]
 
 

@@ -182,9 +182,8 @@ class PredictionEnv(gymnasium.Env):
                 chunk, rows, self._history, self.tick, self._ego, self.cfg, self.max_agents
             )
             self._ego = int(self._seen.ids[self._seen.ego])
-            obs = self._seen.observed[self._seen.order].astype(np.float32)
-            self._cv = constant_velocity(torch.from_numpy(obs[None]), self.cfg.fut_frames)[0]
-            self._cv = self._cv.numpy()
+            obs = torch.from_numpy(self._seen.observed[self._seen.order].astype(np.float32))
+            self._cv = constant_velocity(obs[None], self.cfg.fut_frames)[0].numpy()
             self._done += 1
             return True
         return False
