@@ -60,22 +60,23 @@ from scenarios.windows import WindowConfig
 from simloop import demo as demo_spec
 from simloop import package_version, report
 from simloop.errors import INTERRUPTED, SimloopError, os_error_line
-from simloop.executor import ExecutorConfig, sample_set_builder
+from simloop.executor import RAY_EXTRA, ExecutorConfig, sample_set_builder
 from simloop.learn import (
+    compare_sweep,
     divergence_between,
-    experiment_compare,
-    experiment_forgetting,
-    experiment_memory,
+    forgetting_sweep,
     learner_stream,
+    memory_sweep,
+    run_experiment,
     train_stream,
 )
 from simloop.loop import LoopConfig, run_online
 from simloop.outfolder import claim_output
-from simloop.progress import progress_factory
+from simloop.progress import ProgressBar, progress_factory
 from simloop.runconfig import add_config_options
 from simloop.runconfig import dump as dump_config
 from simloop.runconfig import expand as expand_config
-from simloop.stress import PERTURBATIONS, run_stress
+from simloop.stress import PERTURBATIONS, run_stress, stress_sweep
 from simloop.viz import VizConfig, taken_ports, viewer_url
 
 
@@ -189,6 +190,37 @@ def _add_sim_timeout(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_executor_options(parser: argparse.ArgumentParser) -> None:
+    """Where a command's independent jobs run: worker processes or a Ray cluster."""
+    parser.add_argument(
+        "--workers",
+        type=_positive_int,
+        default=ExecutorConfig.workers,
+        help="jobs (scenarios' sample sets, sweep runs) at once on this machine (default: its "
+        "cores; 1: one after another in this process); with --ray local, Ray's CPUs",
+    )
+    _config_option(
+        parser,
+        "--retries",
+        ExecutorConfig,
+        "retries",
+        "runs more of a job whose worker process died",
+        type=lambda text: _integer(text, 0),
+    )
+    parser.add_argument(
+        "--ray",
+        metavar="local|auto|ADDRESS",
+        default=ExecutorConfig.ray,
+        help="run the jobs as Ray tasks: local starts a Ray for this run, auto joins the "
+        f"cluster this machine is part of, ADDRESS another (needs {RAY_EXTRA})",
+    )
+
+
+def _executor(args: argparse.Namespace) -> ExecutorConfig:
+    """The executor the command line asks for."""
+    return ExecutorConfig(args.workers, args.retries, args.ray)
+
+
 def _add_data_options(parser: argparse.ArgumentParser) -> None:
     """Options shared by every command that reads scenarios."""
     parser.add_argument(
@@ -210,21 +242,7 @@ def _add_data_options(parser: argparse.ArgumentParser) -> None:
             default=_default(WindowConfig, option),
             help=help_text,
         )
-    parser.add_argument(
-        "--workers",
-        type=_positive_int,
-        default=ExecutorConfig.workers,
-        help="worker processes building the scenarios' sample sets at once (default: the "
-        "machine's cores; 1: one after another in this process)",
-    )
-    _config_option(
-        parser,
-        "--retries",
-        ExecutorConfig,
-        "retries",
-        "runs more of a job whose worker process died",
-        type=lambda text: _integer(text, 0),
-    )
+    _add_executor_options(parser)
     parser.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
     parser.add_argument(
         "--rebuild",
@@ -598,6 +616,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--strategies", default="vanilla,gsm,dgsm", help="strategies on each perturbation"
     )
     _add_run_options(stress)
+    _add_executor_options(stress)
+    stress.add_argument(
+        "--no-cache",
+        action="store_true",
+        help="run every run again, even those a sweep with the same arguments finished",
+    )
     add_config_options(stress)
     stress.set_defaults(rerun=_default(VizConfig, "mode"), seconds_per_scenario=30.0)
 
@@ -804,7 +828,7 @@ def _parts_of(args: argparse.Namespace, stream: Stream) -> list[SampleSet]:
 def _built(build, args: argparse.Namespace, stream: Stream):
     """``build`` (stream_samples or stream_sample_set) of ``stream`` with the command line's
     seed, windows, source options, progress bars, cache flags and workers."""
-    executor = ExecutorConfig(args.workers, args.retries)
+    executor = _executor(args)
     return build(
         stream,
         args.seed,
@@ -974,14 +998,23 @@ def cmd_experiment(args: argparse.Namespace) -> int:
             make_strategy(name)
     stream = _resolve_stream(args, args.stream)
     log = _log(args)
-    with claim_output(args.out, overwrite=args.overwrite):
-        scenarios = learner_stream(_parts_of(args, stream), args.device)
-        if args.which == "forgetting":
-            path = experiment_forgetting(scenarios, cfg, args.out, log)
-        elif args.which == "memory":
-            path = experiment_memory(scenarios, cfg, args.out, sizes, log)
-        else:
-            path = experiment_compare(scenarios, cfg, args.out, names, log)
+    executor = _executor(args)
+    scenarios = learner_stream(_parts_of(args, stream), args.device)
+    if args.which == "forgetting":
+        sweep = forgetting_sweep(scenarios, cfg, log)
+    elif args.which == "memory":
+        sweep = memory_sweep(scenarios, cfg, sizes)
+    else:
+        sweep = compare_sweep(scenarios, cfg, names)
+    resume = sweep.held_by(args.out) or None
+    with claim_output(args.out, overwrite=args.overwrite, resume=resume):
+        try:
+            path = run_experiment(
+                args.which, sweep, args.out, executor, log, _task_bar(args, "runs")
+            )
+        except KeyboardInterrupt:
+            print(INTERRUPTED, file=sys.stderr)
+            return 130
     print(f"wrote {path}")
     return 0
 
@@ -1077,23 +1110,36 @@ def cmd_stress(args: argparse.Namespace) -> int:
     perturbations = [n.strip() for n in args.perturbations.split(",") if n.strip()]
     stream = parse_stream(args.stream, _options(args))
     loop_cfg, train_cfg, online_cfg = _online_configs(args)
-    with claim_output(args.out, overwrite=args.overwrite):
-        path = run_stress(
-            stream,
-            perturbations,
-            strategies,
-            args.seed,
-            loop_cfg,
-            train_cfg,
-            online_cfg,
-            args.out,
-            _options(args),
-            args.rerun,
-            _log(args),
-            _warn,
-        )
+    executor = _executor(args)
+    log = _log(args)
+    sweep = stress_sweep(
+        stream,
+        perturbations,
+        strategies,
+        args.seed,
+        loop_cfg,
+        train_cfg,
+        online_cfg,
+        _options(args),
+        args.rerun,
+        args.threads,
+        log,
+    )
+    with claim_output(args.out, overwrite=args.overwrite, resume=sweep.held_by(args.out) or None):
+        try:
+            path = run_stress(
+                sweep, args.out, executor, not args.no_cache, log, _task_bar(args, "runs")
+            )
+        except KeyboardInterrupt:
+            print(INTERRUPTED, file=sys.stderr)
+            return 130
     print(f"wrote {path} and {args.out / 'stress.json'}")
     return 0
+
+
+def _task_bar(args: argparse.Namespace, label: str) -> ProgressBar:
+    """The progress bar over a command's jobs (on a terminal, without --quiet)."""
+    return progress_factory(args.quiet)(label)
 
 
 def cmd_run(args: argparse.Namespace) -> int:

@@ -1,53 +1,82 @@
-"""Independent jobs fanned out: one after another in this process, or on local worker processes.
+"""Independent jobs fanned out: one after another in this process, on local worker processes,
+or as tasks on a Ray cluster.
 
-The only module that knows about worker processes: ``scenarios`` and ``dgsm`` expose pure
-functions of their arguments (``scenarios.stream.sample_set_bytes``), which ``run_jobs`` calls
-with each job's arguments and whose results come back to the driver in job order, so the driver
-writes the files and the cache as a serial run does and the results are the same bytes.
+The only module that knows about worker processes and Ray: ``scenarios`` and ``dgsm`` expose
+pure functions of their arguments (``scenarios.stream.sample_set_bytes``, the sweeps' run
+functions in ``simloop.sweep``), which ``run_jobs`` calls with each job's arguments. Results
+come back to the driver (through a pipe, or Ray's object store), which writes the files and the
+cache as a serial run does, so the results are the same bytes and a cluster needs no shared
+disk.
 
-Each job runs in a process of its own (forkserver, the caller's script not re-imported), at
-most ``workers`` at a time, so a job whose process dies (killed, out of memory, a crash below
-Python) is known, retried up to ``retries`` times and then reported by name; the job's own
-error (bad input: a ``ScenarioError``) comes back and is raised in the driver as it would be in
-a serial run. Ctrl-C stops the running jobs and raises KeyboardInterrupt.
+Locally each job runs in a process of its own (forkserver, the caller's script not re-imported),
+at most ``workers`` at a time; on Ray each job is a task of one CPU. A job whose process dies
+(killed, out of memory, a crash below Python, a lost node) is known, retried up to ``retries``
+times and then reported by name while the other jobs finish; the job's own error (bad input: a
+``ScenarioError``) comes back and is raised in the driver as a serial run raises it. Ctrl-C
+cancels the outstanding jobs and raises KeyboardInterrupt; the results that came back before it
+have been handed to ``on_result``.
 """
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import multiprocessing
 import os
+import signal
 import warnings
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from multiprocessing.connection import Connection, wait
 from typing import Any
 
+import psutil
+import torch
+
 from scenarios.stream import BuildMany, SampleJob, sample_set_bytes
 from scenarios.sumo.stream import caller_hidden
 from simloop.errors import SimloopError
+from simloop.progress import ProgressBar
 
 Log = Callable[[str], None]
+OnResult = Callable[[int, Any], None]
+JOB_THREADS = 1
+"""torch threads of every job, wherever it runs: a job's floating-point results depend on how
+many threads share its matrix products, so a fixed count gives the same bytes serially, on
+local workers and on Ray; a sweep fills the cores with jobs instead."""
+RAY_EXTRA = "pip install -e '.[ray]'"
+"""How to install the optional Ray dependency, named by the error of ``--ray`` without it."""
 
 
 @dataclass(frozen=True)
 class ExecutorConfig:
     """How jobs run: ``workers`` processes at a time (None: the machine's cores; 1: one after
-    another in this process) and ``retries`` of a job whose process died."""
+    another in this process), ``retries`` of a job whose process died, and ``ray``: None for
+    local processes, ``local`` for a Ray started for the run with ``workers`` CPUs, ``auto`` for
+    the running cluster this machine belongs to, or a cluster's address."""
 
     workers: int | None = None
     retries: int = 2
+    ray: str | None = None
 
     def __post_init__(self) -> None:
         if self.workers is not None and self.workers < 1:
             raise SimloopError(f"--workers {self.workers}: must be at least 1")
         if self.retries < 0:
             raise SimloopError(f"--retries {self.retries}: must be at least 0")
+        if self.ray is not None and not self.ray.strip():
+            raise SimloopError("--ray: give local, auto or a cluster's address")
 
     @property
     def processes(self) -> int:
-        """The number of worker processes in force."""
+        """The number of worker processes in force on this machine."""
         return self.workers if self.workers is not None else os.cpu_count() or 1
+
+    @property
+    def serial(self) -> bool:
+        """Jobs run one after another in this process."""
+        return self.ray is None and self.processes == 1
 
 
 def run_jobs(
@@ -56,20 +85,33 @@ def run_jobs(
     names: Sequence[str],
     cfg: ExecutorConfig,
     log: Log | None = None,
+    on_result: OnResult | None = None,
+    progress: ProgressBar | None = None,
 ) -> list[Any]:
     """``fn(*job)`` of every job, in job order (module docstring); ``names`` say which job is
-    which in the log and in errors. ``fn`` must be importable (a module-level function)."""
+    which in the log and in errors; ``on_result(index, result)`` is called as each job's result
+    comes back; ``progress`` shows done of total jobs with the running and failed ones. ``fn``
+    must be importable (a module-level function)."""
     log = log or (lambda message: None)
-    if cfg.processes == 1 or len(jobs) == 1:  # one job gains nothing from a process
-        return [fn(*job) for job in jobs]
-    return _Pool(fn, jobs, names, cfg, log).run()
+    if cfg.serial or (cfg.ray is None and len(jobs) == 1):  # one job gains nothing from a process
+        results = []
+        for index, job in enumerate(jobs):
+            with _torch_threads(JOB_THREADS):
+                results.append(fn(*job))
+            if on_result:
+                on_result(index, results[-1])
+            if progress:
+                progress(index + 1, len(jobs))
+        return results
+    backend = _RayTasks(cfg) if cfg.ray is not None else _Processes(cfg)
+    return _Scheduler(backend, fn, jobs, names, cfg, log, on_result, progress).run()
 
 
 def sample_set_builder(cfg: ExecutorConfig, log: Log | None = None) -> BuildMany | None:
     """The ``build_many`` of ``scenarios.stream.stream_samples`` on ``cfg``'s workers (None
-    with one worker). Jobs whose source lives in the caller's script (``__main__``, which a
-    worker process cannot import) run one after another here."""
-    if cfg.processes == 1:
+    when jobs run in this process). Jobs whose source lives in the caller's script
+    (``__main__``, which a worker process cannot import) run one after another here."""
+    if cfg.serial:
         return None
 
     def build_many(jobs: list[SampleJob]) -> list[bytes]:
@@ -80,40 +122,174 @@ def sample_set_builder(cfg: ExecutorConfig, log: Log | None = None) -> BuildMany
     return build_many
 
 
-def _job_main(conn: Connection, fn: Callable[..., Any], job: tuple) -> None:
-    """A worker process: run one job, send ("ok", result) or ("error", exception), with the
-    warnings it raised (the driver warns them, each once)."""
+@contextlib.contextmanager
+def _torch_threads(threads: int) -> Iterator[None]:
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _outcome(fn: Callable[..., Any], job: tuple) -> tuple[str, Any, list]:
+    """Run one job in a worker: ("ok", result) or ("error", exception), with the warnings it
+    raised (the driver warns them, each once)."""
+    torch.set_num_threads(JOB_THREADS)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
             result = ("ok", fn(*job))
         except BaseException as exc:  # noqa: BLE001 - the driver raises it, as a serial run would
             result = ("error", exc)
-    conn.send((*result, [(w.category, str(w.message)) for w in caught]))
+    return (*result, [(w.category, str(w.message)) for w in caught])
+
+
+def _job_main(conn: Connection, fn: Callable[..., Any], job: tuple) -> None:
+    """A local worker process: run one job and send its outcome. Ctrl-C at a terminal reaches
+    the whole process group; the driver alone answers it, by cancelling the jobs."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    conn.send(_outcome(fn, job))
     conn.close()
 
 
-class _Pool:
-    """At most ``cfg.processes`` job processes at a time, each job's process its own."""
+class _Processes:
+    """Local jobs: each in a process of its own, at most ``cfg.processes`` at a time."""
 
-    def __init__(self, fn, jobs, names, cfg: ExecutorConfig, log: Log) -> None:
-        self.fn, self.jobs, self.names, self.cfg, self.log = fn, jobs, names, cfg, log
+    def __init__(self, cfg: ExecutorConfig) -> None:
+        self.capacity = cfg.processes
         self.context = multiprocessing.get_context("forkserver")
+        self.running: dict[Connection, multiprocessing.Process] = {}
+
+    def start(self, fn: Callable[..., Any], job: tuple) -> Connection:
+        parent, child = self.context.Pipe(duplex=False)
+        process = self.context.Process(
+            target=_job_main, args=(child, fn, job), name="simloop-job"
+        )
+        with caller_hidden():
+            process.start()
+        child.close()
+        self.running[parent] = process
+        return parent
+
+    def finished(self, handles: list[Connection]) -> list[Connection]:
+        return list(wait(handles))
+
+    def outcome(self, handle: Connection) -> tuple[str, Any, list] | str:
+        """The job's outcome, or why its process died."""
+        process = self.running.pop(handle)
+        try:
+            return handle.recv()
+        except (EOFError, OSError):
+            process.join()
+            return f"its process died (exit code {process.exitcode})"
+        finally:
+            handle.close()
+            process.join()
+
+    def cancel(self, handles: list[Connection]) -> None:
+        for handle in handles:
+            process = self.running.pop(handle)
+            _kill_tree(process.pid)
+            process.join()
+            handle.close()
+
+
+def _kill_tree(pid: int) -> None:
+    """Kill process ``pid`` and every process below it (a job's simulator workers)."""
+    try:
+        root = psutil.Process(pid)
+        tree = [*root.children(recursive=True), root]
+    except psutil.NoSuchProcess:
+        return
+    for process in tree:
+        with contextlib.suppress(psutil.NoSuchProcess):
+            process.kill()
+
+
+def ray_module():
+    """The ``ray`` package, or a one-line SimloopError naming the extra that installs it."""
+    try:
+        import ray
+    except ImportError:
+        raise SimloopError(f"--ray: Ray is not installed; install it with {RAY_EXTRA}") from None
+    return ray
+
+
+def connect_ray(cfg: ExecutorConfig):
+    """This process's connection to ``cfg.ray`` (started or joined once, shut down at exit)."""
+    ray = ray_module()
+    if ray.is_initialized():
+        return ray
+    quiet = {"include_dashboard": False, "log_to_driver": False, "logging_level": "ERROR"}
+    try:
+        if cfg.ray == "local":
+            ray.init(num_cpus=cfg.processes, **quiet)
+        else:
+            ray.init(address=cfg.ray, **quiet)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise SimloopError(
+            f"--ray {cfg.ray}: cannot reach a Ray cluster ({reason}); start one with "
+            f"`ray start --head`, or run with --ray local"
+        ) from None
+    atexit.register(ray.shutdown)
+    return ray
+
+
+class _RayTasks:
+    """Jobs as Ray tasks of one CPU each; a task whose worker dies is failed, not retried, by
+    Ray (the scheduler retries it, so retries are counted the same way as locally)."""
+
+    def __init__(self, cfg: ExecutorConfig) -> None:
+        self.ray = connect_ray(cfg)
+        self.capacity = max(1, int(self.ray.cluster_resources().get("CPU", 1)))
+        self.task = self.ray.remote(num_cpus=1, max_retries=0)(_outcome)
+
+    def start(self, fn: Callable[..., Any], job: tuple):
+        return self.task.remote(fn, job)
+
+    def finished(self, handles: list) -> list:
+        ready, _ = self.ray.wait(handles, num_returns=1)
+        return ready
+
+    def outcome(self, handle) -> tuple[str, Any, list] | str:
+        try:
+            return self.ray.get(handle)
+        except self.ray.exceptions.RayTaskError as exc:  # the task could not even start
+            raise SimloopError(f"a Ray task failed before its job ran: {exc}") from None
+        except self.ray.exceptions.RayError as exc:
+            return f"its Ray worker died ({type(exc).__name__})"
+
+    def cancel(self, handles: list) -> None:
+        for handle in handles:
+            self.ray.cancel(handle, force=True)
+
+
+class _Scheduler:
+    """Runs jobs on a backend, at most its capacity at a time: retries, warnings, progress."""
+
+    def __init__(self, backend, fn, jobs, names, cfg, log, on_result, progress) -> None:
+        self.backend, self.fn, self.jobs, self.names = backend, fn, jobs, names
+        self.cfg, self.log, self.on_result, self.progress = cfg, log, on_result, progress
         self.results: list[Any] = [None] * len(jobs)
         self.attempts = [0] * len(jobs)
-        self.running: dict[Connection, tuple[int, multiprocessing.Process]] = {}
+        self.running: dict[Any, int] = {}
+        self.failed: list[str] = []
         self.done = 0
         self.warned: set[tuple[type, str]] = set()
 
     def run(self) -> list[Any]:
         queue = deque(range(len(self.jobs)))
-        failed: list[str] = []
         try:
             while queue or self.running:
-                while queue and len(self.running) < self.cfg.processes:
-                    self._start(queue.popleft())
-                for conn in wait(list(self.running)):
-                    index, failure = self._collect(conn)
+                while queue and len(self.running) < self.backend.capacity:
+                    index = queue.popleft()
+                    self.running[self.backend.start(self.fn, self.jobs[index])] = index
+                self._show()
+                for handle in self.backend.finished(list(self.running)):
+                    index = self.running.pop(handle)
+                    failure = self._collect(index, self.backend.outcome(handle))
                     if failure is None:
                         continue
                     self.attempts[index] += 1
@@ -123,37 +299,25 @@ class _Pool:
                         )
                         queue.append(index)
                     else:
-                        failed.append(f"{self.names[index]} ({failure})")
+                        self.failed.append(f"{self.names[index]} ({failure})")
+                self._show()
         finally:
-            self._stop_all()
-        if failed:
+            self.backend.cancel(list(self.running))
+            self.running.clear()
+            if self.progress:
+                self.progress.close()
+        if self.failed:
             raise SimloopError(
-                f"{len(failed)} of {len(self.jobs)} jobs failed after {self.cfg.retries} "
-                f"retries: {'; '.join(failed)}"
+                f"{len(self.failed)} of {len(self.jobs)} jobs failed after {self.cfg.retries} "
+                f"retries: {'; '.join(self.failed)}"
             )
         return self.results
 
-    def _start(self, index: int) -> None:
-        parent, child = self.context.Pipe(duplex=False)
-        process = self.context.Process(
-            target=_job_main, args=(child, self.fn, self.jobs[index]), name="simloop-job"
-        )
-        with caller_hidden():
-            process.start()
-        child.close()
-        self.running[parent] = (index, process)
-
-    def _collect(self, conn: Connection) -> tuple[int, str | None]:
-        """Take a finished job's result; (index, None), or (index, why its process died)."""
-        index, process = self.running.pop(conn)
-        try:
-            kind, payload, caught = conn.recv()
-        except (EOFError, OSError):
-            process.join()
-            return index, f"its process died (exit code {process.exitcode})"
-        finally:
-            conn.close()
-        process.join()
+    def _collect(self, index: int, outcome: tuple[str, Any, list] | str) -> str | None:
+        """Take a finished job's outcome; None, or why its process died."""
+        if isinstance(outcome, str):
+            return outcome
+        kind, payload, caught = outcome
         for category, message in caught:
             if (category, message) not in self.warned:
                 self.warned.add((category, message))
@@ -162,16 +326,15 @@ class _Pool:
             raise payload
         self.results[index] = payload
         self.done += 1
+        if self.on_result:
+            self.on_result(index, payload)
         self.log(
             f"    {self.names[index]}: done ({self.done} of {len(self.jobs)}, "
             f"{len(self.running)} running)"
         )
-        return index, None
+        return None
 
-    def _stop_all(self) -> None:
-        for conn, (_, process) in list(self.running.items()):
-            if process.is_alive():
-                process.kill()
-            process.join()
-            conn.close()
-        self.running.clear()
+    def _show(self) -> None:
+        if self.progress:
+            failed = f", {len(self.failed)} failed" if self.failed else ""
+            self.progress(self.done, len(self.jobs), f"{len(self.running)} running{failed}")

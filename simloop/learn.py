@@ -3,6 +3,7 @@ divergence and run the paper's experiments on any stream."""
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -18,6 +19,8 @@ from scenarios.cache import write_json
 from scenarios.samples import SampleSet
 from simloop import report
 from simloop.errors import SimloopError
+from simloop.executor import ExecutorConfig
+from simloop.sweep import Sweep
 
 Log = Callable[[str], None]
 
@@ -113,67 +116,98 @@ def divergence_between(
     }
 
 
-def experiment_forgetting(
-    scenarios: list[ScenarioData], cfg: TrainConfig, out: Path, log: Log | None = None
-) -> Path:
-    """Experiment I: for d1 then each d_j, vanilla forgetting of d1 against their weighted CKLD."""
+def forgetting_pair_run(
+    folder: Path, first: ScenarioData, other: ScenarioData, cfg: TrainConfig
+) -> None:
+    """One pair of experiment I into ``folder``: vanilla on d1 then d_j, and their weighted
+    CKLD (a job for the executor)."""
+    metrics = train_stream([first, other], replace(cfg, strategy="vanilla"), folder)
+    measured = divergence_between([first, other], _divergence_config(cfg, first), cfg.seed)
+    metrics["weighted_ckld"][1] = [measured["weighted_ckld"][1][0]]
+    metrics["weighted_ckld_interval"][1] = [measured["weighted_ckld_interval"][1][0]]
+    metrics["divergence_fallback"][1] = not measured["reliable"]
+    metrics["ckld"] = measured["ckld"]
+    write_json(folder / report.METRICS_FILE, metrics)
+
+
+def stream_run(folder: Path, scenarios: list[ScenarioData], cfg: TrainConfig, extra: dict) -> None:
+    """One strategy over the stream into ``folder`` (a job for the executor)."""
+    train_stream(scenarios, cfg, folder, extra=extra)
+
+
+def forgetting_sweep(
+    scenarios: list[ScenarioData], cfg: TrainConfig, log: Log | None = None
+) -> Sweep:
+    """Experiment I's runs: for d1 then each d_j, vanilla forgetting of d1 against their
+    weighted CKLD, one run per pair in ``d1_d<j>/``."""
     if len(scenarios) < 2:
         raise SimloopError("experiment forgetting needs a stream of at least two scenarios")
-    runs = []
     first = scenarios[0]
-    div_cfg = _divergence_config(cfg, first)
+    jobs, names, folders = [], [], []
     for j, other in enumerate(scenarios[1:], start=2):
         if other.name == first.name:
             if log:
                 log(f"d{j} is {other.name} again, the same scenario as d1: no pair")
             continue
-        pair_dir = out / f"d1_d{j}"
-        metrics = train_stream([first, other], replace(cfg, strategy="vanilla"), pair_dir, log=log)
-        measured = divergence_between([first, other], div_cfg, cfg.seed, log)
-        metrics["weighted_ckld"][1] = [measured["weighted_ckld"][1][0]]
-        metrics["weighted_ckld_interval"][1] = [measured["weighted_ckld_interval"][1][0]]
-        metrics["divergence_fallback"][1] = not measured["reliable"]
-        metrics["ckld"] = measured["ckld"]
-        write_json(pair_dir / report.METRICS_FILE, metrics)
-        runs.append(metrics)
-    if not runs:
+        jobs.append((first, other, cfg))
+        names.append(f"d1 {first.name} -> d{j} {other.name}")
+        folders.append(Path(f"d1_d{j}"))
+    if not jobs:
         raise SimloopError("experiment forgetting: every later scenario is d1 again")
-    return report.write_forgetting_report(runs, out)
+    return Sweep(forgetting_pair_run, jobs, names, folders, jobs)
 
 
-def experiment_memory(
-    scenarios: list[ScenarioData],
-    cfg: TrainConfig,
-    out: Path,
-    sizes: Sequence[int] = (0, 100, 500, 1000),
-    log: Log | None = None,
-) -> Path:
-    """Experiment II: GSM with 0/100/500/1,000 memory samples per past scenario."""
-    runs = []
-    for size in sizes:
-        strategy = "vanilla" if size == 0 else "gsm"
-        run_cfg = replace(cfg, strategy=strategy, memory_per_task=size or None)
-        metrics = train_stream(
-            scenarios, run_cfg, out / f"memory_{size}", log=log, extra={"memory_per_task": size}
+def memory_sweep(
+    scenarios: list[ScenarioData], cfg: TrainConfig, sizes: Sequence[int] = (0, 100, 500, 1000)
+) -> Sweep:
+    """Experiment II's runs: GSM with each of ``sizes`` memory samples per past scenario (0:
+    vanilla), in ``memory_<size>/``."""
+    jobs = [
+        (
+            scenarios,
+            replace(cfg, strategy="vanilla" if size == 0 else "gsm", memory_per_task=size or None),
+            {"memory_per_task": size},
         )
-        metrics["memory_per_task"] = size
-        runs.append(metrics)
-    return report.write_memory_report(runs, out)
+        for size in sizes
+    ]
+    names = [f"memory {size}" for size in sizes]
+    return Sweep(stream_run, jobs, names, [Path(f"memory_{size}") for size in sizes], jobs)
 
 
-def experiment_compare(
+def compare_sweep(
     scenarios: list[ScenarioData],
     cfg: TrainConfig,
-    out: Path,
     strategies: Sequence[str] = ("vanilla", "joint", "gsm", "dgsm"),
+) -> Sweep:
+    """Experiment III's runs: the strategies side by side on the same stream and seed."""
+    jobs = [(scenarios, replace(cfg, strategy=name), {}) for name in strategies]
+    return Sweep(stream_run, jobs, list(strategies), [Path(n) for n in strategies], jobs)
+
+
+EXPERIMENTS = {
+    "forgetting": report.write_forgetting_report,
+    "memory": report.write_memory_report,
+    "compare": report.write_compare_report,
+}
+"""Each experiment's report, written over the metrics of its sweep's runs."""
+
+
+def run_experiment(
+    which: str,
+    sweep: Sweep,
+    out: Path,
+    executor: ExecutorConfig | None = None,
     log: Log | None = None,
+    progress=None,
 ) -> Path:
-    """Experiment III: strategies side by side on the same stream and seed."""
-    runs = [
-        train_stream(scenarios, replace(cfg, strategy=name), out / name, log=log)
-        for name in strategies
-    ]
-    return report.write_compare_report(runs, out)
+    """Run experiment ``which``'s ``sweep`` (``forgetting_sweep``, ``memory_sweep`` or
+    ``compare_sweep``) into ``out`` and write its report; returns the report's path."""
+    sweep.run(out, executor or ExecutorConfig(1), log=log, progress=progress)
+    runs = [json.loads((out / f / report.METRICS_FILE).read_text()) for f in sweep.folders]
+    if which == "memory":  # the size each run was given (its ``extra``)
+        for metrics in runs:
+            metrics["memory_per_task"] = metrics["config"]["memory_per_task"]
+    return EXPERIMENTS[which](runs, out)
 
 
 def _divergence_config(cfg: TrainConfig, data: ScenarioData) -> div.DivergenceConfig:

@@ -19,8 +19,8 @@ class ProgressBar:
         self.last_draw = 0.0
         self.drawn = False
 
-    def __call__(self, done: int, total: int) -> None:
-        """Show ``done`` of ``total`` units."""
+    def __call__(self, done: int, total: int, note: str = "") -> None:
+        """Show ``done`` of ``total`` units, and ``note`` after them."""
         if not self.enabled:
             return
         now = time.perf_counter()
@@ -33,7 +33,7 @@ class ProgressBar:
         left = f" ETA {clock((total - done) / rate)}" if 0 < done < total else ""
         self.stream.write(
             f"\r{self.label} [{'#' * filled}{'-' * (30 - filled)}] {done}/{total} "
-            f"{rate:,.0f}/s{left}\x1b[K"
+            f"{rate:,.0f}/s{left}{f' ({note})' if note else ''}\x1b[K"
         )
         self.drawn = True
         if done >= total:

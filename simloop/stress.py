@@ -12,24 +12,32 @@ Perturbations of a stream d1, d2, ..., dn:
 
 from __future__ import annotations
 
-import copy
+import json
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 
+import torch
+
 from dgsm.online import OnlineConfig
 from dgsm.trainer import TrainConfig
 from scenarios.seeds import derive_seed
-from scenarios.spec import Spec
+from scenarios.spec import SOURCES, Spec
 from scenarios.stream import Stream, StreamItem, cached_samples, endless_variants
 from scenarios.windows import WindowConfig
 from simloop import report
 from simloop.errors import SimloopError
+from simloop.executor import ExecutorConfig
 from simloop.learn import divergence_between, learner_stream
 from simloop.loop import LoopConfig, run_online
+from simloop.progress import ProgressBar
+from simloop.sweep import Sweep
 from simloop.viz import VizConfig
 
 PERTURBATIONS = ("abrupt", "recurring", "most_divergent_next", "drift")
+SERIAL_RERUN_MODES = ("spawn", "serve")
+"""Rerun modes that show one run in one viewer, so a sweep with them runs one run at a time."""
 DRIFT_STEPS = 4
 """Drift takes at least this many steps from the first variant to the second."""
 Log = Callable[[str], None]
@@ -88,7 +96,39 @@ def perturbed_variants(
     raise SimloopError(f"unknown perturbation {name!r}; valid: {', '.join(PERTURBATIONS)}")
 
 
-def run_stress(
+def stress_run(
+    folder: Path,
+    variants: list[tuple[Spec, int]],
+    loop_cfg: LoopConfig,
+    train: TrainConfig,
+    online: OnlineConfig,
+    options: dict[str, str],
+    sources: dict[str, str],
+    rerun: str,
+    seed: int,
+    name: str,
+    threads: int,
+) -> None:
+    """One online run of a stress sweep into ``folder`` (a job for the executor: ``sources``
+    are the stream's sources as the driver registered them, ``threads`` torch's threads).
+    Raises KeyboardInterrupt when the run was interrupted, so that no partial run is kept."""
+    SOURCES.update(sources)
+    torch.set_num_threads(threads)
+    metrics, _ = run_online(
+        iter(variants),
+        loop_cfg,
+        train,
+        online,
+        VizConfig(mode=rerun, out_dir=folder, seed=seed, recording_name=name),
+        options,
+        label=name,
+        warn=lambda message: warnings.warn(message, RuntimeWarning, stacklevel=1),
+    )
+    if metrics["interrupted"]:
+        raise KeyboardInterrupt
+
+
+def stress_sweep(
     stream: Stream,
     perturbations: Sequence[str],
     strategies: Sequence[str],
@@ -96,14 +136,12 @@ def run_stress(
     loop_cfg: LoopConfig,
     train: TrainConfig,
     online: OnlineConfig,
-    out: Path,
     options: dict[str, str] | None = None,
     rerun: str = "off",
+    threads: int = 1,
     log: Log | None = None,
-    warn: Log | None = None,
-) -> Path:
-    """Every perturbation with every strategy, each an online run in ``out/<p>/<s>/``; returns
-    the stress report (``out/report.md``, ``out/stress.json``)."""
+) -> Sweep:
+    """Every perturbation with every strategy, each an online run in ``<p>/<s>/``."""
     options = options or {}
     log = log or (lambda message: None)
     for name in perturbations:
@@ -111,25 +149,45 @@ def run_stress(
             raise SimloopError(
                 f"--perturbations: unknown {name!r}; valid: {', '.join(PERTURBATIONS)}"
             )
-    runs: dict[str, dict[str, dict]] = {}
+    sources = {item.spec.source: SOURCES[item.spec.source] for item in stream.items}
+    jobs, names, folders, descriptions = [], [], [], []
     for name in perturbations:
         variants = perturbed_variants(name, stream, seed, train, options, log)
         log(f"{name}: {' -> '.join(str(spec) for spec, _ in variants)}")
         for strategy in strategies:
-            log(f"  {strategy}")
-            run_dir = out / name / strategy
-            metrics, _ = run_online(
-                iter(copy.deepcopy(variants)),
-                loop_cfg,
-                replace(train, strategy=strategy),
-                online,
-                VizConfig(mode=rerun, out_dir=run_dir, seed=seed, recording_name=name),
-                options,
-                log,
-                name,
-                warn,
-            )
-            runs.setdefault(name, {})[strategy] = metrics
-            if metrics["interrupted"]:
-                return report.write_stress_report(runs, out)
-    return report.write_stress_report(runs, out)
+            run_train = replace(train, strategy=strategy)
+            job = (variants, loop_cfg, run_train, online, options, sources, rerun, seed, name)
+            jobs.append((*job, threads))
+            names.append(f"{name}/{strategy}")
+            folders.append(Path(name) / strategy)
+            descriptions.append(job)
+    return Sweep(stress_run, jobs, names, folders, descriptions)
+
+
+def run_stress(
+    sweep: Sweep,
+    out: Path,
+    executor: ExecutorConfig,
+    use_cache: bool = True,
+    log: Log | None = None,
+    progress: ProgressBar | None = None,
+) -> Path:
+    """Run a ``stress_sweep`` into ``out`` and write the stress report over its runs
+    (``out/report.md``, ``out/stress.json``); returns the report's path. Ctrl-C stops the
+    runs still going and reports those that finished before re-raising it."""
+    rerun = sweep.jobs[0][6] if sweep.jobs else "off"
+    if rerun in SERIAL_RERUN_MODES and not executor.serial:
+        if log:
+            log(f"--rerun {rerun}: one viewer, so one run at a time")
+        executor = ExecutorConfig(1)
+    runs: dict[str, dict[str, dict]] = {}
+    try:
+        sweep.run(out, executor, use_cache, log, progress)
+    finally:
+        for folder in sweep.folders:
+            path = out / folder / report.METRICS_FILE
+            if path.exists():
+                runs.setdefault(folder.parent.name, {})[folder.name] = json.loads(path.read_text())
+        if runs:
+            report.write_stress_report(runs, out)
+    return out / report.REPORT_FILE

@@ -45,6 +45,7 @@ DATA = {
     "sim_timeout": (SumoConfig, "worker_timeout_s"),
     "workers": (ExecutorConfig, "workers"),
     "retries": (ExecutorConfig, "retries"),
+    "ray": (ExecutorConfig, "ray"),
 }
 
 
@@ -122,7 +123,8 @@ HOMES = {
         "memory_cl": (demo, "MEMORY_CL"),
     },
     "stress": {k: v for k, v in ONLINE.items() if k != "seconds_per_scenario"}
-    | {"rerun": (VizConfig, "mode")},
+    | {"rerun": (VizConfig, "mode")}
+    | {k: DATA[k] for k in ("workers", "retries", "ray")},
 }
 """Per command: option dest -> (the config, or demo module, holding its default; the field)."""
 
