@@ -60,7 +60,7 @@ from scenarios.windows import WindowConfig
 from simloop import demo as demo_spec
 from simloop import package_version, report
 from simloop.errors import INTERRUPTED, SimloopError, os_error_line
-from simloop.executor import RAY_EXTRA, ExecutorConfig, sample_set_builder
+from simloop.executor import RAY_EXTRA, ExecutorConfig, connect_ray, sample_set_builder
 from simloop.learn import (
     compare_sweep,
     divergence_between,
@@ -217,8 +217,12 @@ def _add_executor_options(parser: argparse.ArgumentParser) -> None:
 
 
 def _executor(args: argparse.Namespace) -> ExecutorConfig:
-    """The executor the command line asks for."""
-    return ExecutorConfig(args.workers, args.retries, args.ray)
+    """The executor the command line asks for; with --ray, connected before anything is
+    written (a one-line error when Ray is missing or its cluster cannot be reached)."""
+    executor = ExecutorConfig(args.workers, args.retries, args.ray)
+    if executor.ray is not None:
+        connect_ray(executor)
+    return executor
 
 
 def _add_data_options(parser: argparse.ArgumentParser) -> None:

@@ -163,9 +163,7 @@ class _Processes:
 
     def start(self, fn: Callable[..., Any], job: tuple) -> Connection:
         parent, child = self.context.Pipe(duplex=False)
-        process = self.context.Process(
-            target=_job_main, args=(child, fn, job), name="simloop-job"
-        )
+        process = self.context.Process(target=_job_main, args=(child, fn, job), name="simloop-job")
         with caller_hidden():
             process.start()
         child.close()

@@ -27,6 +27,7 @@ import torch
 
 from scenarios.cache import cache_root, uncached, write_atomic, write_json
 from simloop.executor import ExecutorConfig, Log, run_jobs
+from simloop.interrupts import held_interrupts
 from simloop.progress import ProgressBar
 
 Files = dict[str, bytes]
@@ -50,9 +51,13 @@ def folder_job(fn: Callable[..., Any], *args: Any) -> Files:
 
 
 def write_files(folder: Path, files: Mapping[str, bytes]) -> None:
-    """Write a run's ``files`` under ``folder``, each atomically."""
-    for name, data in files.items():
-        write_atomic(folder / name, data)
+    """Write a run's ``files`` under ``folder``, each atomically and all of them whatever
+    Ctrl-C does meanwhile (it is raised after them), so a run is on disk whole or not at all."""
+    with held_interrupts() as pressed:
+        for name, data in files.items():
+            write_atomic(folder / name, data)
+    if pressed:
+        raise KeyboardInterrupt
 
 
 @functools.cache
@@ -136,20 +141,25 @@ class Sweep:
         log = log or (lambda message: None)
         keys = self.keys
         folders = [str(folder) for folder in self.folders]
-        write_json(out / SWEEP_FILE, {"key": self.key, "runs": folders})
         results: list[Files | None] = [_cached(key) if use_cache else None for key in keys]
+
+        def write(index: int, files: Files) -> None:  # the sweep file with the first run
+            if not (out / SWEEP_FILE).exists():
+                write_json(out / SWEEP_FILE, {"key": self.key, "runs": folders})
+            write_files(out / self.folders[index], files)
+
         for index, files in enumerate(results):
             if files is not None:
-                write_files(out / self.folders[index], files)
+                write(index, files)
                 log(f"    {self.names[index]}: finished before, from the cache")
         todo = [i for i, files in enumerate(results) if files is None]
 
         def arrived(position: int, files: Files) -> None:
             index = todo[position]
             results[index] = files
-            write_files(out / self.folders[index], files)
-            if use_cache:
+            if use_cache:  # first: a run on disk is in the cache too
                 _store(keys[index], files)
+            write(index, files)
 
         run_jobs(
             folder_job,

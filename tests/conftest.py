@@ -1,6 +1,16 @@
 """Test-wide settings: one torch thread, so timings and results do not depend on how busy the
 two cores are (simulator worker processes run beside the tests)."""
 
+import pytest
 import torch
 
 torch.set_num_threads(1)
+
+
+@pytest.fixture
+def local_ray():
+    """A local Ray of 2 CPUs without its dashboard for one test, shut down after it."""
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
+    yield ray
+    ray.shutdown()

@@ -3,12 +3,14 @@ whose process dies retried and then named, a job's own error raised as a serial 
 
 import os
 import signal
+import sys
 import warnings
 from pathlib import Path
 
 import pytest
 
 from scenarios.errors import ScenarioError
+from simloop.cli import main
 from simloop.errors import SimloopError
 from simloop.executor import ExecutorConfig, run_jobs
 from tests.command import run_simloop
@@ -79,17 +81,17 @@ def test_a_jobs_own_error_is_raised_in_the_driver():
         run_jobs(bad_input, [("ok",), ("highway:nosuch",)], ["a", "b"], ExecutorConfig(2))
 
 
-def test_generate_with_two_workers_writes_the_same_bytes_as_one(tmp_path):
+def test_generate_on_two_workers_and_on_ray_writes_the_same_bytes_as_serially(tmp_path):
     stream = "highway:merge,highway:roundabout,sumo:roundabout"
     outputs = []
-    for workers in ("1", "2"):
-        out = tmp_path / f"w{workers}.npz"
-        argv = ["generate", stream, "--samples", "120", "--workers", workers, "--out", str(out)]
-        done = run_simloop(argv, tmp_path / f"cache{workers}")
+    for how in (["--workers", "1"], ["--workers", "2"], ["--ray", "local"]):
+        out = tmp_path / f"{how[-1]}.npz"
+        argv = ["generate", stream, "--samples", "120", *how, "--out", str(out)]
+        done = run_simloop(argv, tmp_path / f"cache{how[-1]}")
         assert done.returncode == 0, done.stderr
+        assert "done (3 of 3, 0 running)" in done.stderr or how[-1] == "1"  # the pool's log
         outputs.append(out.read_bytes())
-    assert outputs[0] == outputs[1]
-    assert "done (3 of 3, 0 running)" in done.stderr  # the pool's progress lines
+    assert outputs[0] == outputs[1] == outputs[2]
 
 
 def test_workers_and_retries_are_checked():
@@ -98,3 +100,39 @@ def test_workers_and_retries_are_checked():
     with pytest.raises(SimloopError, match="--retries -1: must be at least 0"):
         ExecutorConfig(2, retries=-1)
     assert ExecutorConfig().processes == (os.cpu_count() or 1)
+
+
+def test_ray_tasks_come_back_in_job_order_and_a_killed_worker_is_retried(tmp_path, local_ray):
+    cfg = ExecutorConfig(2, retries=1, ray="local")
+    results = run_jobs(pid_and_value, [(i,) for i in range(5)], list("abcde"), cfg)
+    assert [value for _, value in results] == [0, 1, 4, 9, 16]
+    assert os.getpid() not in {pid for pid, _ in results}
+    logged = []
+    jobs = [(str(tmp_path / "one"),), (str(tmp_path / "two"),)]
+    assert run_jobs(dies_once, jobs, ["one", "two"], cfg, logged.append) == ["one", "two"]
+    assert sum("its Ray worker died (WorkerCrashedError); retry 1" in line for line in logged) == 2
+    with pytest.raises(SimloopError, match=r"^1 of 2 jobs failed after 1 retries: x \(its Ray"):
+        run_jobs(dies_or_not, [(True,), (False,)], ["x", "y"], cfg)
+    with pytest.raises(ScenarioError, match="highway:nosuch: no such scenario"):
+        run_jobs(bad_input, [("ok",), ("highway:nosuch",)], ["a", "b"], cfg)
+
+
+def test_ray_without_the_package_is_one_line_naming_the_extra(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray raises ImportError
+    out = tmp_path / "g.npz"
+    assert main(["generate", "highway:merge", "--ray", "local", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err == (
+        "simloop: error: --ray: Ray is not installed; install it with pip install -e '.[ray]'\n"
+    )
+    assert not out.exists()
+
+
+def test_ray_auto_without_a_cluster_is_one_line(tmp_path, monkeypatch, capsys):
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    out = tmp_path / "stress"
+    argv = ["stress", "--stream", "highway:merge", "--ray", "auto", "--out", str(out)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("simloop: error: --ray auto: cannot reach")
+    assert not out.exists()

@@ -1,0 +1,103 @@
+"""Sweeps as a user relies on them: the runs of ``stress`` and ``experiment`` give the serial
+run's results on two workers and on Ray, a sweep run again takes its finished runs from the
+cache, and Ctrl-C keeps the runs that finished."""
+
+import json
+import os
+import signal
+import time
+
+import psutil
+
+from simloop.cli import main
+from simloop.errors import INTERRUPTED
+from simloop.sweep import SWEEP_FILE
+from tests.command import run_simloop, start_simloop
+from tests.simloop.test_cli_learn import STREAM, TINY
+from tests.simloop.test_loop import FAST, fake  # noqa: F401 (fake: the autouse fixture)
+
+TIMING = {"seconds", "realtime_factor", "rss_mb", "rerun_seconds", "rerun_share"}
+TIMING |= {"train_seconds", "seconds_per_epoch", "eval_seconds"}
+"""Metrics that measure wall time or memory: the only ones allowed to differ between runs."""
+STRESS = ["stress", "--stream", "fake:lanes,fake:weave", "--perturbations", "abrupt,recurring"]
+LOUD = [option for option in FAST if option != "--quiet"]
+STRESS += ["--strategies", "vanilla,dgsm", *LOUD]
+RUNS = ["abrupt/vanilla", "abrupt/dgsm", "recurring/vanilla", "recurring/dgsm"]
+
+
+def untimed(metrics: dict) -> dict:
+    return {key: value for key, value in metrics.items() if key not in TIMING}
+
+
+def run_metrics(out, runs) -> dict:
+    return {run: untimed(json.loads((out / run / "metrics.json").read_text())) for run in runs}
+
+
+def test_stress_on_two_workers_and_on_ray_gives_the_serial_runs_results(tmp_path, local_ray):
+    outs = {}
+    for how in (["--workers", "1"], ["--workers", "2"], ["--ray", "local"]):
+        outs[how[-1]] = out = tmp_path / how[-1]
+        assert main([*STRESS, "--out", str(out), *how]) == 0
+    serial = run_metrics(outs["1"], RUNS)
+    assert serial["abrupt/dgsm"]["train_steps"] > 0
+    for how in ("2", "local"):
+        assert run_metrics(outs[how], RUNS) == serial, how
+        stress = (outs[how] / "stress.json").read_bytes()
+        assert stress == (outs["1"] / "stress.json").read_bytes()
+
+
+def test_experiments_on_two_workers_give_the_serial_runs_results(tmp_path):
+    strategies = ["vanilla", "gsm", "dgsm"]
+    outs = {}
+    for workers in ("1", "2"):
+        outs[workers] = out = tmp_path / workers
+        argv = ["experiment", "compare", "--stream", STREAM, "--out", str(out), *TINY]
+        assert main([*argv, "--strategies", ",".join(strategies), "--workers", workers]) == 0
+    serial = run_metrics(outs["1"], strategies)
+    assert run_metrics(outs["2"], strategies) == serial
+
+
+def test_a_sweep_run_again_takes_its_finished_runs_from_the_cache(tmp_path, capsys):
+    out = tmp_path / "stress"
+    assert main([*STRESS, "--out", str(out)]) == 0
+    first = (out / "stress.json").read_bytes()
+    capsys.readouterr()
+    assert main([*STRESS, "--out", str(out)]) == 0  # the same sweep: no --overwrite needed
+    err = capsys.readouterr().err
+    assert sorted(line.split(":")[0].strip() for line in err.splitlines() if "cache" in line) == (
+        sorted(RUNS)
+    )
+    assert "finished before, from the cache" in err and "done (" not in err
+    assert (out / "stress.json").read_bytes() == first
+    other = [*STRESS[: -len(LOUD)], "--strategies", "vanilla", *LOUD]
+    assert main([*other, "--out", str(out)]) == 2  # another sweep: refused
+    assert "holds an earlier run; pass --overwrite" in capsys.readouterr().err
+
+
+def test_ctrl_c_stops_a_sweep_keeps_its_finished_runs_and_a_rerun_continues(tmp_path):
+    out, cache = tmp_path / "stress", tmp_path / "cache"
+    argv = ["stress", "--stream", "highway:merge,highway:roundabout", "--out", str(out)]
+    argv += ["--perturbations", "abrupt,recurring", "--strategies", "vanilla,gsm,dgsm"]
+    argv += ["--seconds-per-scenario", "15", "--workers", "2"]
+    process = start_simloop(argv, cache, start_new_session=True)
+    deadline = time.monotonic() + 300
+    while not list(out.glob("*/*/metrics.json")) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert process.poll() is None, process.stderr.read()
+    jobs = [p for p in psutil.Process(process.pid).children(recursive=True)]
+    os.killpg(process.pid, signal.SIGINT)  # as Ctrl-C at a terminal: to the whole group
+    _, err = process.communicate(timeout=120)
+    assert process.returncode == 130, err
+    assert err.splitlines()[-1] == INTERRUPTED
+    finished = sorted(p.parent.relative_to(out) for p in out.glob("*/*/metrics.json"))
+    assert 1 <= len(finished) < 6
+    assert sorted(p.relative_to(out) for p in out.glob("*/*")) == finished  # no partial run
+    assert json.loads((out / SWEEP_FILE).read_text())["runs"][0] == "abrupt/vanilla"
+    assert (out / "report.md").exists()
+    _, alive = psutil.wait_procs(jobs, timeout=15)  # the forkserver ends once its driver has
+    assert not [p for p in alive if p.status() != psutil.STATUS_ZOMBIE]
+    again = run_simloop(argv, cache)
+    assert again.returncode == 0, again.stderr
+    from_cache = [line for line in again.stderr.splitlines() if "from the cache" in line]
+    assert len(from_cache) == len(finished)
+    assert len(list(out.glob("*/*/metrics.json"))) == 6
