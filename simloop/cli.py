@@ -40,7 +40,8 @@ from dgsm.precision import PRECISIONS
 from dgsm.predictor import PREDICTORS, load_model_weights, predictor_class
 from dgsm.strategies import STRATEGIES, make_strategy
 from dgsm.trainer import TrainConfig
-from scenarios.cache import cache_folder
+from scenarios import shards
+from scenarios.cache import cache_folder, write_atomic
 from scenarios.errors import ScenarioError, SimulatorError
 from scenarios.samples import SPLITS, SampleSet
 from scenarios.spec import SOURCES, get_source
@@ -51,6 +52,7 @@ from scenarios.stream import (
     StreamItem,
     endless_variants,
     parse_stream,
+    sample_set_bytes,
     stream_sample_set,
     stream_samples,
 )
@@ -59,8 +61,14 @@ from scenarios.sumo.source import SumoConfig
 from scenarios.windows import WindowConfig
 from simloop import demo as demo_spec
 from simloop import package_version, report
-from simloop.errors import INTERRUPTED, SimloopError, os_error_line
-from simloop.executor import RAY_EXTRA, ExecutorConfig, connect_ray, sample_set_builder
+from simloop.errors import INTERRUPTED, SimloopError, os_error_line, shown
+from simloop.executor import (
+    RAY_EXTRA,
+    ExecutorConfig,
+    connect_ray,
+    run_jobs,
+    sample_set_builder,
+)
 from simloop.learn import (
     compare_sweep,
     divergence_between,
@@ -570,7 +578,17 @@ def build_parser() -> argparse.ArgumentParser:
     generate.add_argument(
         "stream", metavar="SPEC", help="source:name[?k=v&...], a comma-separated list, or a .toml"
     )
-    generate.add_argument("--out", required=True, type=Path, help="output .npz file")
+    generate.add_argument(
+        "--out",
+        required=True,
+        type=Path,
+        help="output .npz file, or a folder: one .npz shard per variant and a manifest.json",
+    )
+    generate.add_argument(
+        "--resume",
+        action="store_true",
+        help="with a folder: keep the shards already there (hash checked), build the rest",
+    )
     _add_data_options(generate)
 
     data = commands.add_parser("data", help="inspect data")
@@ -578,7 +596,9 @@ def build_parser() -> argparse.ArgumentParser:
         dest="data_command", required=True, metavar="COMMAND", parser_class=_Parser
     )
     inspect = data_commands.add_parser("inspect", help="summarise a stream or a sample-set file")
-    inspect.add_argument("target", metavar="SPEC|FILE", help="a stream spec or an .npz file")
+    inspect.add_argument(
+        "target", metavar="SPEC|FILE|DIR", help="a stream spec, an .npz file or a shard folder"
+    )
     _add_data_options(inspect)
 
     train = commands.add_parser("train", help="train a continual learner over a stream")
@@ -790,9 +810,11 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 
 
 def cmd_generate(args: argparse.Namespace) -> int:
-    """Generate a stream's samples into one file and summarise it."""
+    """Generate a stream's samples into one file, or a folder of shards, and summarise it."""
     if args.out.suffix != ".npz":
-        raise CliError(f"--out {args.out}: the file name must end in .npz")
+        return _generate_shards(args)
+    if args.resume:
+        raise CliError("--resume: only with a folder of shards as --out")
     samples = _samples_of(args, args.stream)
     samples.save(args.out)
     summary = summarise(samples) | {"out": str(args.out)}
@@ -804,10 +826,94 @@ def cmd_generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _shards_kept(args: argparse.Namespace, made: dict, items: list) -> dict[int, dict]:
+    """The manifest entries of the shards already in ``--out`` that ``--resume`` keeps (index
+    -> entry); a one-line CliError for a folder that cannot be continued."""
+    out = args.out
+    if out.exists() and not out.is_dir():
+        raise CliError(f"--out {shown(out)}: exists and is not a folder (a shard folder is meant)")
+    if not out.is_dir() or not any(out.iterdir()):
+        return {}
+    if not shards.is_shard_folder(out):
+        raise CliError(
+            f"--out {shown(out)}: is not empty and holds no {shards.MANIFEST}; choose a new or "
+            f"empty folder"
+        )
+    if not args.resume:
+        raise CliError(
+            f"--out {shown(out)}: holds shards already; pass --resume to continue them, or "
+            f"choose a new folder"
+        )
+    manifest = shards.read_manifest(out)
+    as_stored = json.loads(json.dumps(made))
+    differs = [key for key, value in as_stored.items() if manifest.get(key) != value]
+    if differs:
+        raise CliError(
+            f"--resume: {shown(out)} holds shards made with another {', '.join(differs)}; "
+            f"choose a new folder"
+        )
+    return {
+        entry["index"]: entry
+        for entry in manifest["shards"]
+        if entry["index"] < len(items)
+        and [entry["spec"], entry["seed"]]
+        == [str(items[entry["index"]][0]), items[entry["index"]][1]]
+        and shards.intact(out, entry) is not None
+    }
+
+
+def _generate_shards(args: argparse.Namespace) -> int:
+    """``generate --out DIR``: one shard per variant and a manifest (``scenarios.shards``)."""
+    stream = _resolve_stream(args, args.stream)
+    seeds = stream.seeds(args.seed)
+    items = [(item.spec, seed) for item, seed in zip(stream.items, seeds, strict=True)]
+    cfg, options = _window_config(args), _options(args)
+    made = shards.header(args.stream, args.seed, cfg, options)
+    made["endless"] = args.endless or stream.endless
+    kept = _shards_kept(args, made, items)
+    executor = _executor(args)
+    entries = dict(kept)
+    todo = [i for i in range(len(items)) if i not in kept]
+    args.out.mkdir(parents=True, exist_ok=True)
+
+    def arrived(position: int, data: bytes) -> None:
+        index = todo[position]
+        spec, seed = items[index]
+        entry = shards.shard_entry(index, spec, seed, options, data)
+        write_atomic(args.out / entry["file"], data)
+        entries[index] = entry
+        shards.write_manifest(args.out, made, entries, len(items))
+
+    shards.write_manifest(args.out, made, entries, len(items))
+    jobs = [(*items[i], cfg, options, SOURCES[items[i][0].source]) for i in todo]
+    names = [f"{shards.shard_file(i, items[i][0])} (seed {items[i][1]})" for i in todo]
+    run_jobs(
+        sample_set_bytes, jobs, names, executor, _log(args), arrived, _task_bar(args, "shards")
+    )
+    summary = {
+        "out": str(args.out),
+        "variants": len(items),
+        "built": len(todo),
+        "kept": len(kept),
+        "samples": sum(entry["samples"] for entry in entries.values()),
+    }
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(
+            f"{summary['variants']} shards ({summary['built']} built, {summary['kept']} kept "
+            f"from before), {summary['samples']:,} samples"
+        )
+        print(f"wrote {args.out / shards.MANIFEST}")
+    return 0
+
+
 def cmd_inspect(args: argparse.Namespace) -> int:
-    """Summarise a sample-set file or a stream."""
+    """Summarise a sample-set file, a folder of shards or a stream."""
     target = Path(args.target)
-    if target.suffix == ".npz":
+    if shards.is_shard_folder(target):
+        samples = SampleSet.concat(shards.load_shards(target))
+    elif target.suffix == ".npz":
         samples = SampleSet.load(target)
     else:
         samples = _samples_of(args, args.target)
@@ -820,7 +926,10 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 
 
 def _stream_parts(args: argparse.Namespace) -> list[SampleSet]:
-    """One SampleSet per item of the ``--stream`` the command line names."""
+    """One SampleSet per item of the ``--stream`` the command line names: a stream, or a
+    folder of shards (``generate --out DIR``), one part per shard."""
+    if shards.is_shard_folder(Path(args.stream)):
+        return shards.load_shards(Path(args.stream))
     return _parts_of(args, _resolve_stream(args, args.stream))
 
 
@@ -923,9 +1032,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     """Train one strategy over the stream and write metrics.json and report.md."""
     cfg = _train_config(args, args.strategy)
     _check_init_from(cfg, args.obs_frames, args.fut_frames)
-    stream = _resolve_stream(args, args.stream)
+    parts = _stream_parts(args)
     with claim_output(args.out, overwrite=args.overwrite, resume=args.resume):
-        scenarios = learner_stream(_parts_of(args, stream), args.device)
+        scenarios = learner_stream(parts, args.device)
         metrics = train_stream(
             scenarios,
             cfg,
@@ -1000,10 +1109,9 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         names = [n.strip() for n in args.strategies.split(",") if n.strip()]
         for name in names:
             make_strategy(name)
-    stream = _resolve_stream(args, args.stream)
     log = _log(args)
     executor = _executor(args)
-    scenarios = learner_stream(_parts_of(args, stream), args.device)
+    scenarios = learner_stream(_stream_parts(args), args.device)
     if args.which == "forgetting":
         sweep = forgetting_sweep(scenarios, cfg, log)
     elif args.which == "memory":
