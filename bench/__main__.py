@@ -21,6 +21,7 @@ BENCHES = {
     "accuracy": "bench.accuracy",
     "mutants": "bench.mutants",
     "faults": "bench.faults",
+    "scale": "bench.scale",
 }
 
 

@@ -26,7 +26,7 @@ import math
 import os
 import sys
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import torch
@@ -85,6 +85,7 @@ from simloop.runconfig import add_config_options
 from simloop.runconfig import dump as dump_config
 from simloop.runconfig import expand as expand_config
 from simloop.stress import PERTURBATIONS, run_stress, stress_sweep
+from simloop.sweep import SWEEP_FILE, Sweep
 from simloop.viz import VizConfig, taken_ports, viewer_url
 
 
@@ -1032,9 +1033,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     """Train one strategy over the stream and write metrics.json and report.md."""
     cfg = _train_config(args, args.strategy)
     _check_init_from(cfg, args.obs_frames, args.fut_frames)
-    parts = _stream_parts(args)
+    if not shards.is_shard_folder(Path(args.stream)):
+        _resolve_stream(args, args.stream)  # a bad spec is refused before the folder is claimed
     with claim_output(args.out, overwrite=args.overwrite, resume=args.resume):
-        scenarios = learner_stream(parts, args.device)
+        scenarios = learner_stream(_stream_parts(args), args.device)
         metrics = train_stream(
             scenarios,
             cfg,
@@ -1111,15 +1113,17 @@ def cmd_experiment(args: argparse.Namespace) -> int:
             make_strategy(name)
     log = _log(args)
     executor = _executor(args)
-    scenarios = learner_stream(_stream_parts(args), args.device)
-    if args.which == "forgetting":
-        sweep = forgetting_sweep(scenarios, cfg, log)
-    elif args.which == "memory":
-        sweep = memory_sweep(scenarios, cfg, sizes)
-    else:
-        sweep = compare_sweep(scenarios, cfg, names)
-    resume = sweep.held_by(args.out) or None
-    with claim_output(args.out, overwrite=args.overwrite, resume=resume):
+    if not shards.is_shard_folder(Path(args.stream)):
+        _resolve_stream(args, args.stream)  # a bad spec is refused before the folder is claimed
+    with _sweep_folder(args):
+        scenarios = learner_stream(_stream_parts(args), args.device)
+        if args.which == "forgetting":
+            sweep = forgetting_sweep(scenarios, cfg, log)
+        elif args.which == "memory":
+            sweep = memory_sweep(scenarios, cfg, sizes)
+        else:
+            sweep = compare_sweep(scenarios, cfg, names)
+        _check_continued(args, sweep)
         try:
             path = run_experiment(
                 args.which, sweep, args.out, executor, log, _task_bar(args, "runs")
@@ -1224,20 +1228,21 @@ def cmd_stress(args: argparse.Namespace) -> int:
     loop_cfg, train_cfg, online_cfg = _online_configs(args)
     executor = _executor(args)
     log = _log(args)
-    sweep = stress_sweep(
-        stream,
-        perturbations,
-        strategies,
-        args.seed,
-        loop_cfg,
-        train_cfg,
-        online_cfg,
-        _options(args),
-        args.rerun,
-        args.threads,
-        log,
-    )
-    with claim_output(args.out, overwrite=args.overwrite, resume=sweep.held_by(args.out) or None):
+    with _sweep_folder(args):
+        sweep = stress_sweep(
+            stream,
+            perturbations,
+            strategies,
+            args.seed,
+            loop_cfg,
+            train_cfg,
+            online_cfg,
+            _options(args),
+            args.rerun,
+            args.threads,
+            log,
+        )
+        _check_continued(args, sweep)
         try:
             path = run_stress(
                 sweep, args.out, executor, not args.no_cache, log, _task_bar(args, "runs")
@@ -1247,6 +1252,26 @@ def cmd_stress(args: argparse.Namespace) -> int:
             return 130
     print(f"wrote {path} and {args.out / 'stress.json'}")
     return 0
+
+
+@contextlib.contextmanager
+def _sweep_folder(args: argparse.Namespace) -> Iterator[None]:
+    """``--out`` claimed for a sweep (``stress``, ``experiment``): a folder holding an earlier
+    sweep is taken as it is (no --overwrite), to be continued if it holds the same sweep
+    (``_check_continued``, once the sweep is known)."""
+    earlier = not args.overwrite and (args.out / SWEEP_FILE).exists()
+    with claim_output(args.out, overwrite=args.overwrite, resume=earlier or None):
+        yield
+
+
+def _check_continued(args: argparse.Namespace, sweep: Sweep) -> None:
+    """A one-line CliError when ``--out`` holds another sweep than ``sweep`` (without
+    --overwrite); the folder is left as it was."""
+    if not args.overwrite and (args.out / SWEEP_FILE).exists() and not sweep.held_by(args.out):
+        raise CliError(
+            f"--out {shown(args.out)}: holds an earlier run of other options; pass --overwrite "
+            f"to replace it or choose another folder"
+        )
 
 
 def _task_bar(args: argparse.Namespace, label: str) -> ProgressBar:

@@ -103,7 +103,7 @@ def run_jobs(
             if progress:
                 progress(index + 1, len(jobs))
         return results
-    backend = _RayTasks(cfg) if cfg.ray is not None else _Processes(cfg)
+    backend = _RayTasks(cfg) if cfg.ray is not None else _Processes(cfg, _modules(fn, jobs))
     return _Scheduler(backend, fn, jobs, names, cfg, log, on_result, progress).run()
 
 
@@ -153,12 +153,24 @@ def _job_main(conn: Connection, fn: Callable[..., Any], job: tuple) -> None:
     conn.close()
 
 
-class _Processes:
-    """Local jobs: each in a process of its own, at most ``cfg.processes`` at a time."""
+def _modules(fn: Callable[..., Any], jobs: Sequence[tuple]) -> list[str]:
+    """The modules a job process needs: this one's, ``fn``'s and those of functions in the
+    jobs' arguments (a sweep's run function)."""
+    functions = [fn, *(arg for job in jobs[:1] for arg in job if callable(arg))]
+    names = [__name__, *(getattr(f, "__module__", None) for f in functions)]
+    return list(dict.fromkeys(n for n in names if n and n != "__main__"))
 
-    def __init__(self, cfg: ExecutorConfig) -> None:
+
+class _Processes:
+    """Local jobs: each in a process of its own, at most ``cfg.processes`` at a time, forked
+    from a server that imported the jobs' modules once (``preload``: a job then starts in
+    milliseconds instead of importing torch and the simulators itself; a server started
+    earlier in this process keeps its own)."""
+
+    def __init__(self, cfg: ExecutorConfig, preload: list[str]) -> None:
         self.capacity = cfg.processes
         self.context = multiprocessing.get_context("forkserver")
+        self.context.set_forkserver_preload(preload)
         self.running: dict[Connection, multiprocessing.Process] = {}
 
     def start(self, fn: Callable[..., Any], job: tuple) -> Connection:

@@ -12,6 +12,18 @@ from __future__ import annotations
 
 from typing import Any, TypedDict
 
+MEASURED_KEYS = frozenset(
+    {"realtime_factor", "seconds", "rerun_seconds", "rerun_share", "rss_mb"}
+    | {"train_seconds", "seconds_per_epoch"}
+)
+"""Top-level keys of an online or offline run's metrics that measure the machine (wall time,
+memory), not the run: the same command with the same seed gives the same metrics but these."""
+
+
+def reproducible(metrics: dict) -> dict:
+    """``metrics`` without its ``MEASURED_KEYS``: what the same command and seed reproduce."""
+    return {key: value for key, value in metrics.items() if key not in MEASURED_KEYS}
+
 
 class OnlineScore(TypedDict):
     """Online (prequential) figures of one scenario, summed over its visits: each prediction

@@ -11,26 +11,20 @@ import psutil
 
 from simloop.cli import main
 from simloop.errors import INTERRUPTED
+from simloop.metrics import reproducible
 from simloop.sweep import SWEEP_FILE
 from tests.command import run_simloop, start_simloop
 from tests.simloop.test_cli_learn import STREAM, TINY
 from tests.simloop.test_loop import FAST, fake  # noqa: F401 (fake: the autouse fixture)
 
-TIMING = {"seconds", "realtime_factor", "rss_mb", "rerun_seconds", "rerun_share"}
-TIMING |= {"train_seconds", "seconds_per_epoch", "eval_seconds"}
-"""Metrics that measure wall time or memory: the only ones allowed to differ between runs."""
 STRESS = ["stress", "--stream", "fake:lanes,fake:weave", "--perturbations", "abrupt,recurring"]
 LOUD = [option for option in FAST if option != "--quiet"]
 STRESS += ["--strategies", "vanilla,dgsm", *LOUD]
 RUNS = ["abrupt/vanilla", "abrupt/dgsm", "recurring/vanilla", "recurring/dgsm"]
 
 
-def untimed(metrics: dict) -> dict:
-    return {key: value for key, value in metrics.items() if key not in TIMING}
-
-
 def run_metrics(out, runs) -> dict:
-    return {run: untimed(json.loads((out / run / "metrics.json").read_text())) for run in runs}
+    return {run: reproducible(json.loads((out / run / "metrics.json").read_text())) for run in runs}
 
 
 def test_stress_on_two_workers_and_on_ray_gives_the_serial_runs_results(tmp_path, local_ray):
@@ -71,7 +65,7 @@ def test_a_sweep_run_again_takes_its_finished_runs_from_the_cache(tmp_path, caps
     assert (out / "stress.json").read_bytes() == first
     other = [*STRESS[: -len(LOUD)], "--strategies", "vanilla", *LOUD]
     assert main([*other, "--out", str(out)]) == 2  # another sweep: refused
-    assert "holds an earlier run; pass --overwrite" in capsys.readouterr().err
+    assert "holds an earlier run of other options; pass --overwrite" in capsys.readouterr().err
 
 
 def test_ctrl_c_stops_a_sweep_keeps_its_finished_runs_and_a_rerun_continues(tmp_path):
