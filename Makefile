@@ -32,7 +32,7 @@ screenshot: $(STAMP) runs/demo/recording.rrd
 	$(PY) -m tests.simloop.browser runs/demo/recording.rrd docs/demo.png
 
 bench: $(STAMP)
-	for name in generate train gem divergence loop rerun accuracy faults; do $(PY) -m bench $$name --json; done
+	for name in generate train gem divergence loop rerun accuracy faults scale; do $(PY) -m bench $$name --json; done
 
 mutants: $(STAMP)
 	$(PY) -m bench mutants

@@ -1,11 +1,12 @@
 """Scale-out: the same jobs serially, on 2 local worker processes and as Ray tasks on 2 CPUs.
 
 Measured in one run: the generation of 8 highway-env and SUMO variants (``sample_set_bytes``,
-the job of ``simloop generate``) and a 4-run stress sweep (``simloop stress``'s runs), each
-serially, with ``--workers 2`` and with ``--ray local`` (2 CPUs); Ray's cost per task on empty
-tasks and on payloads the size of a generated sample set, beside the local processes' cost; and
-from these figures the projected time of a 500-variant generation and a 120-run sweep on 1, 8
-and 64 machines like this one (assumptions in ``PROJECTION_ASSUMPTIONS``).
+the job of ``simloop generate``; their SUMO networks built beforehand) and a 4-run stress
+sweep (``simloop stress``'s runs), each serially, with ``--workers 2`` and with ``--ray local``
+(2 CPUs); Ray's cost per task on empty tasks and on payloads the size of a generated sample
+set, beside the local processes' cost; and from these figures the projected time of a
+500-variant generation and a 120-run sweep on 1, 8 and 64 machines like this one (assumptions
+in ``PROJECTION_ASSUMPTIONS``).
 """
 
 from __future__ import annotations
@@ -13,9 +14,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import multiprocessing
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
+import psutil
 
 from dgsm.online import ONLINE_TRAINING, OnlineConfig
 from scenarios.spec import SOURCES, parse_spec
@@ -52,7 +57,10 @@ PROJECTION_ASSUMPTIONS = (
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--samples", type=int, default=1000, help="samples per generated variant")
     parser.add_argument(
-        "--stress-seconds", type=float, default=20.0, help="simulated seconds per scenario"
+        "--variants", type=int, default=len(GENERATION), help="variants generated (at most 8)"
+    )
+    parser.add_argument(
+        "--stress-seconds", type=float, default=30.0, help="simulated seconds per scenario"
     )
 
 
@@ -64,15 +72,81 @@ def _payload(size: int) -> bytes:
     return bytes(size)
 
 
-def _timed(fn, jobs, names, cfg: ExecutorConfig) -> tuple[float, list]:
+class _Stamps:
+    """A progress callback that notes when each job finished (serial runs: each job's time)."""
+
+    def __init__(self) -> None:
+        self.started = time.perf_counter()
+        self.stamps: list[float] = []
+
+    def __call__(self, done: int, total: int, note: str = "") -> None:
+        while len(self.stamps) < done:
+            self.stamps.append(time.perf_counter())
+
+    def close(self) -> None:
+        return None
+
+    @property
+    def job_seconds(self) -> list[float]:
+        return list(np.diff([self.started, *self.stamps]))
+
+
+def _spin(n: int) -> int:
+    total = 0
+    for i in range(n):
+        total += i * i
+    return total
+
+
+def machine_parallel_speedup(n: int = 10_000_000) -> float:
+    """The machine's own limit: a CPU-bound loop twice in one process over once in each of
+    ``CORES`` processes of a plain multiprocessing pool."""
     started = time.perf_counter()
-    results = run_jobs(fn, jobs, names, cfg)
-    return time.perf_counter() - started, results
+    for _ in range(CORES):
+        _spin(n)
+    serial = time.perf_counter() - started
+    with multiprocessing.get_context("forkserver").Pool(CORES) as pool:
+        pool.map(_spin, [1] * CORES)  # the pool's processes started
+        started = time.perf_counter()
+        pool.map(_spin, [n] * CORES)
+        return serial / (time.perf_counter() - started)
 
 
-def _generation_jobs(samples: int) -> list[tuple]:
+def _busy_cpu_seconds() -> float:
+    """CPU seconds every core of the machine spent busy so far."""
+    times = psutil.cpu_times()
+    return times.user + times.system + getattr(times, "nice", 0.0)
+
+
+def _measured(work) -> tuple[float, float, list[float], object]:
+    """Run ``work(progress)``: wall seconds, cores in use on average, seconds of each job (as
+    the progress callback saw them finish), and what ``work`` returned."""
+    stamps = _Stamps()
+    busy = _busy_cpu_seconds()
+    result = work(stamps)
+    wall = time.perf_counter() - stamps.started
+    return wall, (_busy_cpu_seconds() - busy) / wall, stamps.job_seconds, result
+
+
+def _limits(job_seconds: list[float], cores_used: float) -> dict:
+    """What bounds the speedup on ``CORES`` slots of jobs that took ``job_seconds`` serially
+    while the machine used ``cores_used`` cores: the best schedule of those jobs, and the cores
+    the serial run left idle (a SUMO job runs its simulator in a process beside the windowing,
+    a D-GSM run fits its MDNs on every core)."""
+    total = sum(job_seconds)
+    schedule = total / max(total / CORES, max(job_seconds))
+    cores = CORES / max(cores_used, 1.0)
+    return {
+        "serial_cores_used": round(cores_used, 3),
+        "schedule_bound": round(schedule, 3),
+        "cores_bound": round(cores, 3),
+        "limit": round(min(schedule, cores), 3),
+    }
+
+
+def _generation_jobs(samples: int, variants: int) -> list[tuple]:
     cfg = WindowConfig(samples_per_scenario=samples)
-    specs = [parse_spec(text) for text in GENERATION]
+    specs = [parse_spec(text) for text in GENERATION[:variants]]
     return [(spec, 1000 + i, cfg, {}, SOURCES[spec.source]) for i, spec in enumerate(specs)]
 
 
@@ -95,17 +169,16 @@ def _run_figures(files: dict[str, bytes]) -> dict:
     return reproducible(json.loads(files[METRICS_FILE]))
 
 
-def _sweep_seconds(sweep, cfg: ExecutorConfig) -> tuple[float, list]:
+def _sweep(sweep, cfg: ExecutorConfig, progress) -> list:
     with tempfile.TemporaryDirectory() as folder:
-        started = time.perf_counter()
-        results = sweep.run(Path(folder), cfg, use_cache=False)
-        return time.perf_counter() - started, results
+        return sweep.run(Path(folder), cfg, use_cache=False, progress=progress)
 
 
 def _overhead(fn, jobs, cfg: ExecutorConfig, slots: int) -> float:
     """Seconds a job slot spends per task beyond the task's own work (the tasks do none)."""
-    seconds, _ = _timed(fn, jobs, [str(i) for i in range(len(jobs))], cfg)
-    return seconds * slots / len(jobs)
+    started = time.perf_counter()
+    run_jobs(fn, jobs, [str(i) for i in range(len(jobs))], cfg)
+    return (time.perf_counter() - started) * slots / len(jobs)
 
 
 def _projection(jobs: int, slot_seconds: float) -> dict:
@@ -119,21 +192,36 @@ def _projection(jobs: int, slot_seconds: float) -> dict:
 
 def run(args: argparse.Namespace) -> dict:
     samples = getattr(args, "samples", 1000)
-    stress_seconds = getattr(args, "stress_seconds", 20.0)
+    stress_seconds = getattr(args, "stress_seconds", 30.0)
     serial, workers2 = ExecutorConfig(1), ExecutorConfig(CORES)
     ray2 = ExecutorConfig(CORES, ray="local")
     connect_ray(ray2)
-    jobs = _generation_jobs(samples)
+    variants = getattr(args, "variants", len(GENERATION))
+    jobs = _generation_jobs(samples, variants)
     names = [f"{spec} (seed {seed})" for spec, seed, *_ in jobs]
-    generation = {}
-    outputs = {}
-    for label, cfg in (("serial", serial), ("workers2", workers2), ("ray2", ray2)):
-        generation[label], outputs[label] = _timed(sample_set_bytes, jobs, names, cfg)
+    # SUMO networks are built once per variant and cached: built here, before any timing
+    run_jobs(sample_set_bytes, _generation_jobs(20, variants), names, serial)
+    machine = machine_parallel_speedup()
+    modes = (("serial", serial), ("workers2", workers2), ("ray2", ray2))
+    generation, outputs, limits, cores_used = {}, {}, {}, {"generation": {}, "stress": {}}
+    for label, cfg in modes:
+        wall, cores, job_seconds, outputs[label] = _measured(
+            lambda bar, cfg=cfg: run_jobs(sample_set_bytes, jobs, names, cfg, progress=bar)
+        )
+        generation[label] = wall
+        cores_used["generation"][label] = round(cores, 3)
+        if label == "serial":
+            limits["generation"] = _limits(job_seconds, cores)
     sweep = _stress_jobs(stress_seconds)
-    stress = {}
-    runs = {}
-    for label, cfg in (("serial", serial), ("workers2", workers2), ("ray2", ray2)):
-        stress[label], runs[label] = _sweep_seconds(sweep, cfg)
+    stress, runs = {}, {}
+    for label, cfg in modes:
+        wall, cores, job_seconds, runs[label] = _measured(
+            lambda bar, cfg=cfg: _sweep(sweep, cfg, bar)
+        )
+        stress[label] = wall
+        cores_used["stress"][label] = round(cores, 3)
+        if label == "serial":
+            limits["stress"] = _limits(job_seconds, cores)
     payload = max(len(data) for data in outputs["serial"])
     empty = [() for _ in range(40)]
     overhead = {
@@ -150,18 +238,40 @@ def run(args: argparse.Namespace) -> dict:
         for files, serial_files in zip(runs[label], runs["serial"], strict=True)
     )
     return {
+        "machine_parallel_speedup": round(machine, 3),
         "generation_variants": len(jobs),
         "generation_samples_per_variant": samples,
         "generation_seconds": {k: round(v, 2) for k, v in generation.items()},
         "speedup_workers2_generation": round(gen_speedup["workers2"], 3),
         "speedup_ray2_generation": round(gen_speedup["ray2"], 3),
+        "generation_limits": limits["generation"],
+        "fraction_of_limit_workers2_generation": round(
+            gen_speedup["workers2"] / limits["generation"]["limit"], 3
+        ),
         "generation_identical_bytes": outputs["workers2"] == outputs["serial"] == outputs["ray2"],
         "stress_runs": len(sweep.jobs),
         "stress_seconds_per_scenario": stress_seconds,
         "stress_seconds": {k: round(v, 2) for k, v in stress.items()},
         "speedup_workers2_stress": round(stress_speedup["workers2"], 3),
         "speedup_ray2_stress": round(stress_speedup["ray2"], 3),
+        "stress_limits": limits["stress"],
+        "fraction_of_limit_workers2_stress": round(
+            stress_speedup["workers2"] / limits["stress"]["limit"], 3
+        ),
         "stress_runs_identical": same_runs,
+        "cores_used": cores_used,
+        "cpu_seconds_per_job_vs_serial": {
+            what: {
+                label: round(
+                    seconds[label]
+                    * cores_used[what][label]
+                    / (seconds["serial"] * cores_used[what]["serial"]),
+                    3,
+                )
+                for label in ("workers2", "ray2")
+            }
+            for what, seconds in (("generation", generation), ("stress", stress))
+        },
         "payload_bytes": payload,
         "ray_overhead_per_task_s": {
             "empty": round(overhead["ray_empty"], 4),

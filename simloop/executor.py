@@ -8,8 +8,9 @@ come back to the driver (through a pipe, or Ray's object store), which writes th
 cache as a serial run does, so the results are the same bytes and a cluster needs no shared
 disk.
 
-Locally each job runs in a process of its own (forkserver, the caller's script not re-imported),
-at most ``workers`` at a time; on Ray each job is a task of one CPU. A job whose process dies
+Locally the jobs run on ``workers`` worker processes (forkserver, the caller's script not
+re-imported), one job at a time each, kept from job to job; on Ray each job is a task of one
+CPU. A job whose process dies
 (killed, out of memory, a crash below Python, a lost node) is known, retried up to ``retries``
 times and then reported by name while the other jobs finish; the job's own error (bad input: a
 ``ScenarioError``) comes back and is raised in the driver as a serial run raises it. Ctrl-C
@@ -145,14 +146,6 @@ def _outcome(fn: Callable[..., Any], job: tuple) -> tuple[str, Any, list]:
     return (*result, [(w.category, str(w.message)) for w in caught])
 
 
-def _job_main(conn: Connection, fn: Callable[..., Any], job: tuple) -> None:
-    """A local worker process: run one job and send its outcome. Ctrl-C at a terminal reaches
-    the whole process group; the driver alone answers it, by cancelling the jobs."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    conn.send(_outcome(fn, job))
-    conn.close()
-
-
 def _modules(fn: Callable[..., Any], jobs: Sequence[tuple]) -> list[str]:
     """The modules a job process needs: this one's, ``fn``'s and those of functions in the
     jobs' arguments (a sweep's run function)."""
@@ -161,41 +154,63 @@ def _modules(fn: Callable[..., Any], jobs: Sequence[tuple]) -> list[str]:
     return list(dict.fromkeys(n for n in names if n and n != "__main__"))
 
 
+def _worker_main(conn: Connection) -> None:
+    """A local worker process: run the jobs the driver sends, one at a time, and send each
+    outcome back, until the driver sends None or goes away. Ctrl-C at a terminal reaches the
+    whole process group; the driver alone answers it, by cancelling the jobs."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    while True:
+        try:
+            message = conn.recv()
+        except (EOFError, OSError):
+            return
+        if message is None:
+            return
+        conn.send(_outcome(*message))
+
+
 class _Processes:
-    """Local jobs: each in a process of its own, at most ``cfg.processes`` at a time, forked
-    from a server that imported the jobs' modules once (``preload``: a job then starts in
-    milliseconds instead of importing torch and the simulators itself; a server started
-    earlier in this process keeps its own)."""
+    """Local jobs on at most ``cfg.processes`` worker processes, each running one job at a
+    time and kept for the next (a job pays no process start or imports). Workers fork from a
+    server that imported the jobs' modules once (``preload``; a server started earlier in this
+    process keeps its own). A worker that dies takes only its job with it; the next job gets a
+    new worker."""
 
     def __init__(self, cfg: ExecutorConfig, preload: list[str]) -> None:
         self.capacity = cfg.processes
         self.context = multiprocessing.get_context("forkserver")
         self.context.set_forkserver_preload(preload)
+        self.idle: list[tuple[Connection, multiprocessing.Process]] = []
         self.running: dict[Connection, multiprocessing.Process] = {}
 
     def start(self, fn: Callable[..., Any], job: tuple) -> Connection:
-        parent, child = self.context.Pipe(duplex=False)
-        process = self.context.Process(target=_job_main, args=(child, fn, job), name="simloop-job")
+        conn, process = self.idle.pop() if self.idle else self._new_worker()
+        conn.send((fn, job))
+        self.running[conn] = process
+        return conn
+
+    def _new_worker(self) -> tuple[Connection, multiprocessing.Process]:
+        parent, child = self.context.Pipe(duplex=True)
+        process = self.context.Process(target=_worker_main, args=(child,), name="simloop-worker")
         with caller_hidden():
             process.start()
         child.close()
-        self.running[parent] = process
-        return parent
+        return parent, process
 
     def finished(self, handles: list[Connection]) -> list[Connection]:
         return list(wait(handles))
 
     def outcome(self, handle: Connection) -> tuple[str, Any, list] | str:
-        """The job's outcome, or why its process died."""
+        """The job's outcome, or why its worker process died."""
         process = self.running.pop(handle)
         try:
-            return handle.recv()
+            outcome = handle.recv()
         except (EOFError, OSError):
-            process.join()
-            return f"its process died (exit code {process.exitcode})"
-        finally:
             handle.close()
             process.join()
+            return f"its process died (exit code {process.exitcode})"
+        self.idle.append((handle, process))
+        return outcome
 
     def cancel(self, handles: list[Connection]) -> None:
         for handle in handles:
@@ -203,6 +218,18 @@ class _Processes:
             _kill_tree(process.pid)
             process.join()
             handle.close()
+
+    def close(self) -> None:
+        """Let the idle workers go."""
+        for conn, process in self.idle:
+            with contextlib.suppress(OSError):
+                conn.send(None)
+            process.join(timeout=10)
+            if process.is_alive():
+                _kill_tree(process.pid)
+                process.join()
+            conn.close()
+        self.idle.clear()
 
 
 def _kill_tree(pid: int) -> None:
@@ -275,6 +302,9 @@ class _RayTasks:
         for handle in handles:
             self.ray.cancel(handle, force=True)
 
+    def close(self) -> None:
+        """Nothing to let go: Ray keeps its workers."""
+
 
 class _Scheduler:
     """Runs jobs on a backend, at most its capacity at a time: retries, warnings, progress."""
@@ -313,9 +343,13 @@ class _Scheduler:
                 self._show()
         finally:
             self.backend.cancel(list(self.running))
+            self.backend.close()
             self.running.clear()
             if self.progress:
                 self.progress.close()
+        retried = sum(1 for attempts in self.attempts if attempts)
+        if retried:
+            self.log(f"    {retried} of {len(self.jobs)} jobs ran again after their process died")
         if self.failed:
             raise SimloopError(
                 f"{len(self.failed)} of {len(self.jobs)} jobs failed after {self.cfg.retries} "

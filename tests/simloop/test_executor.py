@@ -50,6 +50,7 @@ def test_jobs_run_in_worker_processes_and_come_back_in_job_order():
     results = run_jobs(pid_and_value, [(i,) for i in range(5)], list("abcde"), ExecutorConfig(2))
     assert [value for _, value in results] == [0, 1, 4, 9, 16]
     assert os.getpid() not in {pid for pid, _ in results}
+    assert len({pid for pid, _ in results}) <= 2  # two workers, each kept from job to job
     serial = run_jobs(pid_and_value, [(3,)], ["a"], ExecutorConfig(1))
     assert serial == [(os.getpid(), 9)]
 
@@ -60,6 +61,7 @@ def test_a_job_whose_process_dies_is_retried_and_logged(tmp_path):
     results = run_jobs(dies_once, jobs, ["one", "two"], ExecutorConfig(2, retries=1), logged.append)
     assert results == ["one", "two"]
     assert sum("its process died (exit code -9); retry 1" in line for line in logged) == 2
+    assert logged[-1] == "    2 of 2 jobs ran again after their process died"
 
 
 def test_a_job_that_keeps_dying_is_named_after_its_retries_and_the_others_finish():
