@@ -6,7 +6,8 @@ sweep (``simloop stress``'s runs), each serially, with ``--workers 2`` and with 
 (2 CPUs); Ray's cost per task on empty tasks and on payloads the size of a generated sample
 set, beside the local processes' cost; and from these figures the projected time of a
 500-variant generation and a 120-run sweep on 1, 8 and 64 machines like this one (assumptions
-in ``PROJECTION_ASSUMPTIONS``).
+in ``PROJECTION_ASSUMPTIONS``). Each mode's start-up, paid once a command (a local Ray, the
+local workers' server importing the jobs' modules), is measured apart (``start_seconds``).
 """
 
 from __future__ import annotations
@@ -195,7 +196,12 @@ def run(args: argparse.Namespace) -> dict:
     stress_seconds = getattr(args, "stress_seconds", 30.0)
     serial, workers2 = ExecutorConfig(1), ExecutorConfig(CORES)
     ray2 = ExecutorConfig(CORES, ray="local")
+    started = time.perf_counter()  # each mode's fixed start-up, once a command: apart
     connect_ray(ray2)
+    ray_start = time.perf_counter() - started
+    started = time.perf_counter()
+    run_jobs(_empty, [()] * CORES, ["start"] * CORES, workers2)
+    pool_start = time.perf_counter() - started
     variants = getattr(args, "variants", len(GENERATION))
     jobs = _generation_jobs(samples, variants)
     names = [f"{spec} (seed {seed})" for spec, seed, *_ in jobs]
@@ -272,6 +278,7 @@ def run(args: argparse.Namespace) -> dict:
             }
             for what, seconds in (("generation", generation), ("stress", stress))
         },
+        "start_seconds": {"ray": round(ray_start, 2), "workers2": round(pool_start, 2)},
         "payload_bytes": payload,
         "ray_overhead_per_task_s": {
             "empty": round(overhead["ray_empty"], 4),

@@ -35,6 +35,7 @@ from typing import Any
 import psutil
 import torch
 
+from scenarios.spec import SOURCES
 from scenarios.stream import BuildMany, SampleJob, sample_set_bytes
 from scenarios.sumo.stream import caller_hidden
 from simloop.errors import SimloopError
@@ -47,6 +48,8 @@ JOB_THREADS = 1
 many threads share its matrix products, so a fixed count gives the same bytes serially, on
 local workers and on Ray; a sweep fills the cores with jobs instead."""
 RAY_EXTRA = "pip install -e '.[ray]'"
+JOB_MODULES = ("scenarios.stream", "simloop.sweep", "simloop.stress", "simloop.learn")
+"""Where the commands' job functions live: sample sets, stress runs, experiment runs."""
 """How to install the optional Ray dependency, named by the error of ``--ray`` without it."""
 
 
@@ -147,10 +150,12 @@ def _outcome(fn: Callable[..., Any], job: tuple) -> tuple[str, Any, list]:
 
 
 def _modules(fn: Callable[..., Any], jobs: Sequence[tuple]) -> list[str]:
-    """The modules a job process needs: this one's, ``fn``'s and those of functions in the
-    jobs' arguments (a sweep's run function)."""
+    """The modules a job process needs: this one's, the commands' jobs' (``JOB_MODULES``: the
+    first call of a process decides what its workers' server holds), ``fn``'s, those of
+    functions in the jobs' arguments (a user's sweep) and the scenario sources'."""
     functions = [fn, *(arg for job in jobs[:1] for arg in job if callable(arg))]
-    names = [__name__, *(getattr(f, "__module__", None) for f in functions)]
+    names = [__name__, *JOB_MODULES, *(getattr(f, "__module__", None) for f in functions)]
+    names += SOURCES.values()
     return list(dict.fromkeys(n for n in names if n and n != "__main__"))
 
 
