@@ -3,6 +3,8 @@ whose process dies retried and then named, a job's own error raised as a serial 
 
 import os
 import signal
+import socket
+import subprocess
 import sys
 import warnings
 from pathlib import Path
@@ -138,3 +140,26 @@ def test_ray_auto_without_a_cluster_is_one_line(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("simloop: error: --ray auto: cannot reach")
     assert not out.exists()
+
+
+def test_generate_joins_a_running_ray_cluster_with_ray_auto_and_by_address(tmp_path):
+    ray_cli = Path(sys.executable).with_name("ray")
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    head = [str(ray_cli), "start", "--head", "--port", str(port), "--num-cpus", "2"]
+    started = subprocess.run(
+        [*head, "--include-dashboard=false"], capture_output=True, text=True, timeout=120
+    )
+    assert started.returncode == 0, started.stderr
+    try:
+        outputs = []
+        for how in (["--workers", "1"], ["--ray", "auto"], ["--ray", f"127.0.0.1:{port}"]):
+            out = tmp_path / f"{len(outputs)}.npz"
+            argv = ["generate", "highway:merge,highway:roundabout", "--samples", "50", *how]
+            done = run_simloop([*argv, "--out", str(out)], tmp_path / f"cache{len(outputs)}")
+            assert done.returncode == 0, done.stderr
+            outputs.append(out.read_bytes())
+        assert outputs[0] == outputs[1] == outputs[2]
+    finally:
+        subprocess.run([str(ray_cli), "stop", "--force"], capture_output=True, timeout=120)
