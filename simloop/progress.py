@@ -33,7 +33,7 @@ class ProgressBar:
         left = f" ETA {clock((total - done) / rate)}" if 0 < done < total else ""
         self.stream.write(
             f"\r{self.label} [{'#' * filled}{'-' * (30 - filled)}] {done}/{total} "
-            f"{rate:,.0f}/s{left}{f' ({note})' if note else ''}\x1b[K"
+            f"{_pace(rate, done)}{left}{f' ({note})' if note else ''}\x1b[K"
         )
         self.drawn = True
         if done >= total:
@@ -46,6 +46,13 @@ class ProgressBar:
             self.stream.write("\n")
             self.stream.flush()
             self.drawn = False
+
+
+def _pace(rate: float, done: int) -> str:
+    """Units a second, or seconds a unit for units slower than one a second (sweep runs)."""
+    if rate >= 1 or done == 0:
+        return f"{rate:,.0f}/s"
+    return f"{1 / rate:,.1f} s each"
 
 
 def clock(seconds: float) -> str:
