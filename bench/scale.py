@@ -191,6 +191,18 @@ def _projection(jobs: int, slot_seconds: float) -> dict:
     }
 
 
+def _mode_figures(what: str, seconds: dict[str, float], limit: dict) -> dict:
+    """Seconds per mode, the speedups over serial, and the fraction of ``limit`` reached."""
+    speedup = {mode: seconds["serial"] / seconds[mode] for mode in ("workers2", "ray2")}
+    return {
+        f"{what}_seconds": {mode: round(value, 2) for mode, value in seconds.items()},
+        f"speedup_workers2_{what}": round(speedup["workers2"], 3),
+        f"speedup_ray2_{what}": round(speedup["ray2"], 3),
+        f"{what}_limits": limit,
+        f"fraction_of_limit_workers2_{what}": round(speedup["workers2"] / limit["limit"], 3),
+    }
+
+
 def run(args: argparse.Namespace) -> dict:
     samples = getattr(args, "samples", 1000)
     stress_seconds = getattr(args, "stress_seconds", 30.0)
@@ -236,8 +248,6 @@ def run(args: argparse.Namespace) -> dict:
         "process_empty": _overhead(_empty, empty, workers2, CORES),
         "process_payload": _overhead(_payload, [(payload,)] * 40, workers2, CORES),
     }
-    gen_speedup = {k: generation["serial"] / generation[k] for k in ("workers2", "ray2")}
-    stress_speedup = {k: stress["serial"] / stress[k] for k in ("workers2", "ray2")}
     same_runs = all(
         _run_figures(files) == _run_figures(serial_files)
         for label in ("workers2", "ray2")
@@ -247,23 +257,11 @@ def run(args: argparse.Namespace) -> dict:
         "machine_parallel_speedup": round(machine, 3),
         "generation_variants": len(jobs),
         "generation_samples_per_variant": samples,
-        "generation_seconds": {k: round(v, 2) for k, v in generation.items()},
-        "speedup_workers2_generation": round(gen_speedup["workers2"], 3),
-        "speedup_ray2_generation": round(gen_speedup["ray2"], 3),
-        "generation_limits": limits["generation"],
-        "fraction_of_limit_workers2_generation": round(
-            gen_speedup["workers2"] / limits["generation"]["limit"], 3
-        ),
+        **_mode_figures("generation", generation, limits["generation"]),
         "generation_identical_bytes": outputs["workers2"] == outputs["serial"] == outputs["ray2"],
         "stress_runs": len(sweep.jobs),
         "stress_seconds_per_scenario": stress_seconds,
-        "stress_seconds": {k: round(v, 2) for k, v in stress.items()},
-        "speedup_workers2_stress": round(stress_speedup["workers2"], 3),
-        "speedup_ray2_stress": round(stress_speedup["ray2"], 3),
-        "stress_limits": limits["stress"],
-        "fraction_of_limit_workers2_stress": round(
-            stress_speedup["workers2"] / limits["stress"]["limit"], 3
-        ),
+        **_mode_figures("stress", stress, limits["stress"]),
         "stress_runs_identical": same_runs,
         "cores_used": cores_used,
         "cpu_seconds_per_job_vs_serial": {
