@@ -39,15 +39,25 @@ def shard_file(index: int, spec: Spec) -> str:
     return f"{index:05d}-{spec.source}-{spec.name}.npz"
 
 
-def header(stream: str, seed: int, cfg: WindowConfig, options: Mapping[str, str]) -> dict:
-    """What makes a shard folder's shards: continuing one needs the same."""
-    return {
+def header(
+    stream: str, seed: int, endless: str | None, cfg: WindowConfig, options: Mapping[str, str]
+) -> dict:
+    """What makes a shard folder's shards, as its manifest holds it: continuing one needs the
+    same (``differences``)."""
+    made = {
         "format": SHARDS_FORMAT,
         "stream": stream,
         "seed": seed,
+        "endless": endless,
         "windows": asdict(cfg),
         "options": dict(sorted(options.items())),
     }
+    return json.loads(json.dumps(made))
+
+
+def differences(manifest: Mapping[str, Any], made: Mapping[str, Any]) -> list[str]:
+    """The keys of ``header`` in which ``manifest`` differs from ``made``."""
+    return [key for key, value in made.items() if manifest.get(key) != value]
 
 
 def shard_entry(index: int, spec: Spec, seed: int, options, data: bytes) -> dict:

@@ -317,6 +317,13 @@ def sample_set_bytes(
 
 SampleJob = tuple[Spec, int, WindowConfig, dict[str, str], str]
 """The arguments of one ``sample_set_bytes`` job."""
+
+
+def sample_job(spec: Spec, seed: int, cfg: WindowConfig, options: Mapping[str, str]) -> SampleJob:
+    """The ``sample_set_bytes`` job of one scenario, its source as registered here."""
+    return spec, seed, cfg, dict(options), SOURCES[spec.source]
+
+
 BuildMany = Callable[[list[SampleJob]], list[bytes]]
 """Runs ``sample_set_bytes`` on each of a list of jobs, results in order."""
 
@@ -350,7 +357,7 @@ def stream_samples(
             with contextlib.suppress(ScenarioError):  # a corrupt entry is built again
                 found[i] = SampleSet.load(path)
     missing = [i for i in range(len(jobs)) if i not in found]
-    built = build_many([(*jobs[i], cfg, options, SOURCES[jobs[i][0].source]) for i in missing])
+    built = build_many([sample_job(*jobs[i], cfg, options) for i in missing])
     for i, data in zip(missing, built, strict=True):
         found[i] = SampleSet.from_bytes(data, str(jobs[i][0]))
         if paths:

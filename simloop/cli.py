@@ -52,6 +52,7 @@ from scenarios.stream import (
     StreamItem,
     endless_variants,
     parse_stream,
+    sample_job,
     sample_set_bytes,
     stream_sample_set,
     stream_samples,
@@ -846,8 +847,7 @@ def _shards_kept(args: argparse.Namespace, made: dict, items: list) -> dict[int,
             f"choose a new folder"
         )
     manifest = shards.read_manifest(out)
-    as_stored = json.loads(json.dumps(made))
-    differs = [key for key, value in as_stored.items() if manifest.get(key) != value]
+    differs = shards.differences(manifest, made)
     if differs:
         raise CliError(
             f"--resume: {shown(out)} holds shards made with another {', '.join(differs)}; "
@@ -869,8 +869,7 @@ def _generate_shards(args: argparse.Namespace) -> int:
     seeds = stream.seeds(args.seed)
     items = [(item.spec, seed) for item, seed in zip(stream.items, seeds, strict=True)]
     cfg, options = _window_config(args), _options(args)
-    made = shards.header(args.stream, args.seed, cfg, options)
-    made["endless"] = args.endless or stream.endless
+    made = shards.header(args.stream, args.seed, args.endless or stream.endless, cfg, options)
     kept = _shards_kept(args, made, items)
     executor = _executor(args)
     entries = dict(kept)
@@ -886,7 +885,7 @@ def _generate_shards(args: argparse.Namespace) -> int:
         shards.write_manifest(args.out, made, entries, len(items))
 
     shards.write_manifest(args.out, made, entries, len(items))
-    jobs = [(*items[i], cfg, options, SOURCES[items[i][0].source]) for i in todo]
+    jobs = [sample_job(*items[i], cfg, options) for i in todo]
     names = [f"{shards.shard_file(i, items[i][0])} (seed {items[i][1]})" for i in todo]
     run_jobs(
         sample_set_bytes, jobs, names, executor, _log(args), arrived, _task_bar(args, "shards")
@@ -901,6 +900,13 @@ def _generate_shards(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary))
     else:
+        by_spec: dict[str, list[int]] = {}
+        for entry in entries.values():
+            counts = by_spec.setdefault(entry["spec"].split("?", 1)[0], [0, 0])
+            counts[0] += 1
+            counts[1] += entry["samples"]
+        for name, (count, samples) in sorted(by_spec.items()):
+            print(f"  {name:<28} {count:>6} shards {samples:>10,} samples")
         print(
             f"{summary['variants']} shards ({summary['built']} built, {summary['kept']} kept "
             f"from before), {summary['samples']:,} samples"
@@ -924,6 +930,12 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     else:
         _print_summary(summary)
     return 0
+
+
+def _check_stream(args: argparse.Namespace) -> None:
+    """Refuse a bad ``--stream`` (one line) before a command claims its output folder."""
+    if not shards.is_shard_folder(Path(args.stream)):
+        _resolve_stream(args, args.stream)
 
 
 def _stream_parts(args: argparse.Namespace) -> list[SampleSet]:
@@ -1033,8 +1045,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     """Train one strategy over the stream and write metrics.json and report.md."""
     cfg = _train_config(args, args.strategy)
     _check_init_from(cfg, args.obs_frames, args.fut_frames)
-    if not shards.is_shard_folder(Path(args.stream)):
-        _resolve_stream(args, args.stream)  # a bad spec is refused before the folder is claimed
+    _check_stream(args)
     with claim_output(args.out, overwrite=args.overwrite, resume=args.resume):
         scenarios = learner_stream(_stream_parts(args), args.device)
         metrics = train_stream(
@@ -1113,8 +1124,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
             make_strategy(name)
     log = _log(args)
     executor = _executor(args)
-    if not shards.is_shard_folder(Path(args.stream)):
-        _resolve_stream(args, args.stream)  # a bad spec is refused before the folder is claimed
+    _check_stream(args)
     with _sweep_folder(args):
         scenarios = learner_stream(_stream_parts(args), args.device)
         if args.which == "forgetting":
@@ -1245,7 +1255,13 @@ def cmd_stress(args: argparse.Namespace) -> int:
         _check_continued(args, sweep)
         try:
             path = run_stress(
-                sweep, args.out, executor, not args.no_cache, log, _task_bar(args, "runs")
+                sweep,
+                args.out,
+                executor,
+                args.rerun,
+                not args.no_cache,
+                log,
+                _task_bar(args, "runs"),
             )
         except KeyboardInterrupt:
             print(INTERRUPTED, file=sys.stderr)

@@ -3,7 +3,6 @@ divergence and run the paper's experiments on any stream."""
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -203,7 +202,7 @@ def run_experiment(
     """Run experiment ``which``'s ``sweep`` (``forgetting_sweep``, ``memory_sweep`` or
     ``compare_sweep``) into ``out`` and write its report; returns the report's path."""
     sweep.run(out, executor or ExecutorConfig(1), log=log, progress=progress)
-    runs = [json.loads((out / f / report.METRICS_FILE).read_text()) for f in sweep.folders]
+    runs = list(sweep.finished(out).values())
     if which == "memory":  # the size each run was given (its ``extra``)
         for metrics in runs:
             metrics["memory_per_task"] = metrics["config"]["memory_per_task"]

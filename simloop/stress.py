@@ -12,7 +12,6 @@ Perturbations of a stream d1, d2, ..., dn:
 
 from __future__ import annotations
 
-import json
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import replace
@@ -168,26 +167,25 @@ def run_stress(
     sweep: Sweep,
     out: Path,
     executor: ExecutorConfig,
+    rerun: str = "off",
     use_cache: bool = True,
     log: Log | None = None,
     progress: ProgressBar | None = None,
 ) -> Path:
     """Run a ``stress_sweep`` into ``out`` and write the stress report over its runs
-    (``out/report.md``, ``out/stress.json``); returns the report's path. Ctrl-C stops the
-    runs still going and reports those that finished before re-raising it."""
-    rerun = sweep.jobs[0][6] if sweep.jobs else "off"
+    (``out/report.md``, ``out/stress.json``); returns the report's path. ``rerun``: the
+    sweep's Rerun mode (a live viewer shows one run at a time). Ctrl-C stops the runs still
+    going and reports those that finished before re-raising it."""
     if rerun in SERIAL_RERUN_MODES and not executor.serial:
         if log:
             log(f"--rerun {rerun}: one viewer, so one run at a time")
         executor = ExecutorConfig(1)
-    runs: dict[str, dict[str, dict]] = {}
     try:
         sweep.run(out, executor, use_cache, log, progress)
     finally:
-        for folder in sweep.folders:
-            path = out / folder / report.METRICS_FILE
-            if path.exists():
-                runs.setdefault(folder.parent.name, {})[folder.name] = json.loads(path.read_text())
+        runs: dict[str, dict[str, dict]] = {}
+        for folder, metrics in sweep.finished(out).items():
+            runs.setdefault(folder.parent.name, {})[folder.name] = metrics
         if runs:
             report.write_stress_report(runs, out)
     return out / report.REPORT_FILE

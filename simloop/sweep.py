@@ -29,6 +29,7 @@ from scenarios.cache import cache_root, uncached, write_atomic, write_json
 from simloop.executor import ExecutorConfig, Log, run_jobs
 from simloop.interrupts import held_interrupts
 from simloop.progress import ProgressBar
+from simloop.report.common import METRICS_FILE
 
 Files = dict[str, bytes]
 SWEEP_FILE = "sweep.json"
@@ -127,6 +128,14 @@ class Sweep:
     def held_by(self, out: Path) -> bool:
         """``out`` holds this sweep, finished or not: running it again continues it."""
         return sweep_key(out) == self.key
+
+    def finished(self, out: Path) -> dict[Path, dict]:
+        """The metrics of each of the sweep's runs on disk under ``out``, in job order."""
+        return {
+            folder: json.loads((out / folder / METRICS_FILE).read_text())
+            for folder in self.folders
+            if (out / folder / METRICS_FILE).exists()
+        }
 
     def run(
         self,
