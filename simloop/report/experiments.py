@@ -53,10 +53,12 @@ from simloop.report.common import (
 from simloop.report.offline import (
     AVERAGE_HEADERS,
     AVERAGE_KEYS,
+    CV_OF_AVERAGE,
     ERROR_LABELS,
     FORGETTING_PNG,
     average_cells,
     check_metrics,
+    cv_average,
     last_row,
     run_label,
 )
@@ -558,6 +560,17 @@ def _error_bars(ax, runs: Sequence[dict], everyone: Sequence[str], style: Report
             label=run["strategy"],
         )
         ax.bar_label(bars, fmt=f"%.{style.metre_digits - 1}f", fontsize=6)
+    for group, key in zip(groups, AVERAGE_KEYS, strict=True):  # the same windows for every run
+        baseline = cv_average(runs[0], CV_OF_AVERAGE[key])
+        if baseline is not None:
+            ax.hlines(
+                baseline,
+                group - 0.45,
+                group + 0.45,
+                colors="black",
+                linestyles="dashed",
+                label="constant velocity" if group == 0 else None,
+            )
     ax.set_xticks(groups, [f"avg {ERROR_LABELS[k[4:]]}" for k in AVERAGE_KEYS])
     ax.set_ylabel("error (m)")
     ax.legend(fontsize=7)

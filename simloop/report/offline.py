@@ -304,10 +304,20 @@ def _matrix_table(metrics: Mapping, key: str, fmt, corner: str, baseline: str | 
     return format_table(headers, rows)
 
 
-def _cv_average(metrics: Mapping, key: str) -> float | None:
+def cv_average(metrics: Mapping, key: str) -> float | None:
     """Mean CV error (m) of ``key`` (cv_ade or cv_fde) over the scenarios up to the last
     finished one: the baseline of avg_ade / avg_fde."""
     return mean_or_none(metrics[key][: last_row(metrics, "metrics") + 1])
+
+
+CV_OF_AVERAGE = {
+    "avg_ade": "cv_ade",
+    "avg_fde": "cv_fde",
+    "avg_min_ade": "cv_ade",
+    "avg_min_fde": "cv_fde",
+}
+"""The CV error each of ``AVERAGE_KEYS`` stands beside: a point prediction's best of K samples
+is the prediction itself, so minADE's baseline is CV's ADE."""
 
 
 AVERAGE_HEADERS = (
@@ -323,7 +333,7 @@ AVERAGE_HEADERS = (
 
 def average_cells(metrics: Mapping, style: ReportStyle) -> list[str]:
     """The averages of one run under ``AVERAGE_HEADERS``: model and CV side by side (m)."""
-    cv_ade, cv_fde = _cv_average(metrics, "cv_ade"), _cv_average(metrics, "cv_fde")
+    cv_ade, cv_fde = cv_average(metrics, "cv_ade"), cv_average(metrics, "cv_fde")
     return [
         style.metres(metrics["avg_ade"]),
         style.metres(cv_ade),

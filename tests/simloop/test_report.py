@@ -398,3 +398,19 @@ def test_compare_report_gives_dgsm_to_gsm_ratios(tmp_path):
     assert "D-GSM / GSM" not in section(text, "a → b")
     with pytest.raises(SimloopError, match=r"runs\[0\] and runs\[1\] are both gsm on a → b → c"):
         write_compare_report([runs[2], runs[2]], tmp_path)
+
+
+def test_the_compare_plot_marks_constant_velocity_beside_each_error():
+    from matplotlib.collections import LineCollection
+
+    from simloop.report.common import DEFAULT_STYLE
+    from simloop.report.experiments import _compare_figure
+
+    runs = [make_metrics(["a", "b", "c"], s) for s in ("vanilla", "gsm")]
+    figure = _compare_figure(runs, DEFAULT_STYLE)
+    errors = figure.axes[0]
+    marks = [c for c in errors.collections if isinstance(c, LineCollection)]
+    assert marks[0].get_label() == "constant velocity"
+    cv_ade, cv_fde = (sum(runs[0][k]) / 3 for k in ("cv_ade", "cv_fde"))
+    heights = [round(float(mark.get_segments()[0][0][1]), 6) for mark in marks]
+    assert heights == [round(v, 6) for v in (cv_ade, cv_fde, cv_ade, cv_fde)]
