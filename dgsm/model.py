@@ -37,6 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dgsm import fused
 from dgsm.data import FUT_LEN, OBS_LEN, Scenes
 
 MODEL_VARIANTS = ("paper", "cv-residual")
@@ -253,26 +254,12 @@ def bivariate_nll(params: torch.Tensor, target: torch.Tensor, floor: float) -> t
     """-log max(p, floor) of ``target`` [..., 2] under raw Gaussian ``params`` [..., 5], [...].
 
     sigma = exp(params[2:4]) and rho = tanh(params[4]) as in the reference. The density is
-    evaluated in log space (log sigma is the raw output), which equals -log max(p, floor) but
-    does not underflow where p is tiny yet above the floor. ``threshold`` is max(log p, log
-    floor) with the clamp's gradient.
+    evaluated in log space (log sigma is the raw output, ``dgsm.fused.bivariate_terms``), which
+    equals -log max(p, floor) but does not underflow where p is tiny yet above the floor.
     """
-    mu_x, mu_y, log_sigma_x, log_sigma_y, raw_rho = params.movedim(-1, 0).contiguous()
-    target_x, target_y = target.movedim(-1, 0).contiguous()
-    nx = (target_x - mu_x) * torch.exp(-log_sigma_x)
-    ny = (target_y - mu_y) * torch.exp(-log_sigma_y)
-    rho = torch.tanh(raw_rho)
-    one_minus_rho2 = 1 - rho * rho
-    z = nx * nx + ny * ny - 2 * rho * nx * ny
-    log_p = (
-        -z / (2 * one_minus_rho2)
-        - math.log(2 * math.pi)
-        - log_sigma_x
-        - log_sigma_y
-        - 0.5 * torch.log(one_minus_rho2)
-    )
-    log_floor = math.log(floor)
-    return -F.threshold(log_p, log_floor, log_floor)
+    channels = params.movedim(-1, 0).contiguous()
+    log_p = fused.bivariate_terms(channels, target.movedim(-1, 0).contiguous())[0]
+    return -torch.clamp_min(log_p, math.log(floor))
 
 
 def scene_nll(
@@ -282,47 +269,22 @@ def scene_nll(
     floor: float,
     distance_weight: float = 0.0,
 ) -> torch.Tensor:
-    """Loss per scene [S]: mean over steps and present agents of each scene of the NLL, plus
-    ``distance_weight`` times the distance (m) between the mean and the target.
+    """Loss per scene [S]: mean over steps and present agents of each scene of
+    ``bivariate_nll``, plus ``distance_weight`` times the distance (m) between the mean and the
+    target; padded agents' parameters count as zeros. Its gradient (for ``params``) is
+    computed in closed form (``dgsm.fused.scene_nll``).
 
     ``params`` [S, A, Tf, 5] raw, ``target`` [S, A, Tf, 2] (m), ``mask`` [S, A].
     """
-    present = mask.to(params.dtype)
-    params = params * present[:, :, None, None]
-    per_step = bivariate_nll(params, target, floor)
-    if distance_weight:
-        distance = torch.linalg.vector_norm(params[..., :2] - target, dim=-1)
-        per_step = per_step + distance_weight * distance
-    nll = per_step.sum(dim=2) * present
-    return nll.sum(dim=1) / (present.sum(dim=1) * target.shape[2])
-
-
-class _PReLUFunction(torch.autograd.Function):
-    """PReLU with one shared slope and a backward about three times faster than torch's on CPU.
-
-    Same values as torch's: relu's mask kernel splits the gradient, x = 0 counts as negative.
-    """
-
-    @staticmethod
-    def forward(ctx, x: torch.Tensor, slope: torch.Tensor) -> torch.Tensor:
-        ctx.save_for_backward(x, slope)
-        return F.prelu(x, slope)
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        x, slope = ctx.saved_tensors
-        grad_positive = torch.ops.aten.threshold_backward(grad, x, 0)
-        grad_negative = grad - grad_positive
-        grad_slope = (grad_negative * x).sum().reshape(slope.shape)
-        return torch.addcmul(grad_positive, grad_negative, slope), grad_slope
+    return fused.scene_nll(params, target, mask, floor, distance_weight)
 
 
 class PReLU(nn.PReLU):
-    """torch's PReLU (one slope), computed by ``_PReLUFunction`` for a faster backward."""
+    """torch's PReLU (one slope), computed by ``dgsm.fused.prelu`` for a faster backward."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """max(0, x) + slope * min(0, x), elementwise."""
-        return _PReLUFunction.apply(x, self.weight)
+        return fused.prelu(x, self.weight)
 
 
 def _broadcast(vector: torch.Tensor) -> torch.Tensor:
@@ -376,15 +338,11 @@ class SceneNorm(nn.Module):
         if not scene_stats:
             scale = (self.running_var + self.eps).rsqrt() * self.weight
             return (x - _broadcast(self.running_mean)) * _broadcast(scale) + _broadcast(self.bias)
-        count = mask.sum(dim=2, keepdim=True) * x.shape[1]
-        reference = x[:, :1, :1].detach()
-        mean = reference + ((x - reference) * mask).sum(dim=(1, 2), keepdim=True) / count
-        centred = x - mean
-        var = (centred * centred * mask).sum(dim=(1, 2), keepdim=True) / count
+        out, mean, var = fused.scene_norm(x, mask, self.weight, self.bias, self.eps)
         if self.training:
+            count = mask.sum(dim=2) * x.shape[1]
             self._advance_running_stats(mean.flatten(1), var.flatten(1), count.flatten())
-        scale = (var + self.eps).rsqrt() * _broadcast(self.weight)
-        return centred * scale + _broadcast(self.bias)
+        return out
 
     @torch.no_grad()
     def _advance_running_stats(
@@ -652,15 +610,14 @@ class SocialSTGCNN(nn.Module):
             x = block(x, kernel, norm_mask)
         if padded:
             x = x * norm_mask
-        x = x.permute(3, 1, 0, 2).contiguous(memory_format=torch.channels_last)
+        x = x.permute(3, 1, 0, 2).to(_compute_dtype(x), memory_format=torch.channels_last)
         txp_mask = None
         if padded:
             txp_shape = (n_scenes, self.config.fut_frames, x.shape[2], n_agents)
             txp_mask = mask[:, None, None, :].to(x.dtype).expand(txp_shape)
             txp_mask = txp_mask.contiguous(memory_format=torch.channels_last)
-        x = _masked(self.txp_prelus[0](self.txpcnns[0](x)), txp_mask)
-        for conv, prelu in zip(self.txpcnns[1:], self.txp_prelus[1:], strict=True):
-            x = _masked(prelu(conv(x)) + x, txp_mask)
+        for i, (conv, prelu) in enumerate(zip(self.txpcnns, self.txp_prelus, strict=True)):
+            x = fused.txp_layer(x, conv, prelu.weight, txp_mask, residual=i > 0)
         if self.head is None:
             with _full_precision(x):  # the Gaussian's parameters in fp32 (dgsm.precision)
                 return self.txp_output(x.float()).permute(0, 3, 1, 2)
@@ -776,5 +733,7 @@ def _full_precision(x: torch.Tensor):
     return torch.autocast(x.device.type, enabled=False)
 
 
-def _masked(x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-    return x if mask is None else x * mask
+def _compute_dtype(x: torch.Tensor) -> torch.dtype:
+    """The dtype matrix products run in on ``x``'s device: autocast's where it is on."""
+    kind = x.device.type
+    return torch.get_autocast_dtype(kind) if torch.is_autocast_enabled(kind) else x.dtype

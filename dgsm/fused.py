@@ -1,0 +1,217 @@
+"""Hand-fused forward and backward passes of the base model's layers (``dgsm.model``).
+
+Each function computes what the composition of torch ops it replaces computes, with fewer
+kernels: on these small tensors (a few hundred thousand elements) an eager step is bound by
+the number of kernels and autograd nodes, not by arithmetic. Autograd's own backward of the
+composition is the reference each one is tested against (``tests/dgsm/test_fused.py``).
+
+- ``prelu``: PReLU with one shared slope, the backward three kernels instead of torch's
+  ``where`` over a boolean mask (slow on CPU).
+- ``txp_layer``: one TXP-CNN layer, convolution + PReLU (+ residual) (x padded-agent mask),
+  one autograd node; the convolution runs as oneDNN's, its three gradients in one call.
+- ``scene_norm``: the per-scene batch norm of ``SceneNorm``, its backward in closed form.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+
+def _prelu_backward(
+    grad: torch.Tensor, x: torch.Tensor, slope: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gradients of PReLU(x, slope) (x = 0 counts as negative, as torch's): for x and, summed
+    in fp32 at least, for the slope."""
+    grad = grad.to(x.dtype)
+    grad_positive = torch.ops.aten.threshold_backward(grad, x, 0)
+    total = torch.promote_types(x.dtype, torch.float32)
+    grad_slope = torch.sum((grad - grad_positive) * x, dtype=total)
+    return torch.lerp(grad_positive, grad, slope.to(grad.dtype)), grad_slope.reshape(slope.shape)
+
+
+class _PReLU(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, slope: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(x, slope)
+        return F.prelu(x, slope.to(x.dtype))
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x, slope = ctx.saved_tensors
+        grad_x, grad_slope = _prelu_backward(grad, x, slope)
+        return grad_x, grad_slope.to(slope.dtype)
+
+
+def prelu(x: torch.Tensor, slope: torch.Tensor) -> torch.Tensor:
+    """max(0, x) + slope * min(0, x) elementwise, ``slope`` one shared value [1]."""
+    return _PReLU.apply(x, slope)
+
+
+class _TxpLayer(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, weight, bias, slope, mask, residual):
+        padding = (weight.shape[2] // 2, weight.shape[3] // 2)
+        w = weight.to(x.dtype)
+        y = F.conv2d(x, w, bias.to(x.dtype), padding=padding)
+        out = F.prelu(y, slope.to(x.dtype))
+        if residual:
+            out = out.add_(x)
+        if mask is not None:
+            out = out.mul_(mask)
+        ctx.save_for_backward(x, w, y, slope, mask)
+        ctx.residual, ctx.padding = residual, padding
+        ctx.weight_dtype = weight.dtype
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, w, y, slope, mask = ctx.saved_tensors
+        grad = grad.to(y.dtype)
+        if mask is not None:
+            grad = grad * mask
+        grad_y, grad_slope = _prelu_backward(grad, y, slope)
+        needs = ctx.needs_input_grad
+        grad_x, grad_w, grad_b = torch.ops.aten.convolution_backward(
+            grad_y,
+            x,
+            w,
+            [w.shape[0]],
+            [1, 1],
+            list(ctx.padding),
+            [1, 1],
+            False,
+            [0, 0],
+            1,
+            [needs[0], needs[1], needs[2]],
+        )
+        if grad_x is not None and ctx.residual:
+            grad_x = grad_x.add_(grad)
+        dtype = ctx.weight_dtype
+        return (
+            grad_x,
+            None if grad_w is None else grad_w.to(dtype),
+            None if grad_b is None else grad_b.to(dtype),
+            grad_slope.to(slope.dtype),
+            None,
+            None,
+        )
+
+
+def txp_layer(
+    x: torch.Tensor,
+    conv: torch.nn.Conv2d,
+    slope: torch.Tensor,
+    mask: torch.Tensor | None,
+    residual: bool,
+) -> torch.Tensor:
+    """``(prelu(conv(x), slope) [+ x]) [* mask]`` for [S, C, H, A] maps, computed in ``x``'s
+    dtype (``conv``'s fp32 weights are cast to it) with fp32 gradients for the weights."""
+    with torch.autocast(x.device.type, enabled=False):
+        return _TxpLayer.apply(x, conv.weight, conv.bias, slope, mask, residual)
+
+
+class _SceneNorm(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, mask, weight, bias, eps):
+        count = mask.sum(dim=2, keepdim=True) * x.shape[1]
+        reference = x[:, :1, :1]
+        mean = reference + ((x - reference) * mask).sum(dim=(1, 2), keepdim=True) / count
+        centred = x - mean
+        var = (centred * centred * mask).sum(dim=(1, 2), keepdim=True) / count
+        inv_std = (var + eps).rsqrt()
+        normed = centred.mul_(inv_std)
+        out = torch.addcmul(bias[:, None, None, None], normed, weight[:, None, None, None])
+        ctx.save_for_backward(normed, inv_std, mask, count, weight)
+        ctx.mark_non_differentiable(mean, var)
+        return out, mean, var
+
+    @staticmethod
+    def backward(ctx, grad, _grad_mean, _grad_var):
+        normed, inv_std, mask, count, weight = ctx.saved_tensors
+        sum_grad = grad.sum(dim=(1, 2), keepdim=True)
+        sum_grad_normed = (grad * normed).sum(dim=(1, 2), keepdim=True)
+        scale = inv_std * weight[:, None, None, None]
+        inner = torch.addcmul(sum_grad, normed, sum_grad_normed).mul_(mask / count)
+        grad_x = (grad - inner).mul_(scale)
+        return grad_x, None, sum_grad_normed.sum(dim=(1, 2, 3)), sum_grad.sum(dim=(1, 2, 3)), None
+
+
+def scene_norm(
+    x: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Batch norm of ``x`` [C, T, A, S] over each scene's present agents (``mask`` [1, 1, A, S]
+    float) and steps, with per-channel ``weight`` and ``bias``: the output, each scene's mean
+    and biased variance [C, 1, 1, S] (those two carry no gradient).
+
+    The mean is taken relative to each scene's first entry, so a constant input gives exactly
+    zero deviations (``dgsm.model.SceneNorm``)."""
+    return _SceneNorm.apply(x, mask, weight, bias, eps)
+
+
+def bivariate_terms(params: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The parts of a bivariate Gaussian's log density, each [...]: raw ``params`` [5, ...]
+    (mu_x, mu_y, log sigma_x, log sigma_y, raw rho; rho = tanh(raw rho)) and ``target``
+    [2, ...] (channels first, contiguous). Returns log p, the normalised offsets nx, ny, rho,
+    1 - rho^2, the Mahalanobis term z, 1/sigma_x, 1/sigma_y and the offsets dx, dy."""
+    mu_x, mu_y, log_sigma_x, log_sigma_y, raw_rho = params
+    dx, dy = target[0] - mu_x, target[1] - mu_y
+    inv_x, inv_y = torch.exp(-log_sigma_x), torch.exp(-log_sigma_y)
+    nx, ny = dx * inv_x, dy * inv_y
+    rho = torch.tanh(raw_rho)
+    q = 1 - rho * rho
+    z = nx * nx + ny * ny - 2 * rho * nx * ny
+    log_p = -z / (2 * q) - math.log(2 * math.pi) - log_sigma_x - log_sigma_y - 0.5 * torch.log(q)
+    return log_p, nx, ny, rho, q, z, inv_x, inv_y, dx, dy
+
+
+class _SceneNLL(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, params, target, mask, floor, distance_weight):
+        present = mask.to(params.dtype)
+        n_scenes, n_agents, steps = params.shape[:3]
+        channels = params.new_empty(5, n_scenes, n_agents, steps)
+        torch.mul(params.movedim(-1, 0), present[None, :, :, None], out=channels)
+        target = target.movedim(-1, 0).contiguous()
+        log_p, nx, ny, rho, q, z, inv_x, inv_y, dx, dy = bivariate_terms(channels, target)
+        log_floor = math.log(floor)
+        above = (log_p > log_floor).to(params.dtype)
+        per_step = -torch.clamp_min(log_p, log_floor)
+        distance = None
+        if distance_weight:
+            distance = torch.hypot(dx, dy)
+            per_step = per_step.add_(distance, alpha=distance_weight)
+        count = present.sum(dim=1) * steps
+        losses = (per_step.sum(dim=2) * present).sum(dim=1) / count
+        ctx.save_for_backward(nx, ny, rho, q, z, inv_x, inv_y, dx, dy, distance, above, present)
+        ctx.count, ctx.distance_weight = count, distance_weight
+        return losses
+
+    @staticmethod
+    def backward(ctx, grad):
+        nx, ny, rho, q, z, inv_x, inv_y, dx, dy, distance, above, present = ctx.saved_tensors
+        weight = ((grad / ctx.count)[:, None] * present)[:, :, None]
+        a = (nx - rho * ny) / q
+        b = (ny - rho * nx) / q
+        grads = torch.stack(
+            (-a * inv_x, -b * inv_y, 1 - a * nx, 1 - b * ny, z * rho / q - nx * ny - rho)
+        )
+        grads = grads.mul_(weight * above)
+        if distance is not None:
+            scale = weight * ctx.distance_weight / distance.clamp_min(torch.finfo(dx.dtype).tiny)
+            grads[0].sub_(dx * scale)
+            grads[1].sub_(dy * scale)
+        return grads.movedim(0, -1), None, None, None, None
+
+
+def scene_nll(
+    params: torch.Tensor,
+    target: torch.Tensor,
+    mask: torch.Tensor,
+    floor: float,
+    distance_weight: float = 0.0,
+) -> torch.Tensor:
+    """``dgsm.model.scene_nll`` with its gradient in closed form (for ``params`` only)."""
+    return _SceneNLL.apply(params, target, mask, floor, distance_weight)

@@ -1,0 +1,116 @@
+"""The hand-fused layers give the values and gradients of the plain torch ops they replace."""
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from dgsm import fused
+
+
+@pytest.fixture(autouse=True)
+def _float64():
+    """Every check here runs in float64, so rounding does not hide a wrong gradient."""
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(previous)
+
+
+def _grads(outputs: torch.Tensor, inputs: list[torch.Tensor], seed: int) -> list[torch.Tensor]:
+    """Gradients of a random weighting of ``outputs`` for ``inputs``."""
+    weights = torch.randn(outputs.shape, generator=torch.Generator().manual_seed(seed))
+    return list(torch.autograd.grad((outputs * weights).sum(), inputs))
+
+
+def _assert_same(fused_out, plain_out, inputs, seed=0):
+    torch.testing.assert_close(fused_out, plain_out)
+    for got, want in zip(
+        _grads(fused_out, inputs, seed), _grads(plain_out, inputs, seed), strict=True
+    ):
+        torch.testing.assert_close(got, want)
+
+
+def _leaf(*shape, scale=1.0, seed=0):
+    generator = torch.Generator().manual_seed(seed)
+    return (scale * torch.randn(shape, generator=generator)).requires_grad_()
+
+
+def test_prelu_values_and_gradients_equal_torch():
+    x, slope = _leaf(4, 7, 3), torch.tensor([0.3], requires_grad=True)
+    _assert_same(fused.prelu(x, slope), F.prelu(x, slope), [x, slope])
+
+
+@pytest.mark.parametrize("residual", [False, True])
+@pytest.mark.parametrize("padded", [False, True])
+def test_txp_layer_values_and_gradients_equal_conv_prelu_residual_mask(residual, padded):
+    conv = torch.nn.Conv2d(6, 6, 3, padding=1)
+    slope = torch.tensor([0.2], requires_grad=True)
+    x = _leaf(3, 6, 5, 4)
+    mask = None
+    if padded:
+        mask = torch.ones(3, 6, 5, 4)
+        mask[1, :, :, 2:] = 0
+    plain = F.prelu(conv(x), slope) + (x if residual else 0)
+    plain = plain if mask is None else plain * mask
+    inputs = [x, conv.weight, conv.bias, slope]
+    _assert_same(fused.txp_layer(x, conv, slope, mask, residual), plain, inputs)
+
+
+def _plain_scene_norm(x, mask, weight, bias, eps):
+    count = mask.sum(dim=2, keepdim=True) * x.shape[1]
+    mean = (x * mask).sum(dim=(1, 2), keepdim=True) / count
+    var = ((x - mean) ** 2 * mask).sum(dim=(1, 2), keepdim=True) / count
+    return (x - mean) / torch.sqrt(var + eps) * weight[:, None, None, None] + bias[
+        :, None, None, None
+    ]
+
+
+def test_scene_norm_values_and_gradients_equal_the_masked_batch_norm():
+    x = _leaf(3, 4, 5, 6, scale=2.0)  # [C, T, A, S]
+    weight, bias = _leaf(3, seed=1), _leaf(3, seed=2)
+    mask = torch.ones(1, 1, 5, 6)
+    mask[..., 3:, 1] = 0
+    mask[..., 1:, 4] = 0  # one agent alone
+    out, mean, var = fused.scene_norm(x, mask, weight, bias, 1e-5)
+    _assert_same(out, _plain_scene_norm(x, mask, weight, bias, 1e-5), [x, weight, bias])
+    present = mask.expand_as(x).bool()
+    scene = x[:, :, :, 1][present[:, :, :, 1]].view(3, -1)
+    torch.testing.assert_close(mean[:, 0, 0, 1], scene.mean(dim=1))
+    torch.testing.assert_close(var[:, 0, 0, 1], scene.var(dim=1, correction=0))
+
+
+def _plain_scene_nll(params, target, mask, floor, distance_weight):
+    present = mask.to(params.dtype)
+    params = params * present[:, :, None, None]
+    mu, log_sigma, raw_rho = params[..., :2], params[..., 2:4], params[..., 4]
+    rho = torch.tanh(raw_rho)
+    n = (target - mu) * torch.exp(-log_sigma)
+    z = n[..., 0] ** 2 + n[..., 1] ** 2 - 2 * rho * n[..., 0] * n[..., 1]
+    log_p = (
+        -z / (2 * (1 - rho**2))
+        - math.log(2 * math.pi)
+        - log_sigma.sum(dim=-1)
+        - 0.5 * torch.log(1 - rho**2)
+    )
+    per_step = -F.threshold(log_p, math.log(floor), math.log(floor))
+    per_step = per_step + distance_weight * torch.linalg.vector_norm(mu - target, dim=-1)
+    return (per_step.sum(dim=2) * present).sum(dim=1) / (present.sum(dim=1) * target.shape[2])
+
+
+@pytest.mark.parametrize("distance_weight", [0.0, 0.7])
+def test_scene_nll_values_and_gradients_equal_autograd_of_the_density(distance_weight):
+    params = _leaf(4, 5, 6, 5)
+    target = 3 * torch.randn(4, 5, 6, 2, generator=torch.Generator().manual_seed(3))
+    mask = torch.ones(4, 5, dtype=torch.bool)
+    mask[1, 2:] = False
+    mask[3, 1:] = False
+    floor = 1e-3  # high enough that some far targets sit on the floor, with no gradient
+    plain = _plain_scene_nll(params, target, mask, floor, distance_weight)
+    on_floor = fused.bivariate_terms(
+        (params * mask[:, :, None, None]).movedim(-1, 0), target.movedim(-1, 0)
+    )[0] <= math.log(floor)
+    assert 0 < on_floor.sum() < on_floor.numel()
+    got = fused.scene_nll(params, target, mask, floor, distance_weight)
+    _assert_same(got, plain, [params])
