@@ -9,6 +9,10 @@ Measured in one run, on torch's current threads:
 - the model's FLOPs per scene of one training step (forward and backward), counted by
   ``torch.utils.flop_counter`` on one batched step: matrix products and convolutions, the
   work a GEMM peak bounds (elementwise work is not counted);
+- the convolution bound of each precision (``conv_seconds_per_step``): the time a step spends
+  in the TXP-CNN's oneDNN convolutions alone, forward and backward, on the step's shapes. It
+  caps any step built on these kernels: ``conv_bound_speedup`` is that cap over the
+  reference, ``fraction_of_conv_bound`` how close the trainer comes to it;
 - batched training (``SocialSTGCNN.loss`` on 128-scene batches, SGD) in fp32 and in bf16
   (``dgsm.precision.autocast``: bf16 matrix products, fp32 weights, loss and gradients):
   samples/s, achieved GFLOP/s (FLOPs per scene x samples/s) and its fraction of the GEMM peak
@@ -34,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import time
 from collections.abc import Callable
@@ -207,6 +212,55 @@ def flops_per_scene(model: SocialSTGCNN, batch: Scenes) -> float:
     return counter.get_total_flops() / len(batch)
 
 
+def conv_seconds_per_step(
+    model: SocialSTGCNN, n_agents: int, dtype: torch.dtype, repeats: int = 20
+) -> float:
+    """Seconds one training step of ``BATCH_SIZE`` scenes spends in the TXP-CNN's convolutions
+    alone (forward and all three backward products of each, in the step's precision; the
+    output layer in fp32 as ``SocialSTGCNN`` runs it), on random maps of the step's shapes:
+    the fastest repeat. No step that runs these convolutions can be faster."""
+    cfg = model.config
+    convs = [*model.txpcnns, model.txp_output]
+    maps = []
+    for i, conv in enumerate(convs):
+        kind = dtype if i < len(model.txpcnns) else torch.float32
+        x = torch.randn(BATCH_SIZE, conv.in_channels, cfg.output_size, n_agents, dtype=kind)
+        maps.append(x.contiguous(memory_format=torch.channels_last))
+    grads = [
+        torch.ones(BATCH_SIZE, conv.out_channels, *x.shape[2:], dtype=x.dtype).contiguous(
+            memory_format=torch.channels_last
+        )
+        for conv, x in zip(convs, maps, strict=True)
+    ]
+
+    def step() -> None:
+        for conv, x, grad in zip(convs, maps, grads, strict=True):
+            w = conv.weight.detach().to(x.dtype)
+            padding = list(conv.padding)
+            torch.nn.functional.conv2d(x, w, conv.bias.detach().to(x.dtype), padding=padding)
+            torch.ops.aten.convolution_backward(
+                grad,
+                x,
+                w,
+                [w.shape[0]],
+                [1, 1],
+                padding,
+                [1, 1],
+                False,
+                [0, 0],
+                1,
+                [True, True, True],
+            )
+
+    step()
+    best = math.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        step()
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
 def measure(seconds: float = 20.0, threads: int | None = None, compiled: bool = True) -> dict:
     """The figures of the module docstring; ``threads`` sets torch's intra-op threads for the
     run (None keeps the current setting); ``compiled``: measure the compiled trainers too."""
@@ -313,6 +367,11 @@ def _measure(seconds: float, compiled: bool) -> dict:
             while trainer.seconds < reference.seconds:
                 trainer.run(timed=True)
     peaks_after = {name: gemm_gflops(dtype) for name, dtype in PRECISIONS.items()}
+    model = SocialSTGCNN(config, seed=bench.seed)
+    conv_bound = {
+        name: conv_seconds_per_step(model, bench.n_agents, dtype)
+        for name, dtype in PRECISIONS.items()
+    }
     reference_rate = reference.samples_per_s()
     fp32 = trainers["fp32"]
     common = min(len(reference.losses), len(fp32.losses))
@@ -334,6 +393,9 @@ def _measure(seconds: float, compiled: bool) -> dict:
             "achieved_gflops": round(achieved, 1),
             "gemm_peak_gflops": round(peak, 1),
             "fraction_of_peak": round(achieved / peak, 4),
+            "conv_seconds_per_step": round(conv_bound[precision], 5),
+            "conv_bound_speedup": round(BATCH_SIZE / conv_bound[precision] / reference_rate, 2),
+            "fraction_of_conv_bound": round(rate * conv_bound[precision] / BATCH_SIZE, 4),
             "final_loss": round(trainer.losses[-1], 5),
         }
     both = min(len(trainers["bf16"].losses), len(fp32.losses)) - 1

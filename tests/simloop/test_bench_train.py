@@ -45,3 +45,5 @@ def test_a_short_run_reports_each_precision_against_its_peak_and_the_reference()
         assert part["samples_per_s"] > 0 and 0 < part["fraction_of_peak"] < 1
         achieved = figures["flops_per_scene"] * part["samples_per_s"] / 1e9
         assert abs(part["achieved_gflops"] - achieved) < 0.2
+        # a step runs these convolutions and more, so it cannot beat their time alone
+        assert 0 < part["fraction_of_conv_bound"] < 1 and part["conv_bound_speedup"] > 1
