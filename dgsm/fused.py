@@ -118,24 +118,28 @@ class _SceneNorm(torch.autograd.Function):
     def forward(ctx, x, mask, weight, bias, eps):
         count = mask.sum(dim=2, keepdim=True) * x.shape[1]
         reference = x[:, :1, :1]
-        mean = reference + ((x - reference) * mask).sum(dim=(1, 2), keepdim=True) / count
-        centred = x - mean
-        var = (centred * centred * mask).sum(dim=(1, 2), keepdim=True) / count
+        deviation = x - reference
+        present = deviation * mask
+        shift = present.sum(dim=(1, 2), keepdim=True) / count
+        squares = torch.linalg.vector_norm(present, dim=(1, 2), keepdim=True).square_() / count
+        var = (squares - shift * shift).clamp_min_(0)
         inv_std = (var + eps).rsqrt()
-        normed = centred.mul_(inv_std)
-        out = torch.addcmul(bias[:, None, None, None], normed, weight[:, None, None, None])
-        ctx.save_for_backward(normed, inv_std, mask, count, weight)
+        centred = deviation.sub_(shift)
+        scale = inv_std * weight[:, None, None, None]
+        out = torch.addcmul(bias[:, None, None, None], centred, scale)
+        ctx.save_for_backward(centred, inv_std, scale, mask, count)
+        mean = reference + shift
         ctx.mark_non_differentiable(mean, var)
         return out, mean, var
 
     @staticmethod
     def backward(ctx, grad, _grad_mean, _grad_var):
-        normed, inv_std, mask, count, weight = ctx.saved_tensors
+        centred, inv_std, scale, mask, count = ctx.saved_tensors
         sum_grad = grad.sum(dim=(1, 2), keepdim=True)
-        sum_grad_normed = (grad * normed).sum(dim=(1, 2), keepdim=True)
-        scale = inv_std * weight[:, None, None, None]
-        inner = torch.addcmul(sum_grad, normed, sum_grad_normed).mul_(mask / count)
-        grad_x = (grad - inner).mul_(scale)
+        sum_grad_normed = (grad * centred).sum(dim=(1, 2), keepdim=True).mul_(inv_std)
+        share = mask * (scale / count).neg_()
+        grad_x = torch.addcmul(sum_grad * share, centred, (sum_grad_normed * inv_std) * share)
+        grad_x = grad_x.addcmul_(grad, scale)
         return grad_x, None, sum_grad_normed.sum(dim=(1, 2, 3)), sum_grad.sum(dim=(1, 2, 3)), None
 
 
