@@ -20,7 +20,9 @@ Measured in one run, on torch's current threads:
 - the reference's own loop (``ReferenceStack``): the upstream Social-STGCNN layer stack
   (``Conv2d``, the einsum graph product, ``BatchNorm2d``, ``nn.PReLU``) with the same weights,
   one unpadded scene per forward, no masks, graph kernels precomputed as the reference's data
-  loader does, 128 scene losses summed per step, fp32 (the reference has no other);
+  loader does, each scene's loss the mean of the plain-op density (``bivariate_nll``, autograd
+  through it: the reference's bivariate loss), 128 scene losses summed per step, fp32 (the
+  reference has no other);
 - the same batched trainers with ``torch.compile`` of the loss (``*_compiled``: inductor fuses
   the elementwise work between the convolutions; the trainers do not compile, as batches of
   other agent counts would each compile again), their losses against the reference's
@@ -54,9 +56,9 @@ from dgsm.data import Scenes
 from dgsm.model import (
     ModelConfig,
     SocialSTGCNN,
+    bivariate_nll,
     future_displacements,
     model_inputs,
-    scene_nll,
 )
 from dgsm.precision import autocast
 
@@ -309,7 +311,7 @@ def _reference_trainer(model: SocialSTGCNN, batches: list[Scenes], floor: float)
         total = torch.zeros(())
         for features, kernel, target in inputs[i % len(inputs)]:
             params = stack(features, kernel)
-            total = total + scene_nll(params, target, torch.ones(1, target.shape[1]), floor)[0]
+            total = total + bivariate_nll(params, target, floor).mean()
         loss = total / BATCH_SIZE
         loss.backward()
         optimizer.step()

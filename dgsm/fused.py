@@ -121,10 +121,9 @@ class _SceneNorm(torch.autograd.Function):
         deviation = x - reference
         present = deviation * mask
         shift = present.sum(dim=(1, 2), keepdim=True) / count
-        squares = torch.linalg.vector_norm(present, dim=(1, 2), keepdim=True).square_() / count
-        var = (squares - shift * shift).clamp_min_(0)
-        inv_std = (var + eps).rsqrt()
         centred = deviation.sub_(shift)
+        var = (centred * mask).mul_(centred).sum(dim=(1, 2), keepdim=True) / count
+        inv_std = (var + eps).rsqrt()
         scale = inv_std * weight[:, None, None, None]
         out = torch.addcmul(bias[:, None, None, None], centred, scale)
         ctx.save_for_backward(centred, inv_std, scale, mask, count)

@@ -469,13 +469,17 @@ class ResidualHead(nn.Module):
 
 def _channel_linear(x: torch.Tensor, layer: nn.Linear) -> torch.Tensor:
     """``layer`` applied to the channel axis (first) of ``x`` [C, ...]."""
-    out = torch.addmm(layer.bias[:, None], layer.weight, x.reshape(x.shape[0], -1))
+    out = torch.mm(layer.weight, x.reshape(x.shape[0], -1)).add_(layer.bias[:, None])
     return out.view(-1, *x.shape[1:])
 
 
 def _propagate(x: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
-    """Graph convolution of the reference, sum_v x[c, t, v] kernel[t, v, w], on [C, T, A, S]."""
-    return (x[:, :, :, None] * kernel[None]).sum(dim=2)
+    """Graph convolution of the reference, sum_v x[c, t, v] kernel[t, v, w], on [C, T, A, S]:
+    one multiply-add per source agent v (no [C, T, A, A, S] intermediate)."""
+    out = x[:, :, :1] * kernel[None, :, 0]
+    for v in range(1, x.shape[2]):
+        out = out.addcmul_(x[:, :, v : v + 1], kernel[None, :, v])
+    return out
 
 
 class STGCNBlock(nn.Module):
@@ -513,9 +517,10 @@ class STGCNBlock(nn.Module):
             if self.residual_conv is None
             else self.residual_norm(_channel_linear(x, self.residual_conv), mask)
         )
-        propagated = _propagate(x, kernel)
-        h = torch.mm(self.graph_conv.weight, propagated.flatten(1)).view(-1, *x.shape[1:])
-        h = h + _broadcast(self.graph_conv.bias) * kernel.sum(dim=1)
+        ones = torch.ones_like(x[:1])  # propagates to the kernel's column sums, the bias's
+        propagated = _propagate(torch.cat([x, ones]), kernel).flatten(1)
+        weight = torch.cat([self.graph_conv.weight, self.graph_conv.bias[:, None]], dim=1)
+        h = torch.mm(weight, propagated).view(-1, *x.shape[1:])
         h = self.prelu_in(self.norm_in(h, mask))
         h = _channel_linear(self._stacked_steps(h), self.temporal_conv)
         return self.prelu_out(self.norm_out(h, mask) + residual)
@@ -606,8 +611,9 @@ class SocialSTGCNN(nn.Module):
             norm_mask = mask.T.to(features.dtype)[None, None]
             padded = not bool(mask.all())
         x = features
-        for block in self.stgcns:
-            x = block(x, kernel, norm_mask)
+        with _full_precision(x):  # channel mixes of 2-15 inputs: bf16 would only add casts
+            for block in self.stgcns:
+                x = block(x, kernel, norm_mask)
         if padded:
             x = x * norm_mask
         x = x.permute(3, 1, 0, 2).to(_compute_dtype(x), memory_format=torch.channels_last)
