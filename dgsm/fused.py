@@ -115,8 +115,7 @@ def txp_layer(
 
 class _SceneNorm(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, x, mask, weight, bias, eps):
-        count = mask.sum(dim=2, keepdim=True) * x.shape[1]
+    def forward(ctx, x, mask, count, weight, bias, eps):
         reference = x[:, :1, :1]
         deviation = x - reference
         present = deviation * mask
@@ -124,8 +123,8 @@ class _SceneNorm(torch.autograd.Function):
         centred = deviation.sub_(shift)
         var = (centred * mask).mul_(centred).sum(dim=(1, 2), keepdim=True) / count
         inv_std = (var + eps).rsqrt()
-        scale = inv_std * weight[:, None, None, None]
-        out = torch.addcmul(bias[:, None, None, None], centred, scale)
+        scale = inv_std * weight.view(-1, 1, 1, 1)
+        out = torch.addcmul(bias.view(-1, 1, 1, 1), centred, scale)
         ctx.save_for_backward(centred, inv_std, scale, mask, count)
         mean = reference + shift
         ctx.mark_non_differentiable(mean, var)
@@ -139,19 +138,26 @@ class _SceneNorm(torch.autograd.Function):
         share = mask * (scale / count).neg_()
         grad_x = torch.addcmul(sum_grad * share, centred, (sum_grad_normed * inv_std) * share)
         grad_x = grad_x.addcmul_(grad, scale)
-        return grad_x, None, sum_grad_normed.sum(dim=(1, 2, 3)), sum_grad.sum(dim=(1, 2, 3)), None
+        grad_weight, grad_bias = sum_grad_normed.sum(dim=(1, 2, 3)), sum_grad.sum(dim=(1, 2, 3))
+        return grad_x, None, None, grad_weight, grad_bias, None
 
 
 def scene_norm(
-    x: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float
+    x: torch.Tensor,
+    mask: torch.Tensor,
+    count: torch.Tensor,
+    weight: torch.Tensor,
+    bias: torch.Tensor,
+    eps: float,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Batch norm of ``x`` [C, T, A, S] over each scene's present agents (``mask`` [1, 1, A, S]
-    float) and steps, with per-channel ``weight`` and ``bias``: the output, each scene's mean
-    and biased variance [C, 1, 1, S] (those two carry no gradient).
+    float; ``count`` [1, 1, 1, S] present agents x steps) and steps, with per-channel
+    ``weight`` and ``bias``: the output, each scene's mean and biased variance [C, 1, 1, S]
+    (those two carry no gradient).
 
     The mean is taken relative to each scene's first entry, so a constant input gives exactly
     zero deviations (``dgsm.model.SceneNorm``)."""
-    return _SceneNorm.apply(x, mask, weight, bias, eps)
+    return _SceneNorm.apply(x, mask, count, weight, bias, eps)
 
 
 def bivariate_terms(params: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, ...]:

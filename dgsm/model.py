@@ -288,7 +288,31 @@ class PReLU(nn.PReLU):
 
 
 def _broadcast(vector: torch.Tensor) -> torch.Tensor:
-    return vector[:, None, None, None]
+    return vector.view(-1, 1, 1, 1)
+
+
+class SceneMask:
+    """The present agents of a padded batch as the scene norms use them, computed once a pass:
+    ``mask`` [1, 1, A, S] float, ``count`` [1, 1, 1, S] (present agents x steps) and, per
+    momentum, the weights that advance running statistics as if the scenes came one by one."""
+
+    def __init__(self, mask: torch.Tensor, steps: int) -> None:
+        self.mask = mask
+        self.count = mask.sum(dim=2, keepdim=True) * steps
+        self._weights: dict[float, tuple[torch.Tensor, torch.Tensor, float]] = {}
+
+    def running_weights(self, momentum: float) -> tuple[torch.Tensor, torch.Tensor, float]:
+        """Weights [S] of each scene's mean and of its biased variance (with Bessel's
+        correction folded in) in the running statistics, and the decay of the old ones."""
+        if momentum not in self._weights:
+            n_scenes = self.mask.shape[-1]
+            keep = 1 - momentum
+            ages = torch.arange(n_scenes - 1, -1, -1, device=self.mask.device)
+            weights = momentum * keep ** ages.to(self.mask.dtype)
+            count = self.count.flatten()
+            unbiased = weights * (count / (count - 1).clamp(min=1))
+            self._weights[momentum] = (weights, unbiased, keep**n_scenes)
+        return self._weights[momentum]
 
 
 class SceneNorm(nn.Module):
@@ -317,11 +341,12 @@ class SceneNorm(nn.Module):
         self.register_buffer("running_mean", torch.zeros(channels))
         self.register_buffer("running_var", torch.ones(channels))
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-        """Normalised ``x`` [C, T, A, S]; ``mask`` [1, 1, A, S] float, or None for one scene.
-        Computed in fp32 whatever ``x`` is: with its statistics in bf16 (and the output layer,
-        which ``forward`` keeps in fp32 too) bf16 training's held-out NLL was 2.4 % off fp32's
-        (``bench train``'s ``bf16_val_nll_rel_diff``), 0.8 % with both in fp32."""
+    def forward(self, x: torch.Tensor, mask: SceneMask | torch.Tensor | None) -> torch.Tensor:
+        """Normalised ``x`` [C, T, A, S]; ``mask`` a ``SceneMask`` (or its [1, 1, A, S] float
+        tensor), or None for one scene. Computed in fp32 whatever ``x`` is: with its statistics
+        in bf16 (and the output layer, which ``forward`` keeps in fp32 too) bf16 training's
+        held-out NLL was 2.4 % off fp32's (``bench train``'s ``bf16_val_nll_rel_diff``), 0.8 %
+        with both in fp32."""
         x = x.float()
         scene_stats = self.training or self.scene_at_inference
         if mask is None:
@@ -338,24 +363,17 @@ class SceneNorm(nn.Module):
         if not scene_stats:
             scale = (self.running_var + self.eps).rsqrt() * self.weight
             return (x - _broadcast(self.running_mean)) * _broadcast(scale) + _broadcast(self.bias)
-        out, mean, var = fused.scene_norm(x, mask, self.weight, self.bias, self.eps)
+        if isinstance(mask, torch.Tensor):
+            mask = SceneMask(mask, x.shape[1])
+        out, mean, var = fused.scene_norm(
+            x, mask.mask, mask.count, self.weight, self.bias, self.eps
+        )
         if self.training:
-            count = mask.sum(dim=2) * x.shape[1]
-            self._advance_running_stats(mean.flatten(1), var.flatten(1), count.flatten())
+            weights, unbiased, decay = mask.running_weights(self.momentum)
+            with torch.no_grad():
+                self.running_mean.mul_(decay).addmv_(mean.view(mean.shape[0], -1), weights)
+                self.running_var.mul_(decay).addmv_(var.view(var.shape[0], -1), unbiased)
         return out
-
-    @torch.no_grad()
-    def _advance_running_stats(
-        self, mean: torch.Tensor, var: torch.Tensor, count: torch.Tensor
-    ) -> None:
-        n_scenes = mean.shape[1]
-        keep = 1 - self.momentum
-        ages = torch.arange(n_scenes - 1, -1, -1, device=mean.device, dtype=mean.dtype)
-        weights = self.momentum * keep**ages
-        unbiased = var * (count / (count - 1).clamp(min=1))
-        decay = keep**n_scenes
-        self.running_mean.mul_(decay).add_((mean * weights).sum(dim=1))
-        self.running_var.mul_(decay).add_((unbiased * weights).sum(dim=1))
 
 
 LOG_SIGMA_BOUND = 6.0
@@ -608,14 +626,14 @@ class SocialSTGCNN(nn.Module):
             norm_mask = None
             padded = False
         else:
-            norm_mask = mask.T.to(features.dtype)[None, None]
+            norm_mask = SceneMask(mask.T.to(features.dtype)[None, None], features.shape[1])
             padded = not bool(mask.all())
         x = features
         with _full_precision(x):  # channel mixes of 2-15 inputs: bf16 would only add casts
             for block in self.stgcns:
                 x = block(x, kernel, norm_mask)
         if padded:
-            x = x * norm_mask
+            x = x * norm_mask.mask
         x = x.permute(3, 1, 0, 2).to(_compute_dtype(x), memory_format=torch.channels_last)
         txp_mask = None
         if padded:

@@ -73,7 +73,8 @@ def test_scene_norm_values_and_gradients_equal_the_masked_batch_norm():
     mask = torch.ones(1, 1, 5, 6)
     mask[..., 3:, 1] = 0
     mask[..., 1:, 4] = 0  # one agent alone
-    out, mean, var = fused.scene_norm(x, mask, weight, bias, 1e-5)
+    count = mask.sum(dim=2, keepdim=True) * x.shape[1]
+    out, mean, var = fused.scene_norm(x, mask, count, weight, bias, 1e-5)
     _assert_same(out, _plain_scene_norm(x, mask, weight, bias, 1e-5), [x, weight, bias])
     present = mask.expand_as(x).bool()
     scene = x[:, :, :, 1][present[:, :, :, 1]].view(3, -1)
