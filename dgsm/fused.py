@@ -20,29 +20,34 @@ import torch
 import torch.nn.functional as F
 
 
+def _as(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """``x`` in ``dtype``, without a dispatched no-op where it already is."""
+    return x if x.dtype == dtype else x.to(dtype)
+
+
 def _prelu_backward(
     grad: torch.Tensor, x: torch.Tensor, slope: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Gradients of PReLU(x, slope) (x = 0 counts as negative, as torch's): for x and, summed
     in fp32 at least, for the slope."""
-    grad = grad.to(x.dtype)
+    grad = _as(grad, x.dtype)
     grad_positive = torch.ops.aten.threshold_backward(grad, x, 0)
-    total = torch.promote_types(x.dtype, torch.float32)
+    total = torch.float64 if x.dtype == torch.float64 else torch.float32
     grad_slope = torch.sum((grad - grad_positive) * x, dtype=total)
-    return torch.lerp(grad_positive, grad, slope.to(grad.dtype)), grad_slope.reshape(slope.shape)
+    return torch.lerp(grad_positive, grad, _as(slope, grad.dtype)), grad_slope.view(slope.shape)
 
 
 class _PReLU(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x: torch.Tensor, slope: torch.Tensor) -> torch.Tensor:
         ctx.save_for_backward(x, slope)
-        return F.prelu(x, slope.to(x.dtype))
+        return F.prelu(x, _as(slope, x.dtype))
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x, slope = ctx.saved_tensors
         grad_x, grad_slope = _prelu_backward(grad, x, slope)
-        return grad_x, grad_slope.to(slope.dtype)
+        return grad_x, _as(grad_slope, slope.dtype)
 
 
 def prelu(x: torch.Tensor, slope: torch.Tensor) -> torch.Tensor:
@@ -54,9 +59,9 @@ class _TxpLayer(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, weight, bias, slope, mask, residual):
         padding = (weight.shape[2] // 2, weight.shape[3] // 2)
-        w = weight.to(x.dtype)
-        y = F.conv2d(x, w, bias.to(x.dtype), padding=padding)
-        out = F.prelu(y, slope.to(x.dtype))
+        w = _as(weight, x.dtype)
+        y = F.conv2d(x, w, _as(bias, x.dtype), padding=padding)
+        out = F.prelu(y, _as(slope, x.dtype))
         if residual:
             out = out.add_(x)
         if mask is not None:
@@ -69,7 +74,7 @@ class _TxpLayer(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad):
         x, w, y, slope, mask = ctx.saved_tensors
-        grad = grad.to(y.dtype)
+        grad = _as(grad, y.dtype)
         if mask is not None:
             grad = grad * mask
         grad_y, grad_slope = _prelu_backward(grad, y, slope)
@@ -92,9 +97,9 @@ class _TxpLayer(torch.autograd.Function):
         dtype = ctx.weight_dtype
         return (
             grad_x,
-            None if grad_w is None else grad_w.to(dtype),
-            None if grad_b is None else grad_b.to(dtype),
-            grad_slope.to(slope.dtype),
+            None if grad_w is None else _as(grad_w, dtype),
+            None if grad_b is None else _as(grad_b, dtype),
+            _as(grad_slope, slope.dtype),
             None,
             None,
         )
@@ -160,58 +165,60 @@ def scene_norm(
     return _SceneNorm.apply(x, mask, count, weight, bias, eps)
 
 
+LOG_2PI = math.log(2 * math.pi)
+
+
 def bivariate_terms(params: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, ...]:
-    """The parts of a bivariate Gaussian's log density, each [...]: raw ``params`` [5, ...]
-    (mu_x, mu_y, log sigma_x, log sigma_y, raw rho; rho = tanh(raw rho)) and ``target``
-    [2, ...] (channels first, contiguous). Returns log p, the normalised offsets nx, ny, rho,
-    1 - rho^2, the Mahalanobis term z, 1/sigma_x, 1/sigma_y and the offsets dx, dy."""
-    mu_x, mu_y, log_sigma_x, log_sigma_y, raw_rho = params
-    dx, dy = target[0] - mu_x, target[1] - mu_y
-    inv_x, inv_y = torch.exp(-log_sigma_x), torch.exp(-log_sigma_y)
-    nx, ny = dx * inv_x, dy * inv_y
-    rho = torch.tanh(raw_rho)
-    q = 1 - rho * rho
-    z = nx * nx + ny * ny - 2 * rho * nx * ny
-    log_p = -z / (2 * q) - math.log(2 * math.pi) - log_sigma_x - log_sigma_y - 0.5 * torch.log(q)
-    return log_p, nx, ny, rho, q, z, inv_x, inv_y, dx, dy
+    """The parts of a bivariate Gaussian's log density: raw ``params`` [5, ...] (mu_x, mu_y,
+    log sigma_x, log sigma_y, raw rho; rho = tanh(raw rho)) and ``target`` [2, ...] (channels
+    first). Returns log p [...], the offsets target - mu [2, ...], 1 / sigma [2, ...], the
+    normalised offsets [2, ...], rho, 1 - rho^2 and the Mahalanobis term z [...]."""
+    mu, log_sigma = params[:2], params[2:4]
+    offset = target - mu
+    inv_sigma = log_sigma.neg().exp_()
+    normed = offset * inv_sigma
+    rho = torch.tanh(params[4])
+    q = torch.addcmul(torch.ones_like(rho), rho, rho, value=-1)
+    z = torch.addcmul((normed * normed).sum(dim=0), rho, normed[0] * normed[1], value=-2)
+    log_p = (z / q).add_(torch.log(q)).mul_(-0.5).sub_(log_sigma.sum(dim=0)).sub_(LOG_2PI)
+    return log_p, offset, inv_sigma, normed, rho, q, z
 
 
 class _SceneNLL(torch.autograd.Function):
     @staticmethod
     def forward(ctx, params, target, mask, floor, distance_weight):
-        present = mask.to(params.dtype)
+        present = _as(mask, params.dtype)
         n_scenes, n_agents, steps = params.shape[:3]
         channels = params.new_empty(5, n_scenes, n_agents, steps)
         torch.mul(params.movedim(-1, 0), present[None, :, :, None], out=channels)
-        target = target.movedim(-1, 0).contiguous()
-        log_p, nx, ny, rho, q, z, inv_x, inv_y, dx, dy = bivariate_terms(channels, target)
+        terms = bivariate_terms(channels, target.movedim(-1, 0).contiguous())
+        log_p, offset = terms[0], terms[1]
         log_floor = math.log(floor)
-        above = (log_p > log_floor).to(params.dtype)
-        per_step = -torch.clamp_min(log_p, log_floor)
+        above = _as(log_p > log_floor, params.dtype)
+        per_step = torch.clamp_min(log_p, log_floor).neg_()
         distance = None
         if distance_weight:
-            distance = torch.hypot(dx, dy)
+            distance = torch.linalg.vector_norm(offset, dim=0)
             per_step = per_step.add_(distance, alpha=distance_weight)
         count = present.sum(dim=1) * steps
         losses = (per_step.sum(dim=2) * present).sum(dim=1) / count
-        ctx.save_for_backward(nx, ny, rho, q, z, inv_x, inv_y, dx, dy, distance, above, present)
+        ctx.save_for_backward(*terms[1:], distance, above, present)
         ctx.count, ctx.distance_weight = count, distance_weight
         return losses
 
     @staticmethod
     def backward(ctx, grad):
-        nx, ny, rho, q, z, inv_x, inv_y, dx, dy, distance, above, present = ctx.saved_tensors
+        offset, inv_sigma, normed, rho, q, z, distance, above, present = ctx.saved_tensors
         weight = ((grad / ctx.count)[:, None] * present)[:, :, None]
-        a = (nx - rho * ny) / q
-        b = (ny - rho * nx) / q
-        grads = torch.stack(
-            (-a * inv_x, -b * inv_y, 1 - a * nx, 1 - b * ny, z * rho / q - nx * ny - rho)
-        )
-        grads = grads.mul_(weight * above)
+        # d(-log p)/d normed, over q: (nx - rho ny) / q and (ny - rho nx) / q
+        pulled = torch.addcmul(normed, rho, normed.flip(0), value=-1).div_(q)
+        grad_mu = (pulled * inv_sigma).neg_()
+        grad_log_sigma = torch.addcmul(torch.ones_like(pulled), pulled, normed, value=-1)
+        grad_rho = (z * rho / q).sub_(normed[0] * normed[1]).sub_(rho)
+        grads = torch.cat([grad_mu, grad_log_sigma, grad_rho[None]]).mul_(weight * above)
         if distance is not None:
-            scale = weight * ctx.distance_weight / distance.clamp_min(torch.finfo(dx.dtype).tiny)
-            grads[0].sub_(dx * scale)
-            grads[1].sub_(dy * scale)
+            scale = weight * ctx.distance_weight / distance.clamp_min(torch.finfo(q.dtype).tiny)
+            grads[:2].sub_(offset * scale)
         return grads.movedim(0, -1), None, None, None, None
 
 
