@@ -9,7 +9,10 @@ Layouts: the ST-GCNN part works on [C, T, A, S] (channels first, scenes last) so
 elementwise op and per-scene reduction runs over contiguous scenes; the TXP-CNN part works on
 [S, T, C, A] for the 2-D convolutions, stored channels-last (oneDNN runs these tiny maps
 faster so). On CPU, torch's kernels are slow on tensors whose innermost axis is a handful of
-agents or channels, and on boolean tensors; masks here are float.
+agents or channels, and on boolean tensors; masks here are float. A CPU step of these small
+tensors is bound by its number of kernels and memory passes as much as by the convolutions'
+arithmetic, so the TXP-CNN layers, the scene norms, PReLU and the loss run as hand-fused
+autograd functions (``dgsm.fused``) and the ST-GCNN's channel mixes (2 to 15 inputs) stay fp32.
 
 Two variants (``ModelConfig.variant``):
 - ``paper``: the reference's function exactly: the last TXP-CNN feature maps go through one 3x3
