@@ -10,6 +10,8 @@ composition is the reference each one is tested against (``tests/dgsm/test_fused
 - ``txp_layer``: one TXP-CNN layer, convolution + PReLU (+ residual) (x padded-agent mask),
   one autograd node; the convolution runs as oneDNN's, its three gradients in one call.
 - ``scene_norm``: the per-scene batch norm of ``SceneNorm``, its backward in closed form.
+- ``scene_nll``: the training loss (the NLL of each future step, averaged per scene), its
+  backward in closed form.
 """
 
 from __future__ import annotations
@@ -229,5 +231,11 @@ def scene_nll(
     floor: float,
     distance_weight: float = 0.0,
 ) -> torch.Tensor:
-    """``dgsm.model.scene_nll`` with its gradient in closed form (for ``params`` only)."""
+    """Loss per scene [S]: mean over steps and present agents of each scene of
+    ``dgsm.model.bivariate_nll``, plus ``distance_weight`` times the distance (m) between the
+    mean and the target; padded agents' parameters count as zeros. Its gradient (for
+    ``params`` only) is computed in closed form.
+
+    ``params`` [S, A, Tf, 5] raw, ``target`` [S, A, Tf, 2] (m), ``mask`` [S, A].
+    """
     return _SceneNLL.apply(params, target, mask, floor, distance_weight)

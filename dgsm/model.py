@@ -265,21 +265,9 @@ def bivariate_nll(params: torch.Tensor, target: torch.Tensor, floor: float) -> t
     return -torch.clamp_min(log_p, math.log(floor))
 
 
-def scene_nll(
-    params: torch.Tensor,
-    target: torch.Tensor,
-    mask: torch.Tensor,
-    floor: float,
-    distance_weight: float = 0.0,
-) -> torch.Tensor:
-    """Loss per scene [S]: mean over steps and present agents of each scene of
-    ``bivariate_nll``, plus ``distance_weight`` times the distance (m) between the mean and the
-    target; padded agents' parameters count as zeros. Its gradient (for ``params``) is
-    computed in closed form (``dgsm.fused.scene_nll``).
-
-    ``params`` [S, A, Tf, 5] raw, ``target`` [S, A, Tf, 2] (m), ``mask`` [S, A].
-    """
-    return fused.scene_nll(params, target, mask, floor, distance_weight)
+scene_nll = fused.scene_nll
+"""Loss per scene [S] of raw Gaussian ``params`` [S, A, Tf, 5] for ``target`` [S, A, Tf, 2]
+under ``mask`` [S, A] (``dgsm.fused.scene_nll``)."""
 
 
 class PReLU(nn.PReLU):
