@@ -40,6 +40,7 @@ MODULES: dict[str, tuple[str, ...]] = {
     ),
     "dgsm/memory.py": ("tests/dgsm/test_memory.py", "tests/dgsm/test_strategies.py"),
     "dgsm/online.py": ("tests/dgsm/test_online.py",),
+    "dgsm/fused.py": ("tests/dgsm/test_fused.py", "tests/dgsm/test_model.py"),
     # the loop's bookkeeping by value, in-process (seconds); test_loop and test_stress run the
     # whole command per test (minutes for each surviving mutant) and are left out, so the
     # loop's score is a lower bound

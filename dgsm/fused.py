@@ -32,7 +32,6 @@ def _prelu_backward(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Gradients of PReLU(x, slope) (x = 0 counts as negative, as torch's): for x and, summed
     in fp32 at least, for the slope."""
-    grad = _as(grad, x.dtype)
     grad_positive = torch.ops.aten.threshold_backward(grad, x, 0)
     total = torch.float64 if x.dtype == torch.float64 else torch.float32
     grad_slope = torch.sum((grad - grad_positive) * x, dtype=total)
@@ -48,8 +47,7 @@ class _PReLU(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x, slope = ctx.saved_tensors
-        grad_x, grad_slope = _prelu_backward(grad, x, slope)
-        return grad_x, _as(grad_slope, slope.dtype)
+        return _prelu_backward(grad, x, slope)
 
 
 def prelu(x: torch.Tensor, slope: torch.Tensor) -> torch.Tensor:
@@ -70,13 +68,11 @@ class _TxpLayer(torch.autograd.Function):
             out = out.mul_(mask)
         ctx.save_for_backward(x, w, y, slope, mask)
         ctx.residual, ctx.padding = residual, padding
-        ctx.weight_dtype = weight.dtype
         return out
 
     @staticmethod
     def backward(ctx, grad):
         x, w, y, slope, mask = ctx.saved_tensors
-        grad = _as(grad, y.dtype)
         if mask is not None:
             grad = grad * mask
         grad_y, grad_slope = _prelu_backward(grad, y, slope)
@@ -96,15 +92,8 @@ class _TxpLayer(torch.autograd.Function):
         )
         if grad_x is not None and ctx.residual:
             grad_x = grad_x.add_(grad)
-        dtype = ctx.weight_dtype
-        return (
-            grad_x,
-            None if grad_w is None else _as(grad_w, dtype),
-            None if grad_b is None else _as(grad_b, dtype),
-            _as(grad_slope, slope.dtype),
-            None,
-            None,
-        )
+        # autograd casts each gradient to its input's dtype (fp32 for the weights)
+        return grad_x, grad_w, grad_b, grad_slope, None, None
 
 
 def txp_layer(

@@ -58,6 +58,39 @@ def test_txp_layer_values_and_gradients_equal_conv_prelu_residual_mask(residual,
     _assert_same(fused.txp_layer(x, conv, slope, mask, residual), plain, inputs)
 
 
+def test_txp_layer_in_bf16_gives_fp32_weight_gradients_that_match_float64():
+    # bf16 maps and fp32 weights, as under autocast: the weights' and the slope's gradients
+    # come back fp32 and are the float64 gradients of the same bf16 inputs to bf16 accuracy
+    # (a few per cent of the largest: bf16 rounds y, and near PReLU's kink the branch)
+    torch.set_default_dtype(torch.float32)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(6)
+        conv = torch.nn.Conv2d(8, 8, 3, padding=1)
+    slope = torch.tensor([0.2], requires_grad=True)
+    x = torch.randn(16, 8, 5, 6, generator=torch.Generator().manual_seed(4)).bfloat16()
+    x.requires_grad_()
+    out = fused.txp_layer(x, conv, slope, None, residual=True)
+    assert out.dtype == torch.bfloat16
+    weights = torch.randn(out.shape, generator=torch.Generator().manual_seed(5)).bfloat16()
+    got = torch.autograd.grad((out * weights).sum(), [x, conv.weight, conv.bias, slope])
+    assert [g.dtype for g in got] == [torch.bfloat16] + [torch.float32] * 3
+    wide = [t.detach().double().requires_grad_() for t in (x, conv.weight, conv.bias, slope)]
+    plain = F.prelu(F.conv2d(wide[0], wide[1], wide[2], padding=1), wide[3]) + wide[0]
+    want = torch.autograd.grad((plain * weights.double()).sum(), wide)
+    for g, w in zip(got, want, strict=True):
+        assert (g.double() - w).abs().max() <= 0.05 * w.abs().max()
+    torch.set_default_dtype(torch.float64)
+
+
+def test_prelu_in_bf16_sums_the_slope_gradient_in_fp32():
+    # 3,001 products of exactly -1: their sum is exact in fp32; bf16 (8 bits) would round it
+    x = torch.full((3001,), -1.0, dtype=torch.bfloat16, requires_grad=True)
+    slope = torch.tensor([0.25], dtype=torch.float32, requires_grad=True)
+    fused.prelu(x, slope).sum().backward()
+    assert slope.grad.dtype == torch.float32 and slope.grad.item() == -3001.0
+    assert x.grad.dtype == torch.bfloat16 and torch.all(x.grad == 0.25)
+
+
 def _plain_scene_norm(x, mask, weight, bias, eps):
     count = mask.sum(dim=2, keepdim=True) * x.shape[1]
     mean = (x * mask).sum(dim=(1, 2), keepdim=True) / count
@@ -115,3 +148,5 @@ def test_scene_nll_values_and_gradients_equal_autograd_of_the_density(distance_w
     assert 0 < on_floor.sum() < on_floor.numel()
     got = fused.scene_nll(params, target, mask, floor, distance_weight)
     _assert_same(got, plain, [params])
+    if not distance_weight:  # no distance term unless asked for
+        torch.testing.assert_close(fused.scene_nll(params, target, mask, floor), plain)
