@@ -15,15 +15,30 @@ GEMM_SIZE = 2048
 """Side of the square matrices of the GEMM peak: large enough for the matrix units' peak."""
 
 
-def gemm_gflops(dtype: torch.dtype = torch.float32, seconds: float = 1.0) -> float:
+def gemm_gflops(
+    dtype: torch.dtype = torch.float32, seconds: float = 1.0, device: str = "cpu"
+) -> float:
     """Throughput (GFLOP/s) of GEMM_SIZE-square matrix products in ``dtype`` over ``seconds``,
-    after warm-up, on torch's current threads."""
+    after warm-up, on torch's current threads (or on ``device``'s GPU)."""
     generator = torch.Generator().manual_seed(0)
-    a, b = (torch.randn(GEMM_SIZE, GEMM_SIZE, generator=generator).to(dtype) for _ in range(2))
+    a, b = (
+        torch.randn(GEMM_SIZE, GEMM_SIZE, generator=generator).to(device, dtype) for _ in range(2)
+    )
     for _ in range(3):
         torch.mm(a, b)
+    synchronize(device)
     products, started = 0, time.perf_counter()
     while (elapsed := time.perf_counter() - started) < seconds:
         torch.mm(a, b)
         products += 1
+        if products % 16 == 0:
+            synchronize(device)
+    synchronize(device)
+    elapsed = time.perf_counter() - started
     return 2 * GEMM_SIZE**3 * products / elapsed / 1e9
+
+
+def synchronize(device: str | torch.device) -> None:
+    """Wait for the work queued on ``device`` (a GPU's kernels run asynchronously)."""
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)

@@ -51,7 +51,7 @@ import torch
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
-from bench.machine import gemm_gflops
+from bench.machine import gemm_gflops, synchronize
 from dgsm.data import Scenes
 from dgsm.model import (
     ModelConfig,
@@ -61,6 +61,7 @@ from dgsm.model import (
     model_inputs,
 )
 from dgsm.precision import autocast
+from simloop.errors import SimloopError
 
 BATCH_SIZE = 128
 """Scenes per step: the paper's batch size (``TrainConfig.batch_size``)."""
@@ -226,12 +227,13 @@ def conv_seconds_per_step(
     maps = []
     for i, conv in enumerate(convs):
         kind = dtype if i < len(model.txpcnns) else torch.float32
-        x = torch.randn(BATCH_SIZE, conv.in_channels, cfg.output_size, n_agents, dtype=kind)
+        x = torch.randn(BATCH_SIZE, conv.in_channels, cfg.output_size, n_agents)
+        x = x.to(model.device, kind)
         maps.append(x.contiguous(memory_format=torch.channels_last))
     grads = [
-        torch.ones(BATCH_SIZE, conv.out_channels, *x.shape[2:], dtype=x.dtype).contiguous(
-            memory_format=torch.channels_last
-        )
+        torch.ones_like(x[:, :1])
+        .expand(-1, conv.out_channels, -1, -1)
+        .contiguous(memory_format=torch.channels_last)
         for conv, x in zip(convs, maps, strict=True)
     ]
 
@@ -257,20 +259,27 @@ def conv_seconds_per_step(
     step()
     best = math.inf
     for _ in range(repeats):
+        synchronize(model.device)
         start = time.perf_counter()
         step()
+        synchronize(model.device)
         best = min(best, time.perf_counter() - start)
     return best
 
 
-def measure(seconds: float = 20.0, threads: int | None = None, compiled: bool = True) -> dict:
+def measure(
+    seconds: float = 20.0, threads: int | None = None, compiled: bool = True, device: str = "cpu"
+) -> dict:
     """The figures of the module docstring; ``threads`` sets torch's intra-op threads for the
-    run (None keeps the current setting); ``compiled``: measure the compiled trainers too."""
+    run (None keeps the current setting); ``compiled``: measure the compiled trainers too;
+    ``device``: where every trainer, the reference and the GEMM peak run."""
+    if torch.device(device).type == "cuda" and not torch.cuda.is_available():
+        raise SimloopError(f"--device {device}: torch sees no CUDA device here")
     previous_threads = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(threads)
     try:
-        return _measure(seconds, compiled)
+        return _measure(seconds, compiled, device)
     finally:
         torch.set_num_threads(previous_threads)
 
@@ -293,7 +302,7 @@ def _batched_trainer(
 
 
 def _reference_trainer(model: SocialSTGCNN, batches: list[Scenes], floor: float):
-    stack = ReferenceStack(model)
+    stack = ReferenceStack(model).to(model.device)
     optimizer = torch.optim.SGD(stack.parameters(), lr=LEARNING_RATE)
     inputs = []
     for batch in batches:  # the reference's data loader: kernels made once, scene by scene
@@ -308,7 +317,7 @@ def _reference_trainer(model: SocialSTGCNN, batches: list[Scenes], floor: float)
 
     def step(i: int) -> float:
         optimizer.zero_grad()
-        total = torch.zeros(())
+        total = torch.zeros((), device=model.device)
         for features, kernel, target in inputs[i % len(inputs)]:
             params = stack(features, kernel)
             total = total + bivariate_nll(params, target, floor).mean()
@@ -320,13 +329,16 @@ def _reference_trainer(model: SocialSTGCNN, batches: list[Scenes], floor: float)
     return _TimedTrainer(step)
 
 
-def validation_gap(config: ModelConfig, bench: BenchConfig, batches: list[Scenes]) -> float:
+def validation_gap(
+    config: ModelConfig, bench: BenchConfig, batches: list[Scenes], device: str = "cpu"
+) -> float:
     """|NLL_bf16 / NLL_fp32 - 1| on held-out scenes after the same ``VALIDATION_STEPS`` steps
     (Adam, from the same weights, on the same batches), each model evaluated in its precision."""
     held_out = synthetic_scenes(replace(bench, n_scenes=512, seed=bench.seed + 1), config)
+    held_out = held_out.to(device)
     nll = {}
     for name, dtype in PRECISIONS.items():
-        model = SocialSTGCNN(config, seed=bench.seed)
+        model = SocialSTGCNN(config, seed=bench.seed, device=device)
         optimizer = torch.optim.Adam(model.parameters(), lr=VALIDATION_LR)
         for i in range(VALIDATION_STEPS):
             optimizer.zero_grad()
@@ -339,23 +351,26 @@ def validation_gap(config: ModelConfig, bench: BenchConfig, batches: list[Scenes
     return float(f"{abs(nll['bf16'] / nll['fp32'] - 1):.3g}")
 
 
-def _measure(seconds: float, compiled: bool) -> dict:
+def _measure(seconds: float, compiled: bool, device: str) -> dict:
     logging.getLogger("torch._dynamo").setLevel(logging.ERROR)  # graph-break notes, not faults
     load_before = os.getloadavg()[0]
-    peaks_before = {name: gemm_gflops(dtype) for name, dtype in PRECISIONS.items()}
+    peaks_before = {name: gemm_gflops(dtype, device=device) for name, dtype in PRECISIONS.items()}
     bench, config = BenchConfig(), ModelConfig()
-    scenes = synthetic_scenes(bench, config)
+    scenes = synthetic_scenes(bench, config).to(device)
     batches = list(scenes.minibatches(BATCH_SIZE, bench.seed, drop_last=True))
-    flops = flops_per_scene(SocialSTGCNN(config, seed=bench.seed), batches[0])
+    flops = flops_per_scene(SocialSTGCNN(config, seed=bench.seed, device=device), batches[0])
     trainers = {
         f"{name}{suffix}": _batched_trainer(
-            SocialSTGCNN(config, seed=bench.seed), batches, dtype, compiled=bool(suffix)
+            SocialSTGCNN(config, seed=bench.seed, device=device),
+            batches,
+            dtype,
+            compiled=bool(suffix),
         )
         for suffix in (("", "_compiled") if compiled else ("",))
         for name, dtype in PRECISIONS.items()
     }
     reference = _reference_trainer(
-        SocialSTGCNN(config, seed=bench.seed), batches, config.probability_floor
+        SocialSTGCNN(config, seed=bench.seed, device=device), batches, config.probability_floor
     )
     compile_started = time.perf_counter()
     for trainer in (reference, *trainers.values()):
@@ -368,8 +383,8 @@ def _measure(seconds: float, compiled: bool) -> dict:
         for trainer in trainers.values():
             while trainer.seconds < reference.seconds:
                 trainer.run(timed=True)
-    peaks_after = {name: gemm_gflops(dtype) for name, dtype in PRECISIONS.items()}
-    model = SocialSTGCNN(config, seed=bench.seed)
+    peaks_after = {name: gemm_gflops(dtype, device=device) for name, dtype in PRECISIONS.items()}
+    model = SocialSTGCNN(config, seed=bench.seed, device=device)
     conv_bound = {
         name: conv_seconds_per_step(model, bench.n_agents, dtype)
         for name, dtype in PRECISIONS.items()
@@ -410,16 +425,22 @@ def _measure(seconds: float, compiled: bool) -> dict:
             np.abs(np.subtract(fused.losses[:both], reference.losses[:both])).max()
         )
     figures["warm_up_seconds"] = round(warm_seconds, 1)
-    figures["bf16_val_nll_rel_diff"] = validation_gap(config, bench, batches)
+    figures["bf16_val_nll_rel_diff"] = validation_gap(config, bench, batches, device)
     figures |= {
         "gemm_peak_gflops_before": {k: round(v, 1) for k, v in peaks_before.items()},
         "gemm_peak_gflops_after": {k: round(v, 1) for k, v in peaks_after.items()},
+        "device": device,
         "torch_threads": torch.get_num_threads(),
         "load_average_1min": [load_before, os.getloadavg()[0]],
     }
     return figures
 
 
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--device``: where the trainers, the reference and the GEMM peak run."""
+    parser.add_argument("--device", default="cpu", help="torch device: cpu or cuda (default cpu)")
+
+
 def run(args: argparse.Namespace) -> dict:
     """``python -m bench train``: the figures of ``measure`` with the given time budget."""
-    return measure(args.seconds if args.seconds is not None else 20.0)
+    return measure(args.seconds if args.seconds is not None else 20.0, device=args.device)

@@ -1,10 +1,17 @@
 """``python -m bench train``: its reference stack is the batched model's function, its FLOP
 count is the convolutions' and products' own, and a short run reports every figure."""
 
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
 import torch
 
 from bench import train
 from dgsm.model import ModelConfig, SocialSTGCNN, future_displacements, model_inputs, scene_nll
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_the_reference_stack_computes_the_models_loss_and_gradients_scene_by_scene():
@@ -39,6 +46,7 @@ def test_the_flop_count_is_the_convolutions_forward_and_twice_that_backward():
 
 def test_a_short_run_reports_each_precision_against_its_peak_and_the_reference():
     figures = train.measure(seconds=1.0, compiled=False)
+    assert figures["device"] == "cpu"
     assert figures["loss_max_abs_diff"] <= 1e-5 and figures["compared_steps"] >= 3
     for name in ("fp32", "bf16"):
         part = figures[name]
@@ -47,3 +55,17 @@ def test_a_short_run_reports_each_precision_against_its_peak_and_the_reference()
         assert abs(part["achieved_gflops"] - achieved) < 0.2
         # a step runs these convolutions and more, so it cannot beat their time alone
         assert 0 < part["fraction_of_conv_bound"] < 1 and part["conv_bound_speedup"] > 1
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="a CUDA device is there")
+def test_a_cuda_run_without_a_gpu_is_one_line_naming_the_option():
+    result = subprocess.run(
+        [sys.executable, "-m", "bench", "train", "--device", "cuda", "--seconds", "1"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+    assert result.returncode == 2 and not result.stdout
+    assert result.stderr.strip().splitlines() == [
+        "bench train: error: --device cuda: torch sees no CUDA device here"
+    ]
