@@ -28,7 +28,11 @@ Measured in one run, on torch's current threads:
   other agent counts would each compile again), their losses against the reference's
   (``compiled_loss_max_abs_diff``) and the warm-up time, compilation included;
 - the accuracy guard ``bf16_val_nll_rel_diff``: the held-out NLL of bf16 training against
-  fp32's after the same 40 steps (target: within 2 %).
+  fp32's after the same 40 steps, NLL_bf16 / NLL_fp32 - 1 for each of ``VALIDATION_SEEDS``
+  (data and weights; ``bf16_val_nll_rel_diffs``) and the magnitude of their mean (target:
+  within 2 %). The NLL falls steeply over those steps, so one seed's figure is as much the
+  drift between two trajectories as precision (bf16 comes out ahead about as often as behind);
+  the mean over seeds is what a systematic loss of accuracy would move.
 
 The trainers start from the same weights, see the same batches of the same synthetic scenes and
 take turns (each trainer's timed steps add up to about the same wall time), so load from other
@@ -70,6 +74,8 @@ PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}
 VALIDATION_STEPS = 40
 VALIDATION_LR = 0.003
 """The accuracy guard's schedule: enough Adam steps to move the NLL well below its start."""
+VALIDATION_SEEDS = (0, 1, 2)
+"""Seeds of the accuracy guard's data and weights."""
 
 
 @dataclass(frozen=True)
@@ -332,7 +338,7 @@ def _reference_trainer(model: SocialSTGCNN, batches: list[Scenes], floor: float)
 def validation_gap(
     config: ModelConfig, bench: BenchConfig, batches: list[Scenes], device: str = "cpu"
 ) -> float:
-    """|NLL_bf16 / NLL_fp32 - 1| on held-out scenes after the same ``VALIDATION_STEPS`` steps
+    """NLL_bf16 / NLL_fp32 - 1 on held-out scenes after the same ``VALIDATION_STEPS`` steps
     (Adam, from the same weights, on the same batches), each model evaluated in its precision."""
     held_out = synthetic_scenes(replace(bench, n_scenes=512, seed=bench.seed + 1), config)
     held_out = held_out.to(device)
@@ -348,7 +354,7 @@ def validation_gap(
             optimizer.step()
         with torch.no_grad(), autocast(dtype, model.device):
             nll[name] = float(model.loss(held_out))
-    return float(f"{abs(nll['bf16'] / nll['fp32'] - 1):.3g}")
+    return nll["bf16"] / nll["fp32"] - 1
 
 
 def _measure(seconds: float, compiled: bool, device: str) -> dict:
@@ -425,7 +431,17 @@ def _measure(seconds: float, compiled: bool, device: str) -> dict:
             np.abs(np.subtract(fused.losses[:both], reference.losses[:both])).max()
         )
     figures["warm_up_seconds"] = round(warm_seconds, 1)
-    figures["bf16_val_nll_rel_diff"] = validation_gap(config, bench, batches, device)
+    gaps = []
+    for seed in VALIDATION_SEEDS:
+        seeded = replace(bench, seed=seed)
+        data = synthetic_scenes(seeded, config).to(device)
+        gaps.append(
+            validation_gap(
+                config, seeded, list(data.minibatches(BATCH_SIZE, seed, drop_last=True)), device
+            )
+        )
+    figures["bf16_val_nll_rel_diff"] = float(f"{abs(sum(gaps) / len(gaps)):.3g}")
+    figures["bf16_val_nll_rel_diffs"] = [float(f"{gap:.3g}") for gap in gaps]
     figures |= {
         "gemm_peak_gflops_before": {k: round(v, 1) for k, v in peaks_before.items()},
         "gemm_peak_gflops_after": {k: round(v, 1) for k, v in peaks_after.items()},

@@ -47,6 +47,9 @@ def test_the_flop_count_is_the_convolutions_forward_and_twice_that_backward():
 def test_a_short_run_reports_each_precision_against_its_peak_and_the_reference():
     figures = train.measure(seconds=1.0, compiled=False)
     assert figures["device"] == "cpu"
+    gaps = figures["bf16_val_nll_rel_diffs"]
+    assert len(gaps) == len(train.VALIDATION_SEEDS) and len(set(gaps)) == len(gaps)
+    assert figures["bf16_val_nll_rel_diff"] == pytest.approx(abs(sum(gaps) / len(gaps)), rel=1e-2)
     assert figures["loss_max_abs_diff"] <= 1e-5 and figures["compared_steps"] >= 3
     for name in ("fp32", "bf16"):
         part = figures[name]
