@@ -16,10 +16,23 @@ composition is the reference each one is tested against (``tests/dgsm/test_fused
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
 import torch.nn.functional as F
+
+
+def _backward(function):
+    """A custom backward run with autocast off: it picks its dtypes itself, and a backward
+    called inside an autocast block would otherwise run its matrix products in bf16."""
+
+    @functools.wraps(function)
+    def run(ctx, grad, *rest):
+        with torch.autocast(grad.device.type, enabled=False):
+            return function(ctx, grad, *rest)
+
+    return run
 
 
 def _as(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
@@ -45,6 +58,7 @@ class _PReLU(torch.autograd.Function):
         return F.prelu(x, _as(slope, x.dtype))
 
     @staticmethod
+    @_backward
     def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x, slope = ctx.saved_tensors
         return _prelu_backward(grad, x, slope)
@@ -71,6 +85,7 @@ class _TxpLayer(torch.autograd.Function):
         return out
 
     @staticmethod
+    @_backward
     def backward(ctx, grad):
         x, w, y, slope, mask = ctx.saved_tensors
         if mask is not None:
@@ -109,32 +124,42 @@ def txp_layer(
         return _TxpLayer.apply(x, conv.weight, conv.bias, slope, mask, residual)
 
 
+def _norm_forward(x, mask, count, weight, bias, eps):
+    """Scene norm forward: output, the centred input, 1/std, weight/std, mean, biased var."""
+    reference = x[:, :1, :1]
+    deviation = x - reference
+    present = deviation * mask
+    shift = present.sum(dim=(1, 2), keepdim=True) / count
+    centred = deviation.sub_(shift)
+    var = (centred * mask).mul_(centred).sum(dim=(1, 2), keepdim=True) / count
+    inv_std = (var + eps).rsqrt()
+    scale = inv_std * weight.view(-1, 1, 1, 1)
+    out = torch.addcmul(bias.view(-1, 1, 1, 1), centred, scale)
+    return out, centred, inv_std, scale, reference + shift, var
+
+
+def _norm_backward(grad, centred, inv_std, scale, mask, count):
+    """Scene norm backward: gradients for the input, the weight and the bias."""
+    sum_grad = grad.sum(dim=(1, 2), keepdim=True)
+    sum_grad_normed = (grad * centred).sum(dim=(1, 2), keepdim=True).mul_(inv_std)
+    share = mask * (scale / count).neg_()
+    grad_x = torch.addcmul(sum_grad * share, centred, (sum_grad_normed * inv_std) * share)
+    grad_x = grad_x.addcmul_(grad, scale)
+    return grad_x, sum_grad_normed.sum(dim=(1, 2, 3)), sum_grad.sum(dim=(1, 2, 3))
+
+
 class _SceneNorm(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, mask, count, weight, bias, eps):
-        reference = x[:, :1, :1]
-        deviation = x - reference
-        present = deviation * mask
-        shift = present.sum(dim=(1, 2), keepdim=True) / count
-        centred = deviation.sub_(shift)
-        var = (centred * mask).mul_(centred).sum(dim=(1, 2), keepdim=True) / count
-        inv_std = (var + eps).rsqrt()
-        scale = inv_std * weight.view(-1, 1, 1, 1)
-        out = torch.addcmul(bias.view(-1, 1, 1, 1), centred, scale)
+        out, centred, inv_std, scale, mean, var = _norm_forward(x, mask, count, weight, bias, eps)
         ctx.save_for_backward(centred, inv_std, scale, mask, count)
-        mean = reference + shift
         ctx.mark_non_differentiable(mean, var)
         return out, mean, var
 
     @staticmethod
+    @_backward
     def backward(ctx, grad, _grad_mean, _grad_var):
-        centred, inv_std, scale, mask, count = ctx.saved_tensors
-        sum_grad = grad.sum(dim=(1, 2), keepdim=True)
-        sum_grad_normed = (grad * centred).sum(dim=(1, 2), keepdim=True).mul_(inv_std)
-        share = mask * (scale / count).neg_()
-        grad_x = torch.addcmul(sum_grad * share, centred, (sum_grad_normed * inv_std) * share)
-        grad_x = grad_x.addcmul_(grad, scale)
-        grad_weight, grad_bias = sum_grad_normed.sum(dim=(1, 2, 3)), sum_grad.sum(dim=(1, 2, 3))
+        grad_x, grad_weight, grad_bias = _norm_backward(grad, *ctx.saved_tensors)
         return grad_x, None, None, grad_weight, grad_bias, None
 
 
@@ -154,6 +179,176 @@ def scene_norm(
     The mean is taken relative to each scene's first entry, so a constant input gives exactly
     zero deviations (``dgsm.model.SceneNorm``)."""
     return _SceneNorm.apply(x, mask, count, weight, bias, eps)
+
+
+def propagate(x: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
+    """Graph convolution of the reference, sum_v x[c, t, v] kernel[t, v, w], on [C, T, A, S]:
+    one multiply-add per source agent v (no [C, T, A, A, S] intermediate)."""
+    out = x[:, :, :1] * kernel[None, :, 0]
+    for v in range(1, x.shape[2]):
+        out = out.addcmul_(x[:, :, v : v + 1], kernel[None, :, v])
+    return out
+
+
+def _propagate_backward(grad: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
+    """Gradient of ``propagate`` for x: sum_w grad[c, t, w] kernel[t, v, w]."""
+    return torch.stack(
+        [(grad * kernel[None, :, v]).sum(dim=2) for v in range(kernel.shape[1])], dim=2
+    )
+
+
+def stacked_steps(h: torch.Tensor, taps: int) -> torch.Tensor:
+    """[taps * C, T, A, S]: ``h`` [C, T, A, S] shifted by each of a centred (taps, 1) kernel's
+    offsets along the steps, zero-padded: a temporal convolution is one linear map of it."""
+    half = (taps - 1) // 2
+    steps = h.shape[1]
+    padded = F.pad(h, (0, 0, 0, 0, half, half))
+    return torch.cat([padded[:, i : i + steps] for i in range(taps)], dim=0)
+
+
+def _stacked_steps_backward(grad: torch.Tensor, taps: int) -> torch.Tensor:
+    half = (taps - 1) // 2
+    parts = grad.chunk(taps, dim=0)
+    steps = grad.shape[1]
+    padded = grad.new_zeros(parts[0].shape[0], steps + 2 * half, *grad.shape[2:])
+    for i, part in enumerate(parts):
+        padded[:, i : i + steps] += part
+    return padded[:, half : half + steps]
+
+
+def _linear(weight: torch.Tensor, x: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """``weight`` [O, I] applied to the channel axis (first) of ``x`` [I, ...], plus ``bias``."""
+    out = torch.mm(weight, x.reshape(x.shape[0], -1))
+    if bias is not None:
+        out = out.add_(bias[:, None])
+    return out.view(-1, *x.shape[1:])
+
+
+class _STGCNBlock(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, kernel, mask, count, eps, taps, *weights):
+        (res_w, res_b, res_nw, res_nb, g_w, g_b, in_w, in_b, in_slope) = weights[:9]
+        (t_w, t_b, out_w, out_b, out_slope) = weights[9:]
+        stats = []
+        residual, res_saved = x, ()
+        if res_w is not None:
+            normed, *parts, mean, var = _norm_forward(
+                _linear(res_w, x, res_b), mask, count, res_nw, res_nb, eps
+            )
+            residual, res_saved = normed, tuple(parts)
+            stats.append((mean, var))
+        ones = torch.ones_like(x[:1])  # propagates to the kernel's column sums, the bias's
+        propagated = propagate(torch.cat([x, ones]), kernel)
+        graph_w = torch.cat([g_w, g_b[:, None]], dim=1)
+        h1, *in_saved, mean, var = _norm_forward(
+            _linear(graph_w, propagated, None), mask, count, in_w, in_b, eps
+        )
+        stats.insert(0, (mean, var))
+        stacked = stacked_steps(F.prelu(h1, in_slope), taps)
+        h4, *out_saved, mean, var = _norm_forward(
+            _linear(t_w, stacked, t_b), mask, count, out_w, out_b, eps
+        )
+        stats.insert(1, (mean, var))
+        h4 = h4.add_(residual)
+        out = F.prelu(h4, out_slope)
+        ctx.save_for_backward(
+            x,
+            kernel,
+            mask,
+            count,
+            propagated,
+            graph_w,
+            h1,
+            stacked,
+            h4,
+            res_w,
+            t_w,
+            in_slope,
+            out_slope,
+            *in_saved,
+            *out_saved,
+            *res_saved,
+        )
+        ctx.taps, ctx.residual_conv = taps, res_w is not None
+        flat = [tensor for pair in stats for tensor in pair]
+        ctx.mark_non_differentiable(*flat)
+        return (out, *flat)
+
+    @staticmethod
+    @_backward
+    def backward(ctx, grad, *_stat_grads):
+        (
+            x,
+            kernel,
+            mask,
+            count,
+            propagated,
+            graph_w,
+            h1,
+            stacked,
+            h4,
+            res_w,
+            t_w,
+            in_slope,
+            out_slope,
+            *saved,
+        ) = ctx.saved_tensors
+        in_saved, out_saved, res_saved = saved[:3], saved[3:6], saved[6:]
+        grad_h4, grad_out_slope = _prelu_backward(grad, h4, out_slope)
+        grad_h3, grad_out_w, grad_out_b = _norm_backward(grad_h4, *out_saved, mask, count)
+        flat_h3 = grad_h3.reshape(grad_h3.shape[0], -1)
+        grad_t_w = torch.mm(flat_h3, stacked.reshape(stacked.shape[0], -1).T)
+        grad_t_b = flat_h3.sum(dim=1)
+        grad_stacked = torch.mm(t_w.T, flat_h3).view(stacked.shape)
+        grad_h2 = _stacked_steps_backward(grad_stacked, ctx.taps)
+        grad_h1, grad_in_slope = _prelu_backward(grad_h2, h1, in_slope)
+        grad_h0, grad_in_w, grad_in_b = _norm_backward(grad_h1, *in_saved, mask, count)
+        flat_h0 = grad_h0.reshape(grad_h0.shape[0], -1)
+        grad_graph_w = torch.mm(flat_h0, propagated.reshape(propagated.shape[0], -1).T)
+        res_grads = (None, None, None, None)
+        grad_x = None
+        if ctx.residual_conv:
+            grad_r0, grad_res_nw, grad_res_nb = _norm_backward(grad_h4, *res_saved, mask, count)
+            flat_r0 = grad_r0.reshape(grad_r0.shape[0], -1)
+            grad_res_w = torch.mm(flat_r0, x.reshape(x.shape[0], -1).T)
+            res_grads = (grad_res_w, flat_r0.sum(dim=1), grad_res_nw, grad_res_nb)
+        if ctx.needs_input_grad[0]:
+            grad_p = torch.mm(graph_w.T, flat_h0).view(propagated.shape)
+            grad_x = _propagate_backward(grad_p, kernel)[: x.shape[0]]
+            if ctx.residual_conv:
+                grad_x = grad_x.add_(torch.mm(res_w.T, flat_r0).view(x.shape))
+            else:
+                grad_x = grad_x.add_(grad_h4)
+        channels_in = x.shape[0]
+        return (
+            grad_x,
+            None,
+            None,
+            None,
+            None,
+            None,
+            *res_grads,
+            grad_graph_w[:, :channels_in],
+            grad_graph_w[:, channels_in],
+            grad_in_w,
+            grad_in_b,
+            grad_in_slope,
+            grad_t_w,
+            grad_t_b,
+            grad_out_w,
+            grad_out_b,
+            grad_out_slope,
+        )
+
+
+def stgcn_block(x, kernel, mask, count, eps, taps, weights):
+    """One ST-GCNN layer (``dgsm.model.STGCNBlock``) in training mode with scene statistics, as
+    one autograd node: its output and the mean and biased variance [C, 1, 1, S] of each of its
+    scene norms (graph, temporal, then residual if it has one). ``weights``: the residual
+    linear map's weight and bias and its norm's (all None for an identity residual), the graph
+    linear map's, the first norm's, its PReLU slope, the temporal map's, the second norm's and
+    the output PReLU slope, in that order."""
+    return _STGCNBlock.apply(x, kernel, mask, count, eps, taps, *weights)
 
 
 LOG_2PI = math.log(2 * math.pi)
@@ -198,6 +393,7 @@ class _SceneNLL(torch.autograd.Function):
         return losses
 
     @staticmethod
+    @_backward
     def backward(ctx, grad):
         offset, inv_sigma, normed, rho, q, z, distance, above, present = ctx.saved_tensors
         weight = ((grad / ctx.count)[:, None] * present)[:, :, None]

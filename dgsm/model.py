@@ -339,7 +339,7 @@ class SceneNorm(nn.Module):
         held-out NLL was 2.4 % off fp32's (``bench train``'s ``bf16_val_nll_rel_diff``), 0.8 %
         with both in fp32."""
         x = x.float()
-        scene_stats = self.training or self.scene_at_inference
+        scene_stats = self.scene_stats()
         if mask is None:
             return F.batch_norm(
                 x[None],
@@ -359,12 +359,22 @@ class SceneNorm(nn.Module):
         out, mean, var = fused.scene_norm(
             x, mask.mask, mask.count, self.weight, self.bias, self.eps
         )
-        if self.training:
-            weights, unbiased, decay = mask.running_weights(self.momentum)
-            with torch.no_grad():
-                self.running_mean.mul_(decay).addmv_(mean.view(mean.shape[0], -1), weights)
-                self.running_var.mul_(decay).addmv_(var.view(var.shape[0], -1), unbiased)
+        self.advance(mean, var, mask)
         return out
+
+    def scene_stats(self) -> bool:
+        """Whether this pass normalises by each scene's own statistics."""
+        return self.training or self.scene_at_inference
+
+    @torch.no_grad()
+    def advance(self, mean: torch.Tensor, var: torch.Tensor, mask: SceneMask) -> None:
+        """In train mode, advance the running statistics by the scenes' means and biased
+        variances [C, 1, 1, S] as if the scenes had passed one by one."""
+        if not self.training:
+            return
+        weights, unbiased, decay = mask.running_weights(self.momentum)
+        self.running_mean.mul_(decay).addmv_(mean.view(mean.shape[0], -1), weights)
+        self.running_var.mul_(decay).addmv_(var.view(var.shape[0], -1), unbiased)
 
 
 LOG_SIGMA_BOUND = 6.0
@@ -482,15 +492,6 @@ def _channel_linear(x: torch.Tensor, layer: nn.Linear) -> torch.Tensor:
     return out.view(-1, *x.shape[1:])
 
 
-def _propagate(x: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
-    """Graph convolution of the reference, sum_v x[c, t, v] kernel[t, v, w], on [C, T, A, S]:
-    one multiply-add per source agent v (no [C, T, A, A, S] intermediate)."""
-    out = x[:, :, :1] * kernel[None, :, 0]
-    for v in range(1, x.shape[2]):
-        out = out.addcmul_(x[:, :, v : v + 1], kernel[None, :, v])
-    return out
-
-
 class STGCNBlock(nn.Module):
     """One ST-GCNN layer of the reference (graph conv, BN, PReLU, temporal conv, BN, residual).
 
@@ -521,13 +522,15 @@ class STGCNBlock(nn.Module):
         self, x: torch.Tensor, kernel: torch.Tensor, mask: torch.Tensor | None
     ) -> torch.Tensor:
         """Features [C_out, T, A, S] from ``x`` [C_in, T, A, S] and ``kernel`` [T, A, A, S]."""
+        if isinstance(mask, SceneMask) and self.norm_in.scene_stats():
+            return self._fused(x, kernel, mask)
         residual = (
             x
             if self.residual_conv is None
             else self.residual_norm(_channel_linear(x, self.residual_conv), mask)
         )
         ones = torch.ones_like(x[:1])  # propagates to the kernel's column sums, the bias's
-        propagated = _propagate(torch.cat([x, ones]), kernel).flatten(1)
+        propagated = fused.propagate(torch.cat([x, ones]), kernel).flatten(1)
         weight = torch.cat([self.graph_conv.weight, self.graph_conv.bias[:, None]], dim=1)
         h = torch.mm(weight, propagated).view(-1, *x.shape[1:])
         h = self.prelu_in(self.norm_in(h, mask))
@@ -535,10 +538,35 @@ class STGCNBlock(nn.Module):
         return self.prelu_out(self.norm_out(h, mask) + residual)
 
     def _stacked_steps(self, h: torch.Tensor) -> torch.Tensor:
-        half = (self.taps - 1) // 2
-        steps = h.shape[1]
-        padded = F.pad(h, (0, 0, 0, 0, half, half))
-        return torch.cat([padded[:, i : i + steps] for i in range(self.taps)], dim=0)
+        return fused.stacked_steps(h, self.taps)
+
+    def _fused(self, x: torch.Tensor, kernel: torch.Tensor, mask: SceneMask) -> torch.Tensor:
+        """The same block with scene statistics as one hand-fused autograd node."""
+        residual = (None,) * 4
+        norms = [self.norm_in, self.norm_out]
+        if self.residual_conv is not None:
+            conv, norm = self.residual_conv, self.residual_norm
+            residual = (conv.weight, conv.bias, norm.weight, norm.bias)
+            norms.append(norm)
+        weights = (
+            *residual,
+            self.graph_conv.weight,
+            self.graph_conv.bias,
+            self.norm_in.weight,
+            self.norm_in.bias,
+            self.prelu_in.weight,
+            self.temporal_conv.weight,
+            self.temporal_conv.bias,
+            self.norm_out.weight,
+            self.norm_out.bias,
+            self.prelu_out.weight,
+        )
+        out, *stats = fused.stgcn_block(
+            x, kernel, mask.mask, mask.count, self.norm_in.eps, self.taps, weights
+        )
+        for i, norm in enumerate(norms):
+            norm.advance(stats[2 * i], stats[2 * i + 1], mask)
+        return out
 
 
 class SocialSTGCNN(nn.Module):

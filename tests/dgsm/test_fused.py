@@ -150,3 +150,51 @@ def test_scene_nll_values_and_gradients_equal_autograd_of_the_density(distance_w
     _assert_same(got, plain, [params])
     if not distance_weight:  # no distance term unless asked for
         torch.testing.assert_close(fused.scene_nll(params, target, mask, floor), plain)
+
+
+def _plain_block(x, kernel, mask, count, eps, taps, weights):
+    res_w, res_b, res_nw, res_nb, g_w, g_b, in_w, in_b, in_slope = weights[:9]
+    t_w, t_b, out_w, out_b, out_slope = weights[9:]
+
+    def linear(weight, h, bias):
+        return torch.einsum("oi,i...->o...", weight, h) + bias.view(-1, 1, 1, 1)
+
+    def norm(h, weight, bias):
+        return _plain_scene_norm(h, mask, weight, bias, eps)
+
+    residual = x if res_w is None else norm(linear(res_w, x, res_b), res_nw, res_nb)
+    propagated = torch.einsum("ctvs,tvws->ctws", x, kernel)
+    column_sums = kernel.sum(dim=1)[None]
+    h = linear(g_w, propagated, torch.zeros_like(g_b)) + g_b.view(-1, 1, 1, 1) * column_sums
+    h = F.prelu(norm(h, in_w, in_b), in_slope)
+    padded = F.pad(h, (0, 0, 0, 0, 1, 1))
+    stacked = torch.cat([padded[:, i : i + h.shape[1]] for i in range(taps)])
+    h = norm(linear(t_w, stacked, t_b), out_w, out_b) + residual
+    return F.prelu(h, out_slope)
+
+
+@pytest.mark.parametrize("channels_in", [2, 5])
+def test_stgcn_block_values_and_gradients_equal_the_plain_layer(channels_in):
+    # [C, T, A, S] features of 4 scenes, agent slots 3; scene 1 has 2 agents, scene 3 one
+    steps, agents, scenes = 6, 3, 4
+    mask = torch.ones(1, 1, agents, scenes)
+    mask[..., 2:, 1] = 0
+    mask[..., 1:, 3] = 0
+    x = _leaf(channels_in, steps, agents, scenes) * mask
+    x = x.detach().requires_grad_()
+    kernel = torch.rand(steps, agents, agents, scenes, generator=torch.Generator().manual_seed(7))
+    kernel = kernel * mask[0, 0][None, :, None] * mask[0, 0][None, None]
+    count = mask.sum(dim=2, keepdim=True) * steps
+    shapes = [(5, channels_in), (5,), (5,), (5,)] if channels_in != 5 else [None] * 4
+    shapes += [(5, channels_in), (5,), (5,), (5,), (1,), (5, 15), (5,), (5,), (5,), (1,)]
+    weights = [
+        None if shape is None else _leaf(*shape, seed=10 + i) for i, shape in enumerate(shapes)
+    ]
+    for slope in (weights[8], weights[13]):
+        slope.data.abs_()
+    got, *stats = fused.stgcn_block(x, kernel, mask, count, 1e-5, 3, weights)
+    plain = _plain_block(x, kernel, mask, count, 1e-5, 3, weights)
+    present = mask.expand_as(got).bool()
+    inputs = [x] + [w for w in weights if w is not None]
+    _assert_same(got * present, plain * present, inputs)
+    assert len(stats) == (6 if channels_in != 5 else 4)
