@@ -20,9 +20,8 @@ Measured in one run, on torch's current threads:
 - the reference's own loop (``ReferenceStack``): the upstream Social-STGCNN layer stack
   (``Conv2d``, the einsum graph product, ``BatchNorm2d``, ``nn.PReLU``) with the same weights,
   one unpadded scene per forward, no masks, graph kernels precomputed as the reference's data
-  loader does, each scene's loss the mean of the plain-op density (``bivariate_nll``, autograd
-  through it: the reference's bivariate loss), 128 scene losses summed per step, fp32 (the
-  reference has no other);
+  loader does, each scene's loss the reference's own bivariate loss in plain ops
+  (``reference_loss``), 128 scene losses summed per step, fp32 (the reference has no other);
 - the same batched trainers with ``torch.compile`` of the loss (``*_compiled``: inductor fuses
   the elementwise work between the convolutions; the trainers do not compile, as batches of
   other agent counts would each compile again), their losses against the reference's
@@ -60,7 +59,6 @@ from dgsm.data import Scenes
 from dgsm.model import (
     ModelConfig,
     SocialSTGCNN,
-    bivariate_nll,
     future_displacements,
     model_inputs,
 )
@@ -181,6 +179,22 @@ class ReferenceStack(nn.Module):
         for conv, prelu in zip(self.txpcnns[1:], self.prelus[1:], strict=True):
             x = prelu(conv(x)) + x
         return self.output(x).permute(0, 3, 1, 2)
+
+
+def reference_loss(params: torch.Tensor, target: torch.Tensor, floor: float) -> torch.Tensor:
+    """The reference's bivariate loss of one scene, as its code computes it: the density of
+    each step's displacement ``target`` [1, A, Tf, 2] under ``params`` [1, A, Tf, 5] (sigma =
+    exp, rho = tanh) in plain ops, clamped at ``floor``, -log, averaged. Kept here, apart from
+    the model's own loss, so that the baseline does not move when the model's code does."""
+    dx = target[..., 0] - params[..., 0]
+    dy = target[..., 1] - params[..., 1]
+    sx, sy = torch.exp(params[..., 2]), torch.exp(params[..., 3])
+    rho = torch.tanh(params[..., 4])
+    sxsy = sx * sy
+    z = (dx / sx) ** 2 + (dy / sy) ** 2 - 2 * (rho * dx * dy / sxsy)
+    one_minus_rho2 = 1 - rho**2
+    density = torch.exp(-z / (2 * one_minus_rho2)) / (2 * math.pi * sxsy * one_minus_rho2.sqrt())
+    return -torch.log(torch.clamp(density, min=floor)).mean()
 
 
 def _copied_conv(conv: nn.Conv2d) -> nn.Conv2d:
@@ -326,7 +340,7 @@ def _reference_trainer(model: SocialSTGCNN, batches: list[Scenes], floor: float)
         total = torch.zeros((), device=model.device)
         for features, kernel, target in inputs[i % len(inputs)]:
             params = stack(features, kernel)
-            total = total + bivariate_nll(params, target, floor).mean()
+            total = total + reference_loss(params, target, floor)
         loss = total / BATCH_SIZE
         loss.backward()
         optimizer.step()
