@@ -9,8 +9,9 @@ Measured in one run, on torch's current threads:
 - the model's FLOPs per scene of one training step (forward and backward), counted by
   ``torch.utils.flop_counter`` on one batched step: matrix products and convolutions, the
   work a GEMM peak bounds (elementwise work is not counted);
-- the convolution bound of each precision (``conv_seconds_per_step``): the time a step spends
-  in the TXP-CNN's oneDNN convolutions alone, forward and backward, on the step's shapes. It
+- the convolution bound of each precision (``conv_seconds_per_step``, the faster of a
+  measurement before and one after the trainers): the time a step spends in the TXP-CNN's
+  oneDNN convolutions alone, forward and backward, on the step's shapes. It
   caps any step built on these kernels: ``conv_bound_speedup`` is that cap over the
   reference, ``fraction_of_conv_bound`` how close the trainer comes to it;
 - batched training (``SocialSTGCNN.loss`` on 128-scene batches, SGD) in fp32 and in bf16
@@ -374,8 +375,13 @@ def validation_gap(
 def _measure(seconds: float, compiled: bool, device: str) -> dict:
     logging.getLogger("torch._dynamo").setLevel(logging.ERROR)  # graph-break notes, not faults
     load_before = os.getloadavg()[0]
-    peaks_before = {name: gemm_gflops(dtype, device=device) for name, dtype in PRECISIONS.items()}
     bench, config = BenchConfig(), ModelConfig()
+    peaks_before = {name: gemm_gflops(dtype, device=device) for name, dtype in PRECISIONS.items()}
+    convs = SocialSTGCNN(config, seed=bench.seed, device=device)
+    conv_before = {
+        name: conv_seconds_per_step(convs, bench.n_agents, dtype)
+        for name, dtype in PRECISIONS.items()
+    }
     scenes = synthetic_scenes(bench, config).to(device)
     batches = list(scenes.minibatches(BATCH_SIZE, bench.seed, drop_last=True))
     flops = flops_per_scene(SocialSTGCNN(config, seed=bench.seed, device=device), batches[0])
@@ -404,10 +410,9 @@ def _measure(seconds: float, compiled: bool, device: str) -> dict:
             while trainer.seconds < reference.seconds:
                 trainer.run(timed=True)
     peaks_after = {name: gemm_gflops(dtype, device=device) for name, dtype in PRECISIONS.items()}
-    model = SocialSTGCNN(config, seed=bench.seed, device=device)
-    conv_bound = {
-        name: conv_seconds_per_step(model, bench.n_agents, dtype)
-        for name, dtype in PRECISIONS.items()
+    conv_bound = {  # the machine at its best, as for the peaks
+        name: min(before, conv_seconds_per_step(convs, bench.n_agents, dtype))
+        for (name, dtype), before in zip(PRECISIONS.items(), conv_before.values(), strict=True)
     }
     reference_rate = reference.samples_per_s()
     fp32 = trainers["fp32"]
