@@ -10,6 +10,7 @@ composition is the reference each one is tested against (``tests/dgsm/test_fused
 - ``txp_layer``: one TXP-CNN layer, convolution + PReLU (+ residual) (x padded-agent mask),
   one autograd node; the convolution runs as oneDNN's, its three gradients in one call.
 - ``scene_norm``: the per-scene batch norm of ``SceneNorm``, its backward in closed form.
+- ``stgcn_block``: one ST-GCNN layer in training (its maps, norms and PReLUs) as one node.
 - ``scene_nll``: the training loss (the NLL of each future step, averaged per scene), its
   backward in closed form.
 """
