@@ -252,24 +252,9 @@ class _STGCNBlock(torch.autograd.Function):
         stats.insert(1, (mean, var))
         h4 = h4.add_(residual)
         out = F.prelu(h4, out_slope)
-        ctx.save_for_backward(
-            x,
-            kernel,
-            mask,
-            count,
-            propagated,
-            graph_w,
-            h1,
-            stacked,
-            h4,
-            res_w,
-            t_w,
-            in_slope,
-            out_slope,
-            *in_saved,
-            *out_saved,
-            *res_saved,
-        )
+        inputs = (x, kernel, mask, count, res_w, t_w, in_slope, out_slope)
+        activations = (propagated, graph_w, h1, stacked, h4)
+        ctx.save_for_backward(*inputs, *activations, *in_saved, *out_saved, *res_saved)
         ctx.taps, ctx.residual_conv = taps, res_w is not None
         flat = [tensor for pair in stats for tensor in pair]
         ctx.mark_non_differentiable(*flat)
@@ -278,23 +263,10 @@ class _STGCNBlock(torch.autograd.Function):
     @staticmethod
     @_backward
     def backward(ctx, grad, *_stat_grads):
-        (
-            x,
-            kernel,
-            mask,
-            count,
-            propagated,
-            graph_w,
-            h1,
-            stacked,
-            h4,
-            res_w,
-            t_w,
-            in_slope,
-            out_slope,
-            *saved,
-        ) = ctx.saved_tensors
-        in_saved, out_saved, res_saved = saved[:3], saved[3:6], saved[6:]
+        saved = ctx.saved_tensors
+        x, kernel, mask, count, res_w, t_w, in_slope, out_slope = saved[:8]
+        propagated, graph_w, h1, stacked, h4 = saved[8:13]
+        in_saved, out_saved, res_saved = saved[13:16], saved[16:19], saved[19:]
         grad_h4, grad_out_slope = _prelu_backward(grad, h4, out_slope)
         grad_h3, grad_out_w, grad_out_b = _norm_backward(grad_h4, *out_saved, mask, count)
         flat_h3 = grad_h3.reshape(grad_h3.shape[0], -1)
