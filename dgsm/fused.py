@@ -217,12 +217,26 @@ def _stacked_steps_backward(grad: torch.Tensor, taps: int) -> torch.Tensor:
     return padded[:, half : half + steps]
 
 
-def _linear(weight: torch.Tensor, x: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+def channel_linear(
+    weight: torch.Tensor, x: torch.Tensor, bias: torch.Tensor | None
+) -> torch.Tensor:
     """``weight`` [O, I] applied to the channel axis (first) of ``x`` [I, ...], plus ``bias``."""
     out = torch.mm(weight, x.reshape(x.shape[0], -1))
     if bias is not None:
         out = out.add_(bias[:, None])
     return out.view(-1, *x.shape[1:])
+
+
+def graph_product(
+    x: torch.Tensor, kernel: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The reference's 1x1 convolution then graph product, as the graph product then the
+    linear map (the same function; fewer channels to propagate): [C_out, T, A, S], with the
+    propagated features and a ones channel (it propagates to the kernel's column sums, which
+    carry the bias) [C_in + 1, T, A, S] and the weight with the bias as a last column."""
+    propagated = propagate(torch.cat([x, torch.ones_like(x[:1])]), kernel)
+    weight = torch.cat([weight, bias[:, None]], dim=1)
+    return channel_linear(weight, propagated, None), propagated, weight
 
 
 class _STGCNBlock(torch.autograd.Function):
@@ -234,20 +248,16 @@ class _STGCNBlock(torch.autograd.Function):
         residual, res_saved = x, ()
         if res_w is not None:
             normed, *parts, mean, var = _norm_forward(
-                _linear(res_w, x, res_b), mask, count, res_nw, res_nb, eps
+                channel_linear(res_w, x, res_b), mask, count, res_nw, res_nb, eps
             )
             residual, res_saved = normed, tuple(parts)
             stats.append((mean, var))
-        ones = torch.ones_like(x[:1])  # propagates to the kernel's column sums, the bias's
-        propagated = propagate(torch.cat([x, ones]), kernel)
-        graph_w = torch.cat([g_w, g_b[:, None]], dim=1)
-        h1, *in_saved, mean, var = _norm_forward(
-            _linear(graph_w, propagated, None), mask, count, in_w, in_b, eps
-        )
+        h0, propagated, graph_w = graph_product(x, kernel, g_w, g_b)
+        h1, *in_saved, mean, var = _norm_forward(h0, mask, count, in_w, in_b, eps)
         stats.insert(0, (mean, var))
         stacked = stacked_steps(F.prelu(h1, in_slope), taps)
         h4, *out_saved, mean, var = _norm_forward(
-            _linear(t_w, stacked, t_b), mask, count, out_w, out_b, eps
+            channel_linear(t_w, stacked, t_b), mask, count, out_w, out_b, eps
         )
         stats.insert(1, (mean, var))
         h4 = h4.add_(residual)

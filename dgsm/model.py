@@ -332,9 +332,9 @@ class SceneNorm(nn.Module):
         self.register_buffer("running_mean", torch.zeros(channels))
         self.register_buffer("running_var", torch.ones(channels))
 
-    def forward(self, x: torch.Tensor, mask: SceneMask | torch.Tensor | None) -> torch.Tensor:
-        """Normalised ``x`` [C, T, A, S]; ``mask`` a ``SceneMask`` (or its [1, 1, A, S] float
-        tensor), or None for one scene. Computed in fp32 whatever ``x`` is: with its statistics
+    def forward(self, x: torch.Tensor, mask: SceneMask | None) -> torch.Tensor:
+        """Normalised ``x`` [C, T, A, S]; ``mask`` the batch's ``SceneMask``, or None for one
+        scene. Computed in fp32 whatever ``x`` is: with its statistics
         in bf16 (and the output layer, which ``forward`` keeps in fp32 too) bf16 training's
         held-out NLL was 2.4 % off fp32's (``bench train``'s ``bf16_val_nll_rel_diff``), 0.8 %
         with both in fp32."""
@@ -354,8 +354,6 @@ class SceneNorm(nn.Module):
         if not scene_stats:
             scale = (self.running_var + self.eps).rsqrt() * self.weight
             return (x - _broadcast(self.running_mean)) * _broadcast(scale) + _broadcast(self.bias)
-        if isinstance(mask, torch.Tensor):
-            mask = SceneMask(mask, x.shape[1])
         out, mean, var = fused.scene_norm(
             x, mask.mask, mask.count, self.weight, self.bias, self.eps
         )
@@ -486,12 +484,6 @@ class ResidualHead(nn.Module):
         return features.flatten(2)
 
 
-def _channel_linear(x: torch.Tensor, layer: nn.Linear) -> torch.Tensor:
-    """``layer`` applied to the channel axis (first) of ``x`` [C, ...]."""
-    out = torch.mm(layer.weight, x.reshape(x.shape[0], -1)).add_(layer.bias[:, None])
-    return out.view(-1, *x.shape[1:])
-
-
 class STGCNBlock(nn.Module):
     """One ST-GCNN layer of the reference (graph conv, BN, PReLU, temporal conv, BN, residual).
 
@@ -519,7 +511,7 @@ class STGCNBlock(nn.Module):
         self.prelu_out = PReLU(init=config.prelu_init)
 
     def forward(
-        self, x: torch.Tensor, kernel: torch.Tensor, mask: torch.Tensor | None
+        self, x: torch.Tensor, kernel: torch.Tensor, mask: SceneMask | None
     ) -> torch.Tensor:
         """Features [C_out, T, A, S] from ``x`` [C_in, T, A, S] and ``kernel`` [T, A, A, S]."""
         if isinstance(mask, SceneMask) and self.norm_in.scene_stats():
@@ -527,18 +519,16 @@ class STGCNBlock(nn.Module):
         residual = (
             x
             if self.residual_conv is None
-            else self.residual_norm(_channel_linear(x, self.residual_conv), mask)
+            else self.residual_norm(
+                fused.channel_linear(self.residual_conv.weight, x, self.residual_conv.bias), mask
+            )
         )
-        ones = torch.ones_like(x[:1])  # propagates to the kernel's column sums, the bias's
-        propagated = fused.propagate(torch.cat([x, ones]), kernel).flatten(1)
-        weight = torch.cat([self.graph_conv.weight, self.graph_conv.bias[:, None]], dim=1)
-        h = torch.mm(weight, propagated).view(-1, *x.shape[1:])
+        h = fused.graph_product(x, kernel, self.graph_conv.weight, self.graph_conv.bias)[0]
         h = self.prelu_in(self.norm_in(h, mask))
-        h = _channel_linear(self._stacked_steps(h), self.temporal_conv)
+        h = fused.channel_linear(
+            self.temporal_conv.weight, fused.stacked_steps(h, self.taps), self.temporal_conv.bias
+        )
         return self.prelu_out(self.norm_out(h, mask) + residual)
-
-    def _stacked_steps(self, h: torch.Tensor) -> torch.Tensor:
-        return fused.stacked_steps(h, self.taps)
 
     def _fused(self, x: torch.Tensor, kernel: torch.Tensor, mask: SceneMask) -> torch.Tensor:
         """The same block with scene statistics as one hand-fused autograd node."""

@@ -11,6 +11,7 @@ from dgsm.data import Scenes
 from dgsm.model import (
     ModelConfig,
     PReLU,
+    SceneMask,
     SceneNorm,
     SocialSTGCNN,
     bivariate_nll,
@@ -404,6 +405,7 @@ def test_scene_norm_running_statistics_advance_as_scenes_one_by_one():
     norm = SceneNorm(1, momentum=0.5, eps=1e-5).train()
     x = torch.tensor([[[[1.0, 2.0], [3.0, 99.0]], [[5.0, 4.0], [7.0, 99.0]]]])  # [C, T, A, S]
     mask = torch.tensor([[1.0, 1.0], [1.0, 0.0]])[None, None]
+    mask = SceneMask(mask, x.shape[1])
     out = norm(x, mask)
     torch.testing.assert_close(norm.running_mean, torch.tensor([2.5]))
     torch.testing.assert_close(norm.running_var, torch.tensor([0.5 * (0.5 + 10 / 3) + 1.0]))
