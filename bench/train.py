@@ -52,6 +52,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
@@ -258,24 +259,18 @@ def conv_seconds_per_step(
         for conv, x in zip(convs, maps, strict=True)
     ]
 
-    def step() -> None:
-        for conv, x, grad in zip(convs, maps, grads, strict=True):
-            w = conv.weight.detach().to(x.dtype)
-            padding = list(conv.padding)
-            torch.nn.functional.conv2d(x, w, conv.bias.detach().to(x.dtype), padding=padding)
-            torch.ops.aten.convolution_backward(
-                grad,
-                x,
-                w,
-                [w.shape[0]],
-                [1, 1],
-                padding,
-                [1, 1],
-                False,
-                [0, 0],
-                1,
-                [True, True, True],
-            )
+    weights = [
+        (conv.weight.detach().to(x.dtype).requires_grad_(), conv.bias.detach().to(x.dtype))
+        for conv, x in zip(convs, maps, strict=True)
+    ]
+    for x, (_, bias) in zip(maps, weights, strict=True):
+        x.requires_grad_()
+        bias.requires_grad_()
+
+    def step() -> None:  # autograd: one convolution_backward each, all three gradients
+        for conv, x, (weight, bias), grad in zip(convs, maps, weights, grads, strict=True):
+            x.grad = weight.grad = bias.grad = None  # written, not accumulated, as a step's
+            F.conv2d(x, weight, bias, padding=conv.padding).backward(grad)
 
     step()
     best = math.inf
@@ -411,8 +406,8 @@ def _measure(seconds: float, compiled: bool, device: str) -> dict:
                 trainer.run(timed=True)
     peaks_after = {name: gemm_gflops(dtype, device=device) for name, dtype in PRECISIONS.items()}
     conv_bound = {  # the machine at its best, as for the peaks
-        name: min(before, conv_seconds_per_step(convs, bench.n_agents, dtype))
-        for (name, dtype), before in zip(PRECISIONS.items(), conv_before.values(), strict=True)
+        name: min(conv_before[name], conv_seconds_per_step(convs, bench.n_agents, dtype))
+        for name, dtype in PRECISIONS.items()
     }
     reference_rate = reference.samples_per_s()
     fp32 = trainers["fp32"]
