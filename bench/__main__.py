@@ -1,4 +1,5 @@
-"""``python -m bench NAME [--json]``: run one benchmark and print its figures."""
+"""``python -m bench NAME [--json]``: run one benchmark and print its figures; bad input and
+faults end it with the commands' one-line errors, a stop signal as it ends a command."""
 
 from __future__ import annotations
 
@@ -9,7 +10,8 @@ import os
 import sys
 from collections.abc import Sequence
 
-from simloop.errors import SimloopError
+from simloop.cli import reported
+from simloop.interrupts import report_stop, stop_on_signals
 
 BENCHES = {
     "generate": "bench.generate",
@@ -51,11 +53,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         if hasattr(module, "add_arguments"):
             module.add_arguments(parser)
     args = parser.parse_args(argv)
+    stop_on_signals()
     try:
-        figures = module.run(args)
-    except SimloopError as exc:
-        print(f"bench {args.name}: error: {exc}", file=sys.stderr)
-        return 2
+        return reported(lambda: _show(module, args, module.run(args)), None, f"bench {args.name}")
+    except KeyboardInterrupt:
+        return report_stop()
+
+
+def _show(module, args: argparse.Namespace, figures: dict) -> int:
+    """Print a benchmark's figures as ``--json`` and its ``render`` say."""
     if args.json:
         print(json.dumps(figures, indent=2))
     elif hasattr(module, "render"):

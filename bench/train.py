@@ -4,8 +4,8 @@ Run: ``python -m bench train [--seconds 20] [--json]``.
 
 Measured in one run, on torch's current threads:
 
-- the GEMM peak of each precision (``bench.machine.gemm_gflops``: 2048-square products, fp32
-  and bf16), before and after the trainers;
+- the GEMM peak of each precision (``bench.machine.gemm_gflops``: 2048-square products, smaller
+  where a precision has no units of its own, fp32 and bf16), before and after the trainers;
 - the model's FLOPs per scene of one training step (forward and backward), counted by
   ``torch.utils.flop_counter`` on one batched step: matrix products and convolutions, the
   work a GEMM peak bounds (elementwise work is not counted);
@@ -27,6 +27,11 @@ Measured in one run, on torch's current threads:
   the elementwise work between the convolutions; the trainers do not compile, as batches of
   other agent counts would each compile again), their losses against the reference's
   (``compiled_loss_max_abs_diff``) and the warm-up time, compilation included;
+- ``native`` per trainer: whether the device multiplies its precision in hardware
+  (``dgsm.precision.native_bf16``). Where it does not (bf16 on a CPU without AVX-512: about
+  1 GFLOP/s, emulated), the GEMM peak and the convolution bound of that precision are the
+  emulation's, which a step that does part of its work in fp32 beats (3.8x the "peak" on a
+  2-core AVX2 EPYC): they bound only native precisions;
 - the accuracy guard ``bf16_val_nll_rel_diff``: the held-out NLL of bf16 training against
   fp32's after the same 40 steps, NLL_bf16 / NLL_fp32 - 1 for each of ``VALIDATION_SEEDS``
   (data and weights; ``bf16_val_nll_rel_diffs``) and the magnitude of their mean (target:
@@ -64,7 +69,7 @@ from dgsm.model import (
     future_displacements,
     model_inputs,
 )
-from dgsm.precision import autocast
+from dgsm.precision import autocast, native_bf16
 from simloop.errors import SimloopError
 
 BATCH_SIZE = 128
@@ -425,6 +430,7 @@ def _measure(seconds: float, compiled: bool, device: str) -> dict:
         precision = name.removesuffix("_compiled")
         peak = max(peaks_before[precision], peaks_after[precision])  # the machine at its best
         figures[name] = {
+            "native": precision == "fp32" or native_bf16(device),
             "samples_per_s": round(rate, 1),
             "speedup_vs_reference": round(rate / reference_rate, 2),
             "achieved_gflops": round(achieved, 1),

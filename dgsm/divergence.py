@@ -293,7 +293,10 @@ def _laplacian_eigenvectors(
     distance = torch.where(pair, distance, config.missing_distance)
     adjacency = torch.exp(-distance)
     laplacian = torch.diag_embed(adjacency.sum(-1)) - adjacency
-    _, vectors = torch.linalg.eigh(laplacian)
+    # numpy's eigh copies each matrix into one work buffer before LAPACK sees it: MKL's, behind
+    # torch.linalg.eigh, takes other code paths for other memory alignments, so a matrix's
+    # eigenvectors there would depend on its place in the batch (on the chunk size).
+    vectors = torch.from_numpy(np.linalg.eigh(laplacian.cpu().numpy())[1])
     top = vectors[:, :, -config.n_eigenvectors :].flip(-1).transpose(1, 2)
     magnitude = top.abs()
     is_largest = magnitude >= magnitude.amax(-1, keepdim=True) - 1e-9

@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from scenarios.cache import write_atomic
-from scenarios.errors import ScenarioError
+from scenarios.errors import ScenarioError, shown
 
 FORMAT_VERSION = 1
 SPLITS = ("train", "val", "test")
@@ -352,7 +352,7 @@ class SampleSet:
         try:
             data = path.read_bytes()
         except OSError as exc:
-            raise ScenarioError(f"{path}: cannot read ({exc.strerror})") from None
+            raise ScenarioError(f"{shown(path)}: cannot read ({exc.strerror})") from None
         return cls.from_bytes(data, str(path))
 
 

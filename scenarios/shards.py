@@ -30,8 +30,12 @@ SHARDS_FORMAT = 1
 
 
 def is_shard_folder(path: Path) -> bool:
-    """``path`` is a folder with a shard manifest."""
-    return (Path(path) / MANIFEST).is_file()
+    """``path`` is a folder with a shard manifest (a text no path can have, such as a stream of
+    specs longer than a file name may be, names none)."""
+    try:
+        return (Path(path) / MANIFEST).is_file()
+    except OSError:
+        return False
 
 
 def shard_file(index: int, spec: Spec) -> str:

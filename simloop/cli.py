@@ -26,7 +26,7 @@ import math
 import os
 import sys
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import torch
@@ -62,7 +62,7 @@ from scenarios.sumo.source import SumoConfig
 from scenarios.windows import WindowConfig
 from simloop import demo as demo_spec
 from simloop import package_version, report
-from simloop.errors import INTERRUPTED, SimloopError, os_error_line, shown
+from simloop.errors import SimloopError, os_error_line, shown
 from simloop.executor import (
     RAY_EXTRA,
     ExecutorConfig,
@@ -70,6 +70,7 @@ from simloop.executor import (
     run_jobs,
     sample_set_builder,
 )
+from simloop.interrupts import report_stop
 from simloop.learn import (
     compare_sweep,
     divergence_between,
@@ -1139,8 +1140,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
                 args.which, sweep, args.out, executor, log, _task_bar(args, "runs")
             )
         except KeyboardInterrupt:
-            print(INTERRUPTED, file=sys.stderr)
-            return 130
+            return report_stop()
     print(f"wrote {path}")
     return 0
 
@@ -1199,8 +1199,7 @@ def _online_run(args: argparse.Namespace, stream_text: str) -> int:
             print(f"serving {sink.viewer_url} until Ctrl-C", flush=True)
             sink.serve_until_interrupted()
     if metrics["interrupted"]:
-        print(INTERRUPTED, file=sys.stderr)
-        return 130
+        return report_stop()
     return 0
 
 
@@ -1264,8 +1263,7 @@ def cmd_stress(args: argparse.Namespace) -> int:
                 _task_bar(args, "runs"),
             )
         except KeyboardInterrupt:
-            print(INTERRUPTED, file=sys.stderr)
-            return 130
+            return report_stop()
     print(f"wrote {path} and {args.out / 'stress.json'}")
     return 0
 
@@ -1342,8 +1340,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
     except KeyboardInterrupt:
-        print(INTERRUPTED, file=sys.stderr)
-        return 130
+        return report_stop()
 
 
 def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
@@ -1377,19 +1374,28 @@ def _dispatch(argv: Sequence[str] | None) -> int:
         "demo": cmd_demo,
         "stress": cmd_stress,
     }
+    return reported(lambda: handlers[args.command](args), getattr(args, "out", None))
+
+
+def reported(work: Callable[[], int], out: Path | None = None, program: str = "simloop") -> int:
+    """``work()``'s exit status, or that of the error that ended it, with its one line on
+    stderr (``PROGRAM: error: ...``): 1 for a simulator that keeps failing, 2 for bad input and
+    for a file-system fault (named as the output ``out``, the cache or a file). A broken pipe
+    and a stop signal are left to the caller. The commands and the benchmarks (``python -m
+    bench``) report alike."""
     try:
-        return handlers[args.command](args)
+        return work()
     except SimulatorError as exc:  # not bad input: the simulator itself keeps failing
-        print(f"simloop: error: {exc}", file=sys.stderr)
+        print(f"{program}: error: {exc}", file=sys.stderr)
         return 1
     except (ScenarioError, DgsmError, SimloopError, CliError) as exc:
-        print(f"simloop: error: {exc}", file=sys.stderr)
+        print(f"{program}: error: {exc}", file=sys.stderr)
         return 2
     except BrokenPipeError:
         raise
     except OSError as exc:
-        out = getattr(args, "out", None)
-        print(os_error_line(exc, {"output": out, "cache": cache_folder()}), file=sys.stderr)
+        roles = {"output": out, "cache": cache_folder()}
+        print(os_error_line(exc, roles, program), file=sys.stderr)
         return 2
 
 

@@ -18,18 +18,18 @@ class SimloopError(Exception):
     """Bad input to simloop; the message is one line naming what and where."""
 
 
-def os_error_line(exc: OSError, roles: dict[str, Path | None]) -> str:
-    """One line for an OSError that ended a command: what the path is (the first of ``roles``,
-    e.g. {"output": --out, "cache": the cache folder}, that holds it; "file" otherwise), which
-    path and why."""
+def os_error_line(exc: OSError, roles: dict[str, Path | None], program: str = "simloop") -> str:
+    """One line for an OSError that ended ``program``: what the path is (the first of
+    ``roles``, e.g. {"output": --out, "cache": the cache folder}, that holds it; "file"
+    otherwise), which path and why."""
     path = exc.filename
     reason = os_reason(exc)
     if path is None:
-        return f"simloop: error: {reason}"
+        return f"{program}: error: {reason}"
     role = next(
         (name for name, root in roles.items() if root is not None and _within(path, root)), "file"
     )
-    return f"simloop: error: {role} {shown(os.fsdecode(path))}: {reason}"
+    return f"{program}: error: {role} {shown(os.fsdecode(path))}: {reason}"
 
 
 def _within(path: str | bytes | int, root: Path) -> bool:

@@ -24,7 +24,6 @@ import atexit
 import contextlib
 import multiprocessing
 import os
-import signal
 import warnings
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
@@ -39,6 +38,7 @@ from scenarios.spec import SOURCES
 from scenarios.stream import BuildMany, SampleJob, sample_set_bytes
 from scenarios.sumo.stream import caller_hidden
 from simloop.errors import SimloopError
+from simloop.interrupts import ignore_stop_signals
 from simloop.progress import ProgressBar
 
 Log = Callable[[str], None]
@@ -50,6 +50,8 @@ local workers and on Ray; a sweep fills the cores with jobs instead."""
 RAY_EXTRA = "pip install -e '.[ray]'"
 JOB_MODULES = ("scenarios.stream", "simloop.sweep", "simloop.stress", "simloop.learn")
 """Where the commands' job functions live: sample sets, stress runs, experiment runs."""
+WORKER_SIGNALS = "simloop.forkserver_signals"
+"""The forkserver's first import: its workers start with the stop signals ignored."""
 """How to install the optional Ray dependency, named by the error of ``--ray`` without it."""
 
 
@@ -154,16 +156,18 @@ def _modules(fn: Callable[..., Any], jobs: Sequence[tuple]) -> list[str]:
     first call of a process decides what its workers' server holds), ``fn``'s, those of
     functions in the jobs' arguments (a user's sweep) and the scenario sources'."""
     functions = [fn, *(arg for job in jobs[:1] for arg in job if callable(arg))]
-    names = [__name__, *JOB_MODULES, *(getattr(f, "__module__", None) for f in functions)]
+    names = [WORKER_SIGNALS, __name__, *JOB_MODULES]
+    names += [getattr(f, "__module__", None) for f in functions]
     names += SOURCES.values()
     return list(dict.fromkeys(n for n in names if n and n != "__main__"))
 
 
 def _worker_main(conn: Connection) -> None:
     """A local worker process: run the jobs the driver sends, one at a time, and send each
-    outcome back, until the driver sends None or goes away. Ctrl-C at a terminal reaches the
-    whole process group; the driver alone answers it, by cancelling the jobs."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    outcome back, until the driver sends None or goes away. Ctrl-C at a terminal (and SIGTERM
+    or SIGHUP sent to the process group) reaches every process; the driver alone answers it, by
+    cancelling the jobs."""
+    ignore_stop_signals()
     while True:
         try:
             message = conn.recv()
@@ -171,7 +175,11 @@ def _worker_main(conn: Connection) -> None:
             return
         if message is None:
             return
-        conn.send(_outcome(*message))
+        outcome = _outcome(*message)
+        try:
+            conn.send(outcome)
+        except OSError:  # the driver went away (it was stopped): nobody waits for the outcome
+            return
 
 
 class _Processes:
@@ -206,23 +214,27 @@ class _Processes:
         return list(wait(handles))
 
     def outcome(self, handle: Connection) -> tuple[str, Any, list] | str:
-        """The job's outcome, or why its worker process died."""
-        process = self.running.pop(handle)
+        """The job's outcome, or why its worker process died. The worker counts as running
+        until its outcome is in: a stop signal during the receive leaves it to ``cancel``."""
+        process = self.running[handle]
         try:
             outcome = handle.recv()
         except (EOFError, OSError):
+            del self.running[handle]
             handle.close()
             process.join()
             return f"its process died (exit code {process.exitcode})"
+        del self.running[handle]
         self.idle.append((handle, process))
         return outcome
 
-    def cancel(self, handles: list[Connection]) -> None:
-        for handle in handles:
-            process = self.running.pop(handle)
+    def cancel(self) -> None:
+        """Kill the workers of the jobs still running (with their own processes)."""
+        for handle, process in self.running.items():
             _kill_tree(process.pid)
             process.join()
             handle.close()
+        self.running.clear()
 
     def close(self) -> None:
         """Let the idle workers go."""
@@ -287,9 +299,12 @@ class _RayTasks:
         self.ray = connect_ray(cfg)
         self.capacity = max(1, int(self.ray.cluster_resources().get("CPU", 1)))
         self.task = self.ray.remote(num_cpus=1, max_retries=0)(_outcome)
+        self.running: set = set()
 
     def start(self, fn: Callable[..., Any], job: tuple):
-        return self.task.remote(fn, job)
+        handle = self.task.remote(fn, job)
+        self.running.add(handle)
+        return handle
 
     def finished(self, handles: list) -> list:
         ready, _ = self.ray.wait(handles, num_returns=1)
@@ -297,15 +312,19 @@ class _RayTasks:
 
     def outcome(self, handle) -> tuple[str, Any, list] | str:
         try:
-            return self.ray.get(handle)
+            outcome = self.ray.get(handle)
         except self.ray.exceptions.RayTaskError as exc:  # the task could not even start
             raise SimloopError(f"a Ray task failed before its job ran: {exc}") from None
         except self.ray.exceptions.RayError as exc:
-            return f"its Ray worker died ({type(exc).__name__})"
+            outcome = f"its Ray worker died ({type(exc).__name__})"
+        self.running.discard(handle)
+        return outcome
 
-    def cancel(self, handles: list) -> None:
-        for handle in handles:
+    def cancel(self) -> None:
+        """Cancel the tasks still running (their workers are killed)."""
+        for handle in self.running:
             self.ray.cancel(handle, force=True)
+        self.running.clear()
 
     def close(self) -> None:
         """Nothing to let go: Ray keeps its workers."""
@@ -347,7 +366,7 @@ class _Scheduler:
                         self.failed.append(f"{self.names[index]} ({failure})")
                 self._show()
         finally:
-            self.backend.cancel(list(self.running))
+            self.backend.cancel()
             self.backend.close()
             self.running.clear()
             if self.progress:

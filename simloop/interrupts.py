@@ -1,4 +1,12 @@
-"""Ctrl-C held off while something must finish: the command's imports, a run's results.
+"""Stop signals: Ctrl-C (SIGINT), SIGTERM and SIGHUP end a command the same way, and are held
+off while something must finish (the command's imports, a run's results).
+
+SIGTERM is what ``timeout``, systemd, ``docker stop``, Slurm, Kubernetes and Ray send, SIGHUP
+what a closed terminal or ssh session sends. Once ``stop_on_signals`` is installed each raises
+``Stopped``, a KeyboardInterrupt, wherever Ctrl-C raises one, so every path that survives Ctrl-C
+(results written, the recording finalised, the run folder whole, worker processes and Ray tasks
+cancelled) survives them too. The command then ends with ``stop_line()`` on stderr and
+``stop_status()``: 128 + the signal's number (130, 143, 129), as a shell reports it.
 
 Light on purpose (stdlib only), like ``simloop.errors``: the entry point uses it before
 anything else is imported.
@@ -13,30 +21,105 @@ from collections.abc import Iterator
 
 from simloop.errors import INTERRUPTED
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+"""The signals that stop a command as Ctrl-C does."""
+_received: list[int] = []
+"""The stop signals this process has received, in order."""
+
+
+class Stopped(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised where Ctrl-C raises KeyboardInterrupt."""
+
+
+def _stop(signum: int, frame: object) -> None:
+    _received.append(signum)
+    raise Stopped(signal.Signals(signum).name)
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    _received.append(signum)
+    raise KeyboardInterrupt
+
+
+_HANDLERS = {signal.SIGINT: _interrupt, signal.SIGTERM: _stop, signal.SIGHUP: _stop}
+_LIVE = {signal.SIGINT: (signal.default_int_handler, _interrupt)} | {
+    signum: (_stop,) for signum in (signal.SIGTERM, signal.SIGHUP)
+}
+"""Per signal, the handlers under which it stops the command (so ``held_interrupts`` holds it)."""
+
+
+def stop_on_signals() -> None:
+    """Make SIGINT, SIGTERM and SIGHUP stop the command (module docstring). A signal whose
+    disposition is not the default one is left alone: SIGINT ignored by a background job,
+    SIGHUP ignored under ``nohup``."""
+    for signum, handler in _HANDLERS.items():
+        current = signal.getsignal(signum)
+        if current in (signal.SIG_DFL, signal.default_int_handler):
+            signal.signal(signum, handler)
+
+
+def stop_signal() -> int:
+    """The first stop signal this process received (SIGINT when none was recorded)."""
+    return _received[0] if _received else signal.SIGINT
+
+
+def stop_line(signum: int | None = None) -> str:
+    """The one stderr line of a command that stop signal ``signum`` (default: the first one
+    received) ended."""
+    signum = stop_signal() if signum is None else signum
+    if signum == signal.SIGINT:
+        return INTERRUPTED
+    return f"{INTERRUPTED} by {signal.Signals(signum).name}"
+
+
+def stop_status() -> int:
+    """The exit status of a command that a stop signal ended: 128 + its number."""
+    return 128 + stop_signal()
+
+
+def report_stop() -> int:
+    """Print ``stop_line()`` on stderr (a terminal already gone, as after SIGHUP, is no error)
+    and return ``stop_status()``."""
+    with contextlib.suppress(OSError):
+        print(stop_line(), file=sys.stderr, flush=True)
+    return stop_status()
+
+
+def ignore_stop_signals() -> None:
+    """In a worker process: the stop signals that reach the whole process group (Ctrl-C at a
+    terminal, ``docker stop``, systemd) are left to the driver, which cancels its jobs."""
+    for signum in STOP_SIGNALS:
+        signal.signal(signum, signal.SIG_IGN)
+
 
 @contextlib.contextmanager
 def held_interrupts(second_exits: bool = False) -> Iterator[list[int]]:
-    """Hold SIGINT for the block: each press is recorded in the yielded list instead of raising
-    KeyboardInterrupt inside the block, and the caller decides what to do once it is done. With
-    ``second_exits`` a second press ends the process at once (the one line INTERRUPTED, status
-    130). Outside the main thread, or where SIGINT is not Python's default (ignored by a
-    background job, or a handler of the caller's), nothing changes."""
+    """Hold the stop signals for the block: each one is recorded in the yielded list instead of
+    raising KeyboardInterrupt inside the block, and the caller decides what to do once it is
+    done. With ``second_exits`` a second signal ends the process at once (``stop_line()``,
+    ``stop_status()``). Outside the main thread, or for a signal whose handler is not one that
+    stops the command (ignored by a background job, or a handler of the caller's), nothing
+    changes."""
     pressed: list[int] = []
-    held = (
-        threading.current_thread() is threading.main_thread()
-        and signal.getsignal(signal.SIGINT) is signal.default_int_handler
-    )
+    main = threading.current_thread() is threading.main_thread()
+    held = {
+        signum: previous
+        for signum in STOP_SIGNALS
+        if main and (previous := signal.getsignal(signum)) in _LIVE[signum]
+    }
 
     def hold(signum: int, frame: object) -> None:
+        _received.append(signum)
         if pressed and second_exits:
-            os.write(sys.stderr.fileno(), f"{INTERRUPTED}\n".encode())
-            os._exit(130)
+            with contextlib.suppress(OSError):
+                os.write(sys.stderr.fileno(), f"{stop_line()}\n".encode())
+            os._exit(stop_status())
         pressed.append(signum)
 
-    if held:
-        signal.signal(signal.SIGINT, hold)
+    for signum in held:
+        signal.signal(signum, hold)
     try:
         yield pressed
     finally:
-        if held:
-            signal.signal(signal.SIGINT, signal.default_int_handler)
+        for signum, previous in held.items():
+            signal.signal(signum, previous)

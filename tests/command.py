@@ -8,6 +8,8 @@ from pathlib import Path
 
 import psutil
 
+from simloop.interrupts import STOP_SIGNALS
+
 
 def simloop_command() -> list[str]:
     """The installed ``simloop`` script beside this interpreter, else ``python -m``."""
@@ -34,15 +36,17 @@ def run_simloop(args: list[str], cache: Path, timeout: float = 600) -> subproces
 
 def start_simloop(args: list[str], cache: Path, **popen: object) -> subprocess.Popen:
     """``simloop ARGS`` started, not awaited (stdout and stderr as ``popen`` says, default
-    discarded and captured), with SIGINT at its default as at a terminal: a background job
-    (CI) ignores SIGINT, and its children inherit that."""
+    discarded and captured), with the stop signals at their defaults as at a terminal: a
+    background job (CI) ignores SIGINT, one under ``nohup`` SIGHUP, and children inherit that."""
     options = {"stdout": subprocess.DEVNULL, "stderr": subprocess.PIPE, "text": True} | popen
     return subprocess.Popen(
-        [*simloop_command(), *args],
-        env=command_env(cache),
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
-        **options,
+        [*simloop_command(), *args], env=command_env(cache), preexec_fn=_default_signals, **options
     )
+
+
+def _default_signals() -> None:
+    for signum in STOP_SIGNALS:
+        signal.signal(signum, signal.SIG_DFL)
 
 
 def sumo_workers(pid: int) -> list[psutil.Process]:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import signal
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any
@@ -204,7 +205,12 @@ def vehicle_columns(
 
 
 def serve(conn: Connection, request: RunRequest) -> None:
-    """Worker entry: run one SUMO simulation, answering chunk requests until the pipe closes."""
+    """Worker entry: run one SUMO simulation, answering chunk requests until the pipe closes.
+    Ctrl-C and SIGHUP, which reach the whole process group, are the parent's to answer; SIGTERM
+    ends the worker (the parent stops it so), even where the parent ignores it (a job worker)."""
+    for signum in (signal.SIGINT, signal.SIGHUP):
+        signal.signal(signum, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
         libsumo = import_libsumo()
     except ImportError as error:

@@ -1,6 +1,7 @@
 """Faults a user meets on inputs, outputs and the cache, and Ctrl-C at any moment, through the
 real command: each gives one line on stderr naming what, which path and why, exit status 2
-(130 for Ctrl-C), no traceback, and nothing half-written.
+(128 + the signal's number for Ctrl-C, SIGTERM and SIGHUP), no traceback, and nothing
+half-written.
 
 A full or read-only disk is a small tmpfs mounted for the test: that needs root (chmod does not
 stop root); elsewhere those cases are skipped with the reason."""
@@ -16,6 +17,7 @@ from pathlib import Path
 import pytest
 
 from simloop.errors import INTERRUPTED, SHOWN_CHARACTERS, shown
+from simloop.interrupts import stop_line
 from tests.command import run_simloop, start_simloop
 
 GENERATE = ["generate", "highway:merge", "--samples", "20", "--no-cache", "--quiet"]
@@ -89,20 +91,30 @@ def test_a_stream_file_that_is_a_folder_or_not_text_is_named(tmp_path):
     )
 
 
-@pytest.mark.parametrize("delay", [0.3, 8.0])
-def test_ctrl_c_during_start_up_or_work_exits_130_with_one_line(tmp_path, delay):
-    """0.3 s is inside ``import torch``; 8 s is inside the simulation."""
+@pytest.mark.parametrize(
+    "signum, delay",
+    [(signal.SIGINT, 0.3), (signal.SIGINT, 8.0), (signal.SIGTERM, 8.0), (signal.SIGHUP, 0.3)],
+)
+def test_a_stop_signal_during_start_up_or_work_exits_with_one_line(tmp_path, signum, delay):
+    """Ctrl-C, SIGTERM and SIGHUP: 0.3 s is inside ``import torch``; 8 s is inside the
+    simulation. The status is 128 + the signal's number and the line names the signal."""
     args = ["generate", "highway:merge", "--samples", "100000", "--no-cache", "--quiet"]
     process = start_simloop([*args, "--out", str(tmp_path / "w.npz")], tmp_path / "cache")
     try:
         time.sleep(delay)
-        process.send_signal(signal.SIGINT)
+        process.send_signal(signum)
         _, stderr = process.communicate(timeout=120)
     finally:
         process.kill()
-    assert process.returncode == 130, stderr
-    assert stderr.splitlines() == [INTERRUPTED]
+    assert process.returncode == 128 + signum, stderr
+    assert stderr.splitlines() == [stop_line(signum)]
     assert not (tmp_path / "w.npz").exists()
+
+
+def test_the_stop_line_names_the_signal():
+    assert stop_line(signal.SIGINT) == INTERRUPTED == "simloop: interrupted"
+    assert stop_line(signal.SIGTERM) == "simloop: interrupted by SIGTERM"
+    assert stop_line(signal.SIGHUP) == "simloop: interrupted by SIGHUP"
 
 
 @pytest.mark.parametrize(
@@ -126,10 +138,20 @@ def test_a_negative_seed_or_an_unknown_device_is_refused_up_front(tmp_path, args
     assert not out.exists()
 
 
-@pytest.mark.parametrize("second_press", [None, 0.3])
-def test_ctrl_c_during_a_run_once_or_twice_leaves_complete_results(tmp_path, second_press):
-    """The first Ctrl-C ends the drive; a second one, while the results are being written,
-    does not cut them short: metrics, report and a recording that passes ``rrd verify``."""
+@pytest.mark.parametrize(
+    "signum, second",
+    [
+        (signal.SIGINT, None),
+        (signal.SIGINT, signal.SIGINT),
+        (signal.SIGTERM, None),
+        (signal.SIGHUP, signal.SIGTERM),
+    ],
+)
+def test_a_stop_signal_during_a_run_once_or_twice_leaves_complete_results(tmp_path, signum, second):
+    """The first signal (Ctrl-C, SIGTERM as ``timeout`` or ``docker stop`` send it, SIGHUP of a
+    closed terminal) ends the drive; a second one, while the results are being written, does
+    not cut them short: metrics, report and a recording that passes ``rrd verify``. The line
+    and the status are the first signal's."""
     out = tmp_path / "run"
     args = ["run", "--stream", "highway:merge", "--seconds-per-scenario", "600", "--quiet"]
     process = start_simloop([*args, "--out", str(out)], tmp_path / "cache")
@@ -138,15 +160,15 @@ def test_ctrl_c_during_a_run_once_or_twice_leaves_complete_results(tmp_path, sec
         while not (out / "recording.rrd").exists() or (out / "recording.rrd").stat().st_size < 1e5:
             assert process.poll() is None and time.monotonic() < deadline, process.stderr.read()
             time.sleep(0.1)
-        process.send_signal(signal.SIGINT)
-        if second_press is not None:
-            time.sleep(second_press)
-            process.send_signal(signal.SIGINT)
+        process.send_signal(signum)
+        if second is not None:
+            time.sleep(0.3)
+            process.send_signal(second)
         _, stderr = process.communicate(timeout=300)
     finally:
         process.kill()
-    assert process.returncode == 130, stderr
-    assert stderr.splitlines() == [INTERRUPTED]
+    assert process.returncode == 128 + signum, stderr
+    assert stderr.splitlines() == [stop_line(signum)]
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["interrupted"] and 0 < metrics["sim_seconds"] < 600
     assert "interrupted" in (out / "report.md").read_text()

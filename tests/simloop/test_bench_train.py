@@ -10,6 +10,7 @@ import torch
 
 from bench import train
 from dgsm.model import ModelConfig, SocialSTGCNN, future_displacements, model_inputs, scene_nll
+from dgsm.precision import native_bf16
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -51,13 +52,16 @@ def test_a_short_run_reports_each_precision_against_its_peak_and_the_reference()
     assert len(gaps) == len(train.VALIDATION_SEEDS) and len(set(gaps)) == len(gaps)
     assert figures["bf16_val_nll_rel_diff"] == pytest.approx(abs(sum(gaps) / len(gaps)), rel=1e-2)
     assert figures["loss_max_abs_diff"] <= 1e-5 and figures["compared_steps"] >= 3
+    assert figures["fp32"]["native"] and figures["bf16"]["native"] == native_bf16("cpu")
     for name in ("fp32", "bf16"):
         part = figures[name]
-        assert part["samples_per_s"] > 0 and 0 < part["fraction_of_peak"] < 1
+        assert part["samples_per_s"] > 0 and part["fraction_of_peak"] > 0
         achieved = figures["flops_per_scene"] * part["samples_per_s"] / 1e9
         assert abs(part["achieved_gflops"] - achieved) < 0.2
-        # a step runs these convolutions and more, so it cannot beat their time alone
-        assert 0 < part["fraction_of_conv_bound"] < 1 and part["conv_bound_speedup"] > 1
+        if part["native"]:  # an emulated precision's peak and bound are the emulation's
+            assert part["fraction_of_peak"] < 1
+            # a step runs these convolutions and more, so it cannot beat their time alone
+            assert 0 < part["fraction_of_conv_bound"] < 1 and part["conv_bound_speedup"] > 1
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="a CUDA device is there")

@@ -136,3 +136,17 @@ def test_scenarios_lists_parameters_with_defaults_and_ranges(capsys):
     listing = json.loads(capsys.readouterr().out)
     rate = listing["sources"]["fake"]["lanes"]["params"]["rate"]
     assert rate["default"] == 0.08 and rate["low"] == 0.0 and rate["high"] == 1.0
+
+
+def test_a_stream_longer_than_a_file_name_is_read_as_specs(tmp_path, capsys):
+    """A stream is a path only when it names one: a spec list longer than the 255 characters
+    a file name may have is parsed as specs, by data inspect and by train."""
+    stream = ",".join(f"fake:lanes?speed={20 + i}.000&rate=0.100" for i in range(8))
+    assert len(stream) > 255
+    assert main(["data", "inspect", stream, "--samples", "10", "--json", "--quiet"]) == 0
+    assert json.loads(capsys.readouterr().out)["recordings"] == 8
+    argv = ["train", "--stream", stream, "--samples", "80", "--epochs", "1", "--quiet"]
+    assert main([*argv, "--batch-size", "16", "--out", str(tmp_path / "run")]) == 0
+    assert len(json.loads((tmp_path / "run" / "metrics.json").read_text())["ade"]) == 8
+    assert main(["divergence", "--stream", stream + ",nosuch:merge", "--quiet"]) == 2
+    assert "unknown source 'nosuch'" in capsys.readouterr().err

@@ -7,8 +7,10 @@ import socket
 import subprocess
 import sys
 import warnings
+from multiprocessing.connection import Connection
 from pathlib import Path
 
+import psutil
 import pytest
 
 from scenarios.errors import ScenarioError
@@ -46,6 +48,35 @@ def bad_input(name: str) -> str:
     if "nosuch" in name:
         raise ScenarioError(f"{name}: no such scenario")
     return name
+
+
+def big_result(size: int) -> bytes:
+    """More bytes than a pipe buffers: the worker is still sending when the driver receives."""
+    return bytes(size)
+
+
+def test_a_stop_while_an_outcome_arrives_cancels_every_worker(monkeypatch, capfd):
+    """Ctrl-C (or SIGTERM) inside the receive of a job's outcome: the worker that was sending
+    it is killed with the others, not left behind to fail on a broken pipe once the driver has
+    gone (a traceback after ``simloop: interrupted``)."""
+    receive = Connection.recv
+
+    def interrupted(self):
+        if monkeypatch_calls:
+            raise KeyboardInterrupt
+        monkeypatch_calls.append(1)
+        return receive(self)
+
+    monkeypatch_calls = []
+    monkeypatch.setattr(Connection, "recv", interrupted)
+    before = set(psutil.Process().children(recursive=True))
+    with pytest.raises(KeyboardInterrupt):
+        run_jobs(big_result, [(1 << 22,)] * 3, "abc", ExecutorConfig(2))
+    started = [p for p in psutil.Process().children(recursive=True) if p not in before]
+    workers = [p for p in started if "multiprocessing" not in " ".join(p.cmdline())]
+    _, alive = psutil.wait_procs(workers, 5)
+    assert [p.cmdline() for p in alive if p.status() != psutil.STATUS_ZOMBIE] == []
+    assert "Traceback" not in capfd.readouterr().err
 
 
 def test_jobs_run_in_worker_processes_and_come_back_in_job_order():
