@@ -1,10 +1,15 @@
-# make demo: set up .venv and run the main job.  make test: set up .venv and run the tests.
+# make demo: set up .venv and run the main job.  make test: set up .venv and run the tests
+# (make test TEST_FLAGS="-k NAME" runs some of them in this process).
 # make docs: docs/cli.md from the parser.
 # make screenshot: docs/demo.png, the demo's recording in Rerun's web viewer (needs Chromium).
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export SDL_VIDEODRIVER := dummy
+# The suite on every core (pytest-xdist; the Ray tests one after another on one worker), in a
+# random order whose seed the header prints (pytest-randomly: TEST_FLAGS+=--randomly-seed=N
+# repeats an order), the 15 slowest tests and every skip with its reason.
+TEST_FLAGS := -n auto --dist loadgroup --durations=15 -rs
 
 .PHONY: demo test docs screenshot bench mutants pretrained lint clean
 
@@ -19,7 +24,7 @@ demo: $(STAMP)
 	$(VENV)/bin/simloop demo --out runs/demo --overwrite
 
 test: $(STAMP)
-	$(PY) -m pytest tests
+	$(PY) -m pytest tests $(TEST_FLAGS)
 
 runs/demo/recording.rrd: | $(STAMP)
 	@echo "no runs/demo/recording.rrd yet: running the demo first"

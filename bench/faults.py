@@ -2,9 +2,10 @@
 each through the real ``simloop`` command in a subprocess (``python -m bench faults``).
 
 Every case says what a user is promised: the exit status (2 bad input, 1 a simulator that keeps
-failing, 130 Ctrl-C, 0 a fault survived), what stderr holds (one ``simloop: error:`` line, one
-``simloop: warning:`` line, or the one line ``simloop: interrupted``), the files that must not
-exist afterwards and the files that must be left as they were. A case counts as
+failing, 128 + the signal's number for Ctrl-C, SIGTERM and SIGHUP, 0 a fault survived), what
+stderr holds (one ``simloop: error:`` line, one ``simloop: warning:`` line, or the one line
+``simloop: interrupted`` naming the signal), the files that must not exist afterwards and the
+files that must be left as they were. A case counts as
 
 - ``hang``: it ran past its time limit (then it was killed);
 - ``traceback``: stderr shows a Python traceback;
@@ -32,8 +33,12 @@ from pathlib import Path
 
 import numpy as np
 
+from dgsm.trainer import CHECKPOINT
 from scenarios.windows import WindowConfig, make_samples
-from simloop.errors import INTERRUPTED
+from simloop.interrupts import stop_line
+from simloop.outfolder import PREVIOUS, RUN_MARKER
+from simloop.report.common import METRICS_FILE
+from simloop.sweep import SWEEP_FILE
 from tests.command import command_env, simloop_command, start_simloop, sumo_workers
 from tests.scenarios.interaction_fixtures import FixtureSpec, read_lines, rewrite_line, write_v10
 from tests.scenarios.synthetic import lane_traffic
@@ -61,7 +66,11 @@ class Trial:
     complete: list[Path] = field(default_factory=list)
     """Files that must exist (non-empty) afterwards."""
     interrupt: tuple[float, ...] = ()
-    """Seconds after the start, or after ``ready`` holds, at which SIGINT is sent."""
+    """Seconds after the start, or after ``ready`` holds, at which ``signum`` is sent."""
+    signum: int = signal.SIGINT
+    group: bool = False
+    """Send the signal to the command's whole process group (its workers too), as a terminal's
+    Ctrl-C, ``docker stop`` or systemd do."""
     ready: Callable[[], bool] | None = None
     stop_worker: bool = False
     """SIGSTOP the first SUMO worker once one runs."""
@@ -264,38 +273,92 @@ def _cache(kind: str) -> Setup:
     return setup
 
 
-def _ctrl_c_generate(delay: float) -> Setup:
+def _signal_generate(delay: float, signum: int = signal.SIGINT) -> Setup:
     def setup(folder: Path) -> Trial:
         out = folder / "w.npz"
         argv = ["generate", "highway:merge", "--samples", "100000", "--no-cache", "--quiet"]
         return Trial(
             [*argv, "--out", str(out)],
             folder / "cache",
-            status=130,
+            status=128 + signum,
             stderr="interrupted",
             absent=[out],
             interrupt=(delay,),
+            signum=signum,
         )
 
     return setup
 
 
-def _ctrl_c_run(presses: tuple[float, ...]) -> Setup:
+def _signal_run(presses: tuple[float, ...], signum: int = signal.SIGINT, command="run") -> Setup:
+    """``run`` (or ``demo`` over an earlier run, with --overwrite) stopped mid-drive."""
+
     def setup(folder: Path) -> Trial:
         out = folder / "run"
         recording = out / "recording.rrd"
-        argv = ["run", "--stream", "highway:merge", "--seconds-per-scenario", "600", "--quiet"]
+        argv = ["run", "--stream", "highway:merge", "--seconds-per-scenario", "600"]
+        if command == "demo":
+            out.mkdir()
+            (out / RUN_MARKER).write_text("1\n")
+            (out / "earlier.png").write_bytes(b"an earlier run's plot")
+            argv = ["demo", "--overwrite"]
         return Trial(
-            [*argv, "--out", str(out)],
+            [*argv, "--quiet", "--out", str(out)],
             folder / "cache",
-            status=130,
+            status=128 + signum,
             stderr="interrupted",
+            absent=[out / "earlier.png", out / PREVIOUS],
             complete=[out / "metrics.json", out / "report.md", recording],
             interrupt=presses,
             ready=lambda: recording.exists() and recording.stat().st_size > 100_000,
+            signum=signum,
         )
 
     return setup
+
+
+def _sigterm_train(folder: Path) -> Trial:
+    """``train`` stopped in its second scenario: the first one's checkpoint is kept."""
+    out = folder / "run"
+    checkpoint = out / CHECKPOINT
+    argv = ["train", "--stream", "highway:merge,highway:roundabout", "--samples", "100"]
+    return Trial(
+        [*argv, "--epochs", "30", "--strategy", "vanilla", "--quiet", "--out", str(out)],
+        folder / "cache",
+        status=143,
+        stderr="interrupted",
+        absent=[out / METRICS_FILE],
+        complete=[checkpoint],
+        interrupt=(0.0,),
+        ready=checkpoint.exists,
+        signum=signal.SIGTERM,
+    )
+
+
+def _sigterm_stress_group(folder: Path) -> Trial:
+    """``stress`` on two workers, SIGTERM to the process group once a run has finished."""
+    out = folder / "stress"
+    argv = ["stress", "--stream", "highway:merge,highway:roundabout", "--workers", "2"]
+    argv += ["--perturbations", "abrupt,recurring", "--strategies", "vanilla,gsm"]
+    return Trial(
+        [*argv, "--seconds-per-scenario", "15", "--quiet", "--out", str(out)],
+        folder / "cache",
+        status=143,
+        stderr="interrupted",
+        complete=[out / SWEEP_FILE],
+        interrupt=(0.0,),
+        ready=lambda: any(out.glob("*/*/metrics.json")),
+        signum=signal.SIGTERM,
+        group=True,
+    )
+
+
+def _long_stream(folder: Path) -> Trial:
+    """Six specs, 389 characters: more than a file name may have, read as specs."""
+    out = folder / "w.npz"
+    stream = ",".join(["highway:merge?vehicles_count=20&lanes_count=2&idm_time_gap_s=1.2"] * 6)
+    argv = ["generate", stream, "--samples", "20", "--workers", "1", "--quiet"]
+    return Trial([*argv, "--out", str(out)], folder / "cache", status=0, stderr="", complete=[out])
 
 
 def _stopped_worker(folder: Path) -> Trial:
@@ -381,10 +444,19 @@ def cases() -> list[Case]:
         Case("interaction/absurd-x", _interaction_case("x", "1e300")),
         Case("interaction/root-missing", _interaction_case("x", None, "missing")),
         Case("interaction/root-a-file", _interaction_case("x", None, "file")),
-        Case("signal/ctrl-c-start-up", _ctrl_c_generate(0.3)),
-        Case("signal/ctrl-c-generating", _ctrl_c_generate(6.0)),
-        Case("signal/ctrl-c-run", _ctrl_c_run((0.0,))),
-        Case("signal/ctrl-c-run-twice", _ctrl_c_run((0.0, 0.3))),
+        Case("spec/stream-longer-than-a-file-name", _long_stream),
+        Case("signal/ctrl-c-start-up", _signal_generate(0.3)),
+        Case("signal/ctrl-c-generating", _signal_generate(6.0)),
+        Case("signal/ctrl-c-run", _signal_run((0.0,))),
+        Case("signal/ctrl-c-run-twice", _signal_run((0.0, 0.3))),
+        Case("signal/sighup-start-up", _signal_generate(0.3, signal.SIGHUP)),
+        Case("signal/sigterm-generating", _signal_generate(6.0, signal.SIGTERM)),
+        Case("signal/sigterm-run", _signal_run((0.0,), signal.SIGTERM)),
+        Case("signal/sigterm-run-twice", _signal_run((0.0, 0.3), signal.SIGTERM)),
+        Case("signal/sighup-run", _signal_run((0.0,), signal.SIGHUP)),
+        Case("signal/sigterm-demo-overwrite", _signal_run((0.0,), signal.SIGTERM, "demo")),
+        Case("signal/sigterm-train", _sigterm_train),
+        Case("signal/sigterm-stress-workers", _sigterm_stress_group),
         Case("simulator/stopped-sumo-worker", _stopped_worker),
     ]
     return found
@@ -394,7 +466,7 @@ def run_case(case: Case, folder: Path) -> dict:
     """Run one case in ``folder``; its outcome and what the command printed."""
     trial = case.setup(folder)
     started = time.monotonic()
-    process = start_simloop(trial.argv, trial.cache)
+    process = start_simloop(trial.argv, trial.cache, start_new_session=trial.group)
     hung = False
     try:
         if trial.interrupt or trial.stop_worker:
@@ -405,7 +477,10 @@ def run_case(case: Case, folder: Path) -> dict:
             since = time.monotonic()
             for delay in trial.interrupt:
                 time.sleep(max(0.0, since + delay - time.monotonic()))
-                process.send_signal(signal.SIGINT)
+                if trial.group:
+                    os.killpg(process.pid, trial.signum)
+                else:
+                    process.send_signal(trial.signum)
             while trial.stop_worker and process.poll() is None:
                 workers = sumo_workers(process.pid)
                 if workers:
@@ -432,7 +507,7 @@ def run_case(case: Case, folder: Path) -> dict:
         or any(not p.exists() or p.stat().st_size == 0 for p in trial.complete)
     ):
         outcome = "half_written"
-    elif not _promised(lines, trial.stderr):
+    elif not _promised(lines, trial.stderr, trial.signum):
         outcome = "unclear"
     else:
         outcome = "clean"
@@ -445,12 +520,13 @@ def run_case(case: Case, folder: Path) -> dict:
     }
 
 
-def _promised(lines: list[str], kind: str) -> bool:
-    """Whether stderr's lines are the one line a case of ``kind`` promises."""
+def _promised(lines: list[str], kind: str, signum: int) -> bool:
+    """Whether stderr's lines are the one line a case of ``kind`` (stopped by ``signum``)
+    promises."""
     if kind == "":
         return True
     if kind == "interrupted":
-        return lines == [INTERRUPTED]
+        return lines == [stop_line(signum)]
     prefix = {"error": "simloop", "warning": "simloop: warning: "}[kind]
     return len(lines) == 1 and lines[0].startswith(prefix) and len(lines[0]) <= LONGEST_LINE
 

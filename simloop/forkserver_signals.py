@@ -1,9 +1,11 @@
-"""Imported first by the job workers' forkserver, so that every worker it forks ignores the
-stop signals from its first instruction (``simloop.interrupts.ignore_stop_signals``): a
-Ctrl-C, SIGTERM or SIGHUP sent to the process group while a worker starts would otherwise
-raise in its start-up, before the worker's own code could ignore it, and print a traceback.
-The driver answers the signal by cancelling its jobs."""
+"""Imported first by the job workers' forkserver, so that every process it forks starts with
+Ctrl-C and SIGHUP ignored: sent to the process group while a worker starts, they would
+otherwise raise in its start-up, before the worker's own code could ignore them, and print a
+traceback. The driver answers them by cancelling its jobs. SIGTERM keeps its default here: the
+forkserver is shared by every forkserver process of the driver (a ``multiprocessing.Pool``, the
+SUMO workers), and those are stopped with SIGTERM; a job worker ignores it once it runs."""
 
-from simloop.interrupts import ignore_stop_signals
+import signal
 
-ignore_stop_signals()
+for _signum in (signal.SIGINT, signal.SIGHUP):
+    signal.signal(_signum, signal.SIG_IGN)

@@ -169,7 +169,7 @@ class OnlineMetrics(TypedDict):
     qp_failures: int
     """Projections whose quadratic programme failed, count."""
     interrupted: bool
-    """True when the run was stopped early (Ctrl-C)."""
+    """True when the run was stopped early (Ctrl-C, SIGTERM or SIGHUP)."""
     rss_mb: list[float]
     """Resident memory of the process at each held-out evaluation, MB (2**20 bytes)."""
     config: OnlineRunConfig

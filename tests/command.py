@@ -22,13 +22,16 @@ def command_env(cache: Path) -> dict[str, str]:
     return os.environ | {"SIMLOOP_CACHE": str(cache), "SDL_VIDEODRIVER": "dummy"}
 
 
-def run_simloop(args: list[str], cache: Path, timeout: float = 600) -> subprocess.CompletedProcess:
-    """``simloop ARGS`` to completion, text output captured."""
+def run_simloop(
+    args: list[str], cache: Path, timeout: float = 600, env: dict[str, object] | None = None
+) -> subprocess.CompletedProcess:
+    """``simloop ARGS`` to completion, text output captured; ``env``: variables to set."""
+    extra = {name: str(value) for name, value in (env or {}).items()}
     return subprocess.run(
         [*simloop_command(), *args],
         capture_output=True,
         text=True,
-        env=command_env(cache),
+        env=command_env(cache) | extra,
         timeout=timeout,
         check=False,
     )

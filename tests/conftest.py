@@ -7,6 +7,12 @@ import torch
 torch.set_num_threads(1)
 
 
+RAY = pytest.mark.xdist_group("ray")
+"""Tests that start, join or look for a Ray cluster run one after another on one xdist worker:
+``--ray auto`` joins whatever cluster runs on the machine, and a Ray driver dies with its
+cluster, so two such tests at once would see, or kill, each other's."""
+
+
 @pytest.fixture
 def local_ray():
     """A local Ray of 2 CPUs without its dashboard for one test, shut down after it."""

@@ -205,6 +205,7 @@ def test_eigenvectors_are_the_top_eigenvectors_of_a_step_by_step_laplacian():
                 assert abs(float(got @ top_vectors[i])) == pytest.approx(1.0, abs=1e-5)
 
 
+@pytest.mark.determinism
 def test_cases_are_deterministic_and_do_not_depend_on_the_chunk_size():
     positions, mask = windows(8, 7, seed=3)
     mask[:, 5:] = False
@@ -341,6 +342,7 @@ def test_ckld_of_a_scenario_with_itself_is_zero_and_grows_with_a_shift_of_future
     assert ckld(base, scaled, SMALL, seed=0).mean > 5 * floor
 
 
+@pytest.mark.determinism
 def test_same_seed_gives_identical_results_and_another_seed_differs():
     cases = linear_cases(300, seed=0)
     first, second, other = (fit_mdns([cases], SMALL, [seed]).model for seed in (7, 7, 8))
@@ -353,6 +355,7 @@ def test_same_seed_gives_identical_results_and_another_seed_differs():
     assert reports[0].weighted.mean.tobytes() != reports[2].weighted.mean.tobytes()
 
 
+@pytest.mark.determinism
 def test_an_mdn_fitted_beside_others_is_the_one_fitted_alone():
     small, large = linear_cases(250, seed=0), linear_cases(700, seed=1, shift=2.0)
     alone = fit_mdns([small], SMALL, [5])

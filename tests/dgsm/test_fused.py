@@ -8,6 +8,8 @@ import torch.nn.functional as F
 
 from dgsm import fused
 
+pytestmark = pytest.mark.determinism  # closed forms against autograd: across code paths
+
 
 @pytest.fixture(autouse=True)
 def _float64():

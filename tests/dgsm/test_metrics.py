@@ -112,6 +112,7 @@ def _scenes() -> Scenes:
     return Scenes.from_positions(positions, mask)
 
 
+@pytest.mark.determinism
 def test_evaluate_reports_metres_reproducibly_and_in_any_batch_size():
     scenes = _scenes()
     model = SocialSTGCNN(seed=0)

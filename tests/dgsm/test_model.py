@@ -299,6 +299,7 @@ def test_sgd_steps_reduce_the_loss():
 # Seeds, sampling, configuration
 
 
+@pytest.mark.determinism
 def test_model_seed_gives_identical_weights_and_another_differs():
     first, again, other = (SocialSTGCNN(seed=s).state_dict() for s in (5, 5, 6))
     assert all(torch.equal(first[k], again[k]) for k in first)

@@ -52,6 +52,7 @@ def test_rows_stay_aligned_across_arrays_and_origins_point_at_the_input():
     np.testing.assert_array_equal(data["row"][origin[:, 1]], kept["row"])
 
 
+@pytest.mark.determinism
 def test_same_seed_same_subset_other_seed_differs():
     def build(seed):
         repo = ScenarioRepository(total_samples=100, seed=seed)

@@ -86,6 +86,7 @@ def test_results_hold_exactly_the_keys_of_their_types():
     assert OfflineMetrics.__optional_keys__ == {"memory_per_task"}
 
 
+@pytest.mark.determinism
 def test_same_seed_same_results_other_seed_differs(tmp_path):
     first = run(tmp_path / "1", seed=3)
     second = run(tmp_path / "2", seed=3)

@@ -2,28 +2,27 @@
 and the job goes on without caching (SUMO networks built in a scratch folder that is gone when
 the command ends); exit 0 and the output written."""
 
-import tempfile
 from pathlib import Path
 
 import pytest
 
+from scenarios.sumo.networks import NETS_FOLDER
+from simloop.errors import shown
 from tests.command import run_simloop
 from tests.faults.test_paths_and_signals import tmpfs
 
 GENERATE = ["generate", "--samples", "20", "--quiet"]
 
 
-def scratch_folders() -> set[Path]:
-    return set(Path(tempfile.gettempdir()).glob("simloop-uncached-*"))
-
-
 def assert_warned_and_done(done, cache: Path, reason: str, out: Path) -> None:
-    """Exit 0, the output written, and one warning naming a path in ``cache`` and why."""
+    """Exit 0, the output written, and one warning naming the cache (or its sample-set or SUMO
+    folder, shortened as every echoed path is) and why."""
     assert done.returncode == 0, done.stderr
     (warning,) = done.stderr.splitlines()
     assert warning.startswith("simloop: warning: cache "), warning
     path, _, rest = warning.removeprefix("simloop: warning: cache ").rpartition(f": {reason}")
-    assert rest == "; going on without caching" and Path(path).is_relative_to(cache), warning
+    named = {shown(folder) for folder in (cache, cache / "samples", cache / NETS_FOLDER)}
+    assert rest == "; going on without caching" and path in named, warning
     assert out.stat().st_size > 0
 
 
@@ -38,10 +37,11 @@ def test_a_cache_that_is_a_file_is_a_warning_and_the_job_goes_on(tmp_path):
 
 @pytest.mark.parametrize("spec", ["highway:merge", "sumo:merge"])
 def test_a_read_only_cache_is_a_warning_and_the_job_goes_on_uncached(tmp_path, spec):
-    before = scratch_folders()
+    scratch = tmp_path / "tmp"  # the command's temporary folder: its scratch folders go there
+    scratch.mkdir()
     with tmpfs(tmp_path / "cache", "ro") as cache:
         out = tmp_path / "w.npz"
-        done = run_simloop([*GENERATE, spec, "--out", str(out)], cache)
+        done = run_simloop([*GENERATE, spec, "--out", str(out)], cache, env={"TMPDIR": scratch})
         assert_warned_and_done(done, cache, "read-only file system", out)
         assert list(cache.iterdir()) == []
-    assert scratch_folders() == before
+    assert list(scratch.iterdir()) == []

@@ -15,9 +15,12 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 
+from dgsm.trainer import CHECKPOINT
 from simloop.errors import INTERRUPTED, SHOWN_CHARACTERS, shown
 from simloop.interrupts import stop_line
+from simloop.outfolder import PREVIOUS, RUN_MARKER
 from tests.command import run_simloop, start_simloop
 
 GENERATE = ["generate", "highway:merge", "--samples", "20", "--no-cache", "--quiet"]
@@ -156,10 +159,7 @@ def test_a_stop_signal_during_a_run_once_or_twice_leaves_complete_results(tmp_pa
     args = ["run", "--stream", "highway:merge", "--seconds-per-scenario", "600", "--quiet"]
     process = start_simloop([*args, "--out", str(out)], tmp_path / "cache")
     try:
-        deadline = time.monotonic() + 300
-        while not (out / "recording.rrd").exists() or (out / "recording.rrd").stat().st_size < 1e5:
-            assert process.poll() is None and time.monotonic() < deadline, process.stderr.read()
-            time.sleep(0.1)
+        wait_for(process, lambda: recorded(out / "recording.rrd"))
         process.send_signal(signum)
         if second is not None:
             time.sleep(0.3)
@@ -176,6 +176,66 @@ def test_a_stop_signal_during_a_run_once_or_twice_leaves_complete_results(tmp_pa
     verify = subprocess.run(
         [str(rerun), "rrd", "verify", str(out / "recording.rrd")], capture_output=True, text=True
     )
+    assert verify.returncode == 0, verify.stderr
+
+
+def recorded(recording: Path) -> bool:
+    """Whether the run writes ``recording`` and has logged a few seconds of traffic to it."""
+    return recording.exists() and recording.stat().st_size > 100_000
+
+
+def wait_for(process: subprocess.Popen, ready, seconds: float = 300) -> None:
+    """Until ``ready()`` holds, while ``process`` runs (its stderr shown if it ends first)."""
+    deadline = time.monotonic() + seconds
+    while not ready():
+        assert process.poll() is None and time.monotonic() < deadline, process.stderr.read()
+        time.sleep(0.05)
+
+
+def test_sigterm_during_train_keeps_its_checkpoint_and_resume_finishes_it(tmp_path):
+    out, cache = tmp_path / "train", tmp_path / "cache"
+    argv = ["train", "--stream", "highway:merge,highway:roundabout", "--samples", "100"]
+    argv += ["--epochs", "30", "--strategy", "vanilla", "--quiet", "--out", str(out)]
+    process = start_simloop(argv, cache)
+    try:
+        wait_for(process, (out / CHECKPOINT).exists)  # scenario 1 is trained, 2 is training
+        process.send_signal(signal.SIGTERM)
+        _, stderr = process.communicate(timeout=120)
+    finally:
+        process.kill()
+    assert process.returncode == 143, stderr
+    assert stderr.splitlines() == [stop_line(signal.SIGTERM)]
+    assert not (out / "metrics.json").exists()
+    assert torch.load(out / CHECKPOINT, weights_only=False)["done"] == 1
+    again = run_simloop([*argv, "--resume"], cache)
+    assert again.returncode == 0, again.stderr
+    assert len(json.loads((out / "metrics.json").read_text())["ade"]) == 2
+
+
+def test_sigterm_during_a_demo_over_an_earlier_run_leaves_the_new_run_whole(tmp_path):
+    """``--overwrite`` (as ``make demo`` passes it) and SIGTERM mid-drive: the folder holds the
+    new run, complete and marked interrupted, and nothing of the earlier one."""
+    out = tmp_path / "demo"
+    out.mkdir()
+    (out / RUN_MARKER).write_text("1\n")
+    (out / "metrics.json").write_text('{"earlier": true}')
+    (out / "earlier.png").write_bytes(b"png")
+    recording = out / "recording.rrd"
+    process = start_simloop(["demo", "--out", str(out), "--overwrite", "--quiet"], tmp_path / "c")
+    try:
+        wait_for(process, lambda: recorded(recording))
+        process.send_signal(signal.SIGTERM)
+        _, stderr = process.communicate(timeout=300)
+    finally:
+        process.kill()
+    assert process.returncode == 143, stderr
+    assert stderr.splitlines() == [stop_line(signal.SIGTERM)]
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["interrupted"] and metrics["sim_seconds"] > 0
+    assert not (out / "earlier.png").exists() and not (out / PREVIOUS).exists()
+    assert "interrupted" in (out / "report.md").read_text()
+    rerun = Path(sys.executable).with_name("rerun")
+    verify = subprocess.run([str(rerun), "rrd", "verify", str(recording)], capture_output=True)
     assert verify.returncode == 0, verify.stderr
 
 

@@ -106,6 +106,7 @@ def test_short_recordings_go_whole_to_one_split():
     assert {next(iter(s)) for s in per_rec.values()} == {0, 1, 2}
 
 
+@pytest.mark.determinism
 def test_file_round_trip_is_byte_identical(samples, tmp_path):
     path = tmp_path / "s.npz"
     samples.save(path)

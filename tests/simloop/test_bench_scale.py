@@ -6,8 +6,10 @@ import argparse
 import pytest
 
 from bench import scale
+from tests.conftest import RAY
 
 
+@RAY
 def test_scale_measures_every_mode_with_the_same_results_and_projects_from_them(local_ray):
     figures = scale.run(argparse.Namespace(samples=30, variants=2, stress_seconds=13.0))
     assert figures["generation_identical_bytes"] is True

@@ -58,6 +58,7 @@ def test_generate_writes_a_file_and_prints_json(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("cache", [["--no-cache"], []], ids=["no-cache", "cache"])
+@pytest.mark.determinism
 def test_same_seed_same_bytes_other_seed_differs(tmp_path, cache):
     """--seed 0 twice gives one file byte for byte, --seed 1 another; through the cache too,
     where the second seed-0 run reads the first's cached set and seed 1 must not."""

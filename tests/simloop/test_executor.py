@@ -18,6 +18,7 @@ from simloop.cli import main
 from simloop.errors import SimloopError
 from simloop.executor import ExecutorConfig, run_jobs
 from tests.command import run_simloop
+from tests.conftest import RAY
 
 
 def pid_and_value(value: int) -> tuple[int, int]:
@@ -79,6 +80,31 @@ def test_a_stop_while_an_outcome_arrives_cancels_every_worker(monkeypatch, capfd
     assert "Traceback" not in capfd.readouterr().err
 
 
+POOL_AFTER_JOBS = """
+import multiprocessing, os
+from simloop.executor import ExecutorConfig, run_jobs
+from tests.simloop.test_executor import pid_and_value
+run_jobs(pid_and_value, [(1,), (2,)], "ab", ExecutorConfig(2))
+with multiprocessing.get_context("forkserver").Pool(2) as pool:  # exit: SIGTERM to each worker
+    print(pool.map(abs, [-1, -2]))
+"""
+
+
+def test_other_forkserver_processes_of_the_driver_still_stop_on_sigterm(tmp_path):
+    """The job workers' forkserver serves every forkserver process of the driver: a Pool's
+    workers (stopped with SIGTERM when the pool closes) and the SUMO workers must not inherit
+    the job workers' ignored SIGTERM, or closing them waits forever."""
+    done = subprocess.run(
+        [sys.executable, "-c", POOL_AFTER_JOBS],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).resolve().parents[2],
+        timeout=120,
+        check=False,
+    )
+    assert done.returncode == 0 and done.stdout == "[1, 2]\n", done.stderr
+
+
 def test_jobs_run_in_worker_processes_and_come_back_in_job_order():
     results = run_jobs(pid_and_value, [(i,) for i in range(5)], list("abcde"), ExecutorConfig(2))
     assert [value for _, value in results] == [0, 1, 4, 9, 16]
@@ -116,6 +142,7 @@ def test_a_jobs_own_error_is_raised_in_the_driver():
         run_jobs(bad_input, [("ok",), ("highway:nosuch",)], ["a", "b"], ExecutorConfig(2))
 
 
+@RAY
 def test_generate_on_two_workers_and_on_ray_writes_the_same_bytes_as_serially(tmp_path):
     stream = "highway:merge,highway:roundabout,sumo:roundabout"
     outputs = []
@@ -137,6 +164,7 @@ def test_workers_and_retries_are_checked():
     assert ExecutorConfig().processes == (os.cpu_count() or 1)
 
 
+@RAY
 def test_ray_tasks_come_back_in_job_order_and_a_killed_worker_is_retried(tmp_path, local_ray):
     cfg = ExecutorConfig(2, retries=1, ray="local")
     results = run_jobs(pid_and_value, [(i,) for i in range(5)], list("abcde"), cfg)
@@ -163,6 +191,7 @@ def test_ray_without_the_package_is_one_line_naming_the_extra(tmp_path, monkeypa
     assert not out.exists()
 
 
+@RAY
 def test_ray_auto_without_a_cluster_is_one_line(tmp_path, monkeypatch, capsys):
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
     out = tmp_path / "stress"
@@ -173,6 +202,7 @@ def test_ray_auto_without_a_cluster_is_one_line(tmp_path, monkeypatch, capsys):
     assert not out.exists()
 
 
+@RAY
 def test_generate_joins_a_running_ray_cluster_with_ray_auto_and_by_address(tmp_path):
     ray_cli = Path(sys.executable).with_name("ray")
     with socket.socket() as probe:

@@ -110,6 +110,7 @@ def test_recording_holds_the_entity_contract(tmp_path):
         assert f"metrics/{group}/fake:lanes" in paths
 
 
+@pytest.mark.determinism
 def test_same_seed_same_learning(tmp_path):
     assert run(tmp_path / "a", "fake:lanes") == 0
     assert run(tmp_path / "b", "fake:lanes") == 0

@@ -8,6 +8,7 @@ import json
 from scenarios import shards
 from scenarios.samples import SampleSet
 from tests.command import run_simloop
+from tests.conftest import RAY
 
 STREAM = ["highway:merge,sumo:roundabout", "--endless", "random", "--scenarios", "3"]
 SMALL = ["--samples", "60"]
@@ -18,6 +19,7 @@ def generate(tmp_path, out, *extra):
     return done
 
 
+@RAY
 def test_a_shard_folder_holds_each_variant_and_its_manifest_the_same_on_any_executor(tmp_path):
     outs = {}
     for how in (["--workers", "1"], ["--workers", "2"], ["--ray", "local"]):

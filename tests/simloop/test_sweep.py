@@ -8,12 +8,14 @@ import signal
 import time
 
 import psutil
+import pytest
 
 from simloop.cli import main
-from simloop.errors import INTERRUPTED
+from simloop.interrupts import stop_line
 from simloop.metrics import reproducible
 from simloop.sweep import SWEEP_FILE
 from tests.command import run_simloop, start_simloop
+from tests.conftest import RAY
 from tests.simloop.test_cli_learn import STREAM, TINY
 from tests.simloop.test_loop import FAST, fake  # noqa: F401 (fake: the autouse fixture)
 
@@ -27,6 +29,7 @@ def run_metrics(out, runs) -> dict:
     return {run: reproducible(json.loads((out / run / "metrics.json").read_text())) for run in runs}
 
 
+@RAY
 def test_stress_on_two_workers_and_on_ray_gives_the_serial_runs_results(tmp_path, local_ray):
     outs = {}
     for how in (["--workers", "1"], ["--workers", "2"], ["--ray", "local"]):
@@ -68,7 +71,11 @@ def test_a_sweep_run_again_takes_its_finished_runs_from_the_cache(tmp_path, caps
     assert "holds an earlier run of other options; pass --overwrite" in capsys.readouterr().err
 
 
-def test_ctrl_c_stops_a_sweep_keeps_its_finished_runs_and_a_rerun_continues(tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_stop_signal_ends_a_sweep_keeps_its_finished_runs_and_a_rerun_continues(tmp_path, signum):
+    """Ctrl-C at a terminal, or SIGTERM as ``docker stop`` or systemd send it, to the whole
+    process group: the driver cancels the jobs (its workers leave the signal to it), no
+    traceback follows the one line, and only whole finished runs are kept."""
     out, cache = tmp_path / "stress", tmp_path / "cache"
     argv = ["stress", "--stream", "highway:merge,highway:roundabout", "--out", str(out)]
     argv += ["--perturbations", "abrupt,recurring", "--strategies", "vanilla,gsm,dgsm"]
@@ -79,10 +86,10 @@ def test_ctrl_c_stops_a_sweep_keeps_its_finished_runs_and_a_rerun_continues(tmp_
         time.sleep(0.2)
     assert process.poll() is None, process.stderr.read()
     jobs = [p for p in psutil.Process(process.pid).children(recursive=True)]
-    os.killpg(process.pid, signal.SIGINT)  # as Ctrl-C at a terminal: to the whole group
+    os.killpg(process.pid, signum)  # to the whole group, as a terminal or a service manager
     _, err = process.communicate(timeout=120)
-    assert process.returncode == 130, err
-    assert err.splitlines()[-1] == INTERRUPTED
+    assert process.returncode == 128 + signum, err
+    assert err.splitlines()[-1] == stop_line(signum) and "Traceback" not in err
     finished = sorted(p.parent.relative_to(out) for p in out.glob("*/*/metrics.json"))
     assert 1 <= len(finished) < 6
     assert sorted(p.relative_to(out) for p in out.glob("*/*")) == finished  # no partial run
