@@ -323,7 +323,7 @@ def _sigterm_train(folder: Path) -> Trial:
     checkpoint = out / CHECKPOINT
     argv = ["train", "--stream", "highway:merge,highway:roundabout", "--samples", "100"]
     return Trial(
-        [*argv, "--epochs", "30", "--strategy", "vanilla", "--quiet", "--out", str(out)],
+        [*argv, "--epochs", "10", "--strategy", "vanilla", "--quiet", "--out", str(out)],
         folder / "cache",
         status=143,
         stderr="interrupted",

@@ -20,7 +20,7 @@ def test_the_determinism_tests_pass_on_each_cpu_code_path(capability):
     in_force = subprocess.run(probe, capture_output=True, text=True, env=env, check=True)
     assert in_force.stdout.strip() == capability.upper()  # torch took the code path asked for
     done = subprocess.run(
-        [sys.executable, "-m", "pytest", "-m", "determinism", "-p", "no:randomly", "-q", "tests"],
+        [sys.executable, "-m", "pytest", "-m", "determinism", "-p", "no:randomly", "tests"],
         capture_output=True,
         text=True,
         cwd=ROOT,
@@ -29,4 +29,5 @@ def test_the_determinism_tests_pass_on_each_cpu_code_path(capability):
         check=False,
     )
     assert done.returncode == 0, done.stdout[-3000:]
-    assert " passed" in done.stdout.splitlines()[-1] and " failed" not in done.stdout
+    summary = done.stdout.splitlines()[-1]  # "N passed, M deselected in S s"
+    assert int(summary.split(" passed")[0].split()[-1]) >= 20, summary

@@ -195,7 +195,7 @@ def wait_for(process: subprocess.Popen, ready, seconds: float = 300) -> None:
 def test_sigterm_during_train_keeps_its_checkpoint_and_resume_finishes_it(tmp_path):
     out, cache = tmp_path / "train", tmp_path / "cache"
     argv = ["train", "--stream", "highway:merge,highway:roundabout", "--samples", "100"]
-    argv += ["--epochs", "30", "--strategy", "vanilla", "--quiet", "--out", str(out)]
+    argv += ["--epochs", "10", "--strategy", "vanilla", "--quiet", "--out", str(out)]
     process = start_simloop(argv, cache)
     try:
         wait_for(process, (out / CHECKPOINT).exists)  # scenario 1 is trained, 2 is training

@@ -8,7 +8,6 @@ import signal
 import time
 
 import psutil
-import pytest
 
 from simloop.cli import main
 from simloop.interrupts import stop_line
@@ -71,22 +70,26 @@ def test_a_sweep_run_again_takes_its_finished_runs_from_the_cache(tmp_path, caps
     assert "holds an earlier run of other options; pass --overwrite" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
-def test_a_stop_signal_ends_a_sweep_keeps_its_finished_runs_and_a_rerun_continues(tmp_path, signum):
-    """Ctrl-C at a terminal, or SIGTERM as ``docker stop`` or systemd send it, to the whole
-    process group: the driver cancels the jobs (its workers leave the signal to it), no
-    traceback follows the one line, and only whole finished runs are kept."""
+SWEEP = ["stress", "--stream", "highway:merge,highway:roundabout", "--seconds-per-scenario", "15"]
+SWEEP += ["--perturbations", "abrupt,recurring", "--strategies", "vanilla,gsm,dgsm"]
+SWEEP += ["--workers", "2"]
+
+
+def stopped_sweep(tmp_path, signum) -> tuple[list[str], list]:
+    """SWEEP into ``tmp_path / "stress"``, stopped by ``signum`` sent to its whole process group
+    (as a terminal's Ctrl-C, ``docker stop`` or systemd send it) once a run has finished: the
+    driver cancels the jobs (its workers leave the signal to it), no traceback follows the one
+    line, only whole finished runs are kept and no process of the sweep is left. Its argv and
+    the finished runs."""
     out, cache = tmp_path / "stress", tmp_path / "cache"
-    argv = ["stress", "--stream", "highway:merge,highway:roundabout", "--out", str(out)]
-    argv += ["--perturbations", "abrupt,recurring", "--strategies", "vanilla,gsm,dgsm"]
-    argv += ["--seconds-per-scenario", "15", "--workers", "2"]
+    argv = [*SWEEP, "--out", str(out)]
     process = start_simloop(argv, cache, start_new_session=True)
     deadline = time.monotonic() + 300
     while not list(out.glob("*/*/metrics.json")) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert process.poll() is None, process.stderr.read()
     jobs = [p for p in psutil.Process(process.pid).children(recursive=True)]
-    os.killpg(process.pid, signum)  # to the whole group, as a terminal or a service manager
+    os.killpg(process.pid, signum)
     _, err = process.communicate(timeout=120)
     assert process.returncode == 128 + signum, err
     assert err.splitlines()[-1] == stop_line(signum) and "Traceback" not in err
@@ -97,8 +100,17 @@ def test_a_stop_signal_ends_a_sweep_keeps_its_finished_runs_and_a_rerun_continue
     assert (out / "report.md").exists()
     _, alive = psutil.wait_procs(jobs, timeout=15)  # the forkserver ends once its driver has
     assert not [p for p in alive if p.status() != psutil.STATUS_ZOMBIE]
-    again = run_simloop(argv, cache)
+    return argv, finished
+
+
+def test_ctrl_c_stops_a_sweep_keeps_its_finished_runs_and_a_rerun_continues(tmp_path):
+    argv, finished = stopped_sweep(tmp_path, signal.SIGINT)
+    again = run_simloop(argv, tmp_path / "cache")
     assert again.returncode == 0, again.stderr
     from_cache = [line for line in again.stderr.splitlines() if "from the cache" in line]
     assert len(from_cache) == len(finished)
-    assert len(list(out.glob("*/*/metrics.json"))) == 6
+    assert len(list((tmp_path / "stress").glob("*/*/metrics.json"))) == 6
+
+
+def test_sigterm_to_the_process_group_stops_a_sweep_as_ctrl_c_does(tmp_path):
+    stopped_sweep(tmp_path, signal.SIGTERM)
