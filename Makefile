@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export SDL_VIDEODRIVER := dummy
 # The suite on every core (pytest-xdist; the Ray tests one after another on one worker), in a
-# random order whose seed the header prints (pytest-randomly: TEST_FLAGS+=--randomly-seed=N
+# random order whose seed the first line prints (pytest-randomly: TEST_FLAGS+=--randomly-seed=N
 # repeats an order), the 15 slowest tests and every skip with its reason.
 TEST_FLAGS := -n auto --dist loadgroup --durations=15 -rs
 

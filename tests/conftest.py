@@ -7,6 +7,16 @@ import torch
 torch.set_num_threads(1)
 
 
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Print the random order's seed even under ``-q`` (pytest-randomly's header line is not
+    shown then): ``--randomly-seed=N`` repeats the order, ``-p no:randomly`` keeps the file's."""
+    config = session.config
+    seed = getattr(config.option, "randomly_seed", None)
+    reporter = config.pluginmanager.get_plugin("terminalreporter")
+    if seed is not None and reporter is not None and not hasattr(config, "workerinput"):
+        reporter.write_line(f"test order: random, repeat it with --randomly-seed={seed}")
+
+
 RAY = pytest.mark.xdist_group("ray")
 """Tests that start, join or look for a Ray cluster run one after another on one xdist worker:
 ``--ray auto`` joins whatever cluster runs on the machine, and a Ray driver dies with its

@@ -158,8 +158,26 @@ def test_a_stop_signal_during_a_run_once_or_twice_leaves_complete_results(tmp_pa
     out = tmp_path / "run"
     args = ["run", "--stream", "highway:merge", "--seconds-per-scenario", "600", "--quiet"]
     process = start_simloop([*args, "--out", str(out)], tmp_path / "cache")
+    stopped(process, lambda: recorded(out / "recording.rrd"), signum, second)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["interrupted"] and 0 < metrics["sim_seconds"] < 600
+    assert_whole_online_run(out)
+
+
+def recorded(recording: Path) -> bool:
+    """Whether the run writes ``recording`` and has logged a few seconds of traffic to it."""
+    return recording.exists() and recording.stat().st_size > 100_000
+
+
+def stopped(process: subprocess.Popen, ready, signum: int, second: int | None = None) -> None:
+    """Once ``ready()`` holds (while ``process`` runs: its stderr shown if it ends first), send
+    ``signum`` (and 0.3 s later ``second``); the command must end with 128 + ``signum`` and the
+    one line naming it."""
     try:
-        wait_for(process, lambda: recorded(out / "recording.rrd"))
+        deadline = time.monotonic() + 300
+        while not ready():
+            assert process.poll() is None and time.monotonic() < deadline, process.stderr.read()
+            time.sleep(0.05)
         process.send_signal(signum)
         if second is not None:
             time.sleep(0.3)
@@ -169,8 +187,11 @@ def test_a_stop_signal_during_a_run_once_or_twice_leaves_complete_results(tmp_pa
         process.kill()
     assert process.returncode == 128 + signum, stderr
     assert stderr.splitlines() == [stop_line(signum)]
-    metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["interrupted"] and 0 < metrics["sim_seconds"] < 600
+
+
+def assert_whole_online_run(out: Path) -> None:
+    """``out`` holds an interrupted online run, whole: its report and a recording that passes
+    ``rrd verify``."""
     assert "interrupted" in (out / "report.md").read_text()
     rerun = Path(sys.executable).with_name("rerun")
     verify = subprocess.run(
@@ -179,32 +200,12 @@ def test_a_stop_signal_during_a_run_once_or_twice_leaves_complete_results(tmp_pa
     assert verify.returncode == 0, verify.stderr
 
 
-def recorded(recording: Path) -> bool:
-    """Whether the run writes ``recording`` and has logged a few seconds of traffic to it."""
-    return recording.exists() and recording.stat().st_size > 100_000
-
-
-def wait_for(process: subprocess.Popen, ready, seconds: float = 300) -> None:
-    """Until ``ready()`` holds, while ``process`` runs (its stderr shown if it ends first)."""
-    deadline = time.monotonic() + seconds
-    while not ready():
-        assert process.poll() is None and time.monotonic() < deadline, process.stderr.read()
-        time.sleep(0.05)
-
-
 def test_sigterm_during_train_keeps_its_checkpoint_and_resume_finishes_it(tmp_path):
     out, cache = tmp_path / "train", tmp_path / "cache"
     argv = ["train", "--stream", "highway:merge,highway:roundabout", "--samples", "100"]
     argv += ["--epochs", "10", "--strategy", "vanilla", "--quiet", "--out", str(out)]
     process = start_simloop(argv, cache)
-    try:
-        wait_for(process, (out / CHECKPOINT).exists)  # scenario 1 is trained, 2 is training
-        process.send_signal(signal.SIGTERM)
-        _, stderr = process.communicate(timeout=120)
-    finally:
-        process.kill()
-    assert process.returncode == 143, stderr
-    assert stderr.splitlines() == [stop_line(signal.SIGTERM)]
+    stopped(process, (out / CHECKPOINT).exists, signal.SIGTERM)  # in scenario 2's training
     assert not (out / "metrics.json").exists()
     assert torch.load(out / CHECKPOINT, weights_only=False)["done"] == 1
     again = run_simloop([*argv, "--resume"], cache)
@@ -220,23 +221,12 @@ def test_sigterm_during_a_demo_over_an_earlier_run_leaves_the_new_run_whole(tmp_
     (out / RUN_MARKER).write_text("1\n")
     (out / "metrics.json").write_text('{"earlier": true}')
     (out / "earlier.png").write_bytes(b"png")
-    recording = out / "recording.rrd"
     process = start_simloop(["demo", "--out", str(out), "--overwrite", "--quiet"], tmp_path / "c")
-    try:
-        wait_for(process, lambda: recorded(recording))
-        process.send_signal(signal.SIGTERM)
-        _, stderr = process.communicate(timeout=300)
-    finally:
-        process.kill()
-    assert process.returncode == 143, stderr
-    assert stderr.splitlines() == [stop_line(signal.SIGTERM)]
+    stopped(process, lambda: recorded(out / "recording.rrd"), signal.SIGTERM)
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["interrupted"] and metrics["sim_seconds"] > 0
     assert not (out / "earlier.png").exists() and not (out / PREVIOUS).exists()
-    assert "interrupted" in (out / "report.md").read_text()
-    rerun = Path(sys.executable).with_name("rerun")
-    verify = subprocess.run([str(rerun), "rrd", "verify", str(recording)], capture_output=True)
-    assert verify.returncode == 0, verify.stderr
+    assert_whole_online_run(out)
 
 
 def test_a_disk_that_fills_up_during_a_run_leaves_no_recording_without_its_footer(tmp_path):
