@@ -79,10 +79,13 @@ def stop_status() -> int:
 
 def report_stop() -> int:
     """Print ``stop_line()`` on stderr (a terminal already gone, as after SIGHUP, is no error)
-    and return ``stop_status()``."""
+    and return ``stop_status()``; the signals received so far are then forgotten, so that a
+    later command in the same process (``simloop.cli.main`` from a script) reports its own."""
     with contextlib.suppress(OSError):
         print(stop_line(), file=sys.stderr, flush=True)
-    return stop_status()
+    status = stop_status()
+    _received.clear()
+    return status
 
 
 def ignore_stop_signals() -> None:

@@ -114,6 +114,20 @@ def test_a_stop_signal_during_start_up_or_work_exits_with_one_line(tmp_path, sig
     assert not (tmp_path / "w.npz").exists()
 
 
+NOHUP = (
+    "import signal; signal.signal(signal.SIGHUP, signal.SIG_IGN); "
+    "from simloop.interrupts import stop_on_signals; stop_on_signals(); "
+    "print(signal.getsignal(signal.SIGHUP) is signal.SIG_IGN, signal.getsignal(signal.SIGTERM))"
+)
+
+
+def test_a_stop_signal_the_caller_ignores_stays_ignored():
+    """Under ``nohup`` (SIGHUP ignored) a command still ignores SIGHUP, and stops on SIGTERM."""
+    done = subprocess.run([sys.executable, "-c", NOHUP], capture_output=True, text=True)
+    ignored, handler = done.stdout.split(maxsplit=1)
+    assert done.returncode == 0 and ignored == "True" and "_stop" in handler, done.stderr
+
+
 def test_the_stop_line_names_the_signal():
     assert stop_line(signal.SIGINT) == INTERRUPTED == "simloop: interrupted"
     assert stop_line(signal.SIGTERM) == "simloop: interrupted by SIGTERM"
