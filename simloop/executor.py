@@ -51,7 +51,7 @@ RAY_EXTRA = "pip install -e '.[ray]'"
 JOB_MODULES = ("scenarios.stream", "simloop.sweep", "simloop.stress", "simloop.learn")
 """Where the commands' job functions live: sample sets, stress runs, experiment runs."""
 WORKER_SIGNALS = "simloop.forkserver_signals"
-"""The forkserver's first import: its workers start with the stop signals ignored."""
+"""The forkserver's first import: its workers start with Ctrl-C and SIGHUP ignored."""
 """How to install the optional Ray dependency, named by the error of ``--ray`` without it."""
 
 

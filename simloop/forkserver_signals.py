@@ -7,5 +7,6 @@ SUMO workers), and those are stopped with SIGTERM; a job worker ignores it once 
 
 import signal
 
-for _signum in (signal.SIGINT, signal.SIGHUP):
-    signal.signal(_signum, signal.SIG_IGN)
+from simloop.interrupts import ignore_stop_signals
+
+ignore_stop_signals((signal.SIGINT, signal.SIGHUP))

@@ -88,10 +88,10 @@ def report_stop() -> int:
     return status
 
 
-def ignore_stop_signals() -> None:
+def ignore_stop_signals(signals: tuple[int, ...] = STOP_SIGNALS) -> None:
     """In a worker process: the stop signals that reach the whole process group (Ctrl-C at a
     terminal, ``docker stop``, systemd) are left to the driver, which cancels its jobs."""
-    for signum in STOP_SIGNALS:
+    for signum in signals:
         signal.signal(signum, signal.SIG_IGN)
 
 
