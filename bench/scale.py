@@ -1,13 +1,14 @@
 """Scale-out: the same jobs serially, on 2 local worker processes and as Ray tasks on 2 CPUs.
 
 Measured in one run: the generation of 8 highway-env and SUMO variants (``sample_set_bytes``,
-the job of ``simloop generate``; their SUMO networks built beforehand) and a 4-run stress
-sweep (``simloop stress``'s runs), each serially, with ``--workers 2`` and with ``--ray local``
-(2 CPUs); Ray's cost per task on empty tasks and on payloads the size of a generated sample
-set, beside the local processes' cost; and from these figures the projected time of a
-500-variant generation and a 120-run sweep on 1, 8 and 64 machines like this one (assumptions
-in ``PROJECTION_ASSUMPTIONS``). Each mode's start-up, paid once a command (a local Ray, the
-local workers' server importing the jobs' modules), is measured apart (``start_seconds``).
+the job of ``simloop generate``; their SUMO networks built beforehand) and a stress sweep
+(``simloop stress``'s runs: 2 perturbations x ``STRESS_STRATEGIES``, 4 runs), each serially,
+with ``--workers 2`` and with ``--ray local`` (2 CPUs); Ray's cost per task on empty tasks and
+on payloads the size of a generated sample set, beside the local processes' cost; and from
+these figures the projected time of a 500-variant generation and a 120-run sweep on 1, 8 and
+64 machines like this one (assumptions in ``PROJECTION_ASSUMPTIONS``). Each mode's start-up,
+paid once a command (a local Ray, the local workers' server importing the jobs' modules), is
+measured apart (``start_seconds``).
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ GENERATION = (
     "sumo:grid",
 )
 STRESS_STREAM = ("highway:merge", "highway:roundabout")
+STRESS_STRATEGIES = ("vanilla", "dgsm")
 MACHINES = (1, 8, 64)
 CORES = 2
 PROJECTION_ASSUMPTIONS = (
@@ -62,6 +64,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--stress-seconds", type=float, default=30.0, help="simulated seconds per scenario"
+    )
+    parser.add_argument(
+        "--stress-strategies",
+        default=",".join(STRESS_STRATEGIES),
+        help="the sweep's strategies, comma-separated (with 2 perturbations, 2 runs each)",
     )
 
 
@@ -151,13 +158,13 @@ def _generation_jobs(samples: int, variants: int) -> list[tuple]:
     return [(spec, 1000 + i, cfg, {}, SOURCES[spec.source]) for i, spec in enumerate(specs)]
 
 
-def _stress_jobs(seconds: float):
+def _stress_jobs(seconds: float, strategies: list[str]):
     stream = Stream(tuple(StreamItem(parse_spec(text)) for text in STRESS_STREAM))
     loop = LoopConfig(seconds_per_scenario=seconds)
     sweep = stress_sweep(
         stream,
         ["abrupt", "recurring"],
-        ["vanilla", "dgsm"],
+        strategies,
         0,
         loop,
         ONLINE_TRAINING,
@@ -206,6 +213,7 @@ def _mode_figures(what: str, seconds: dict[str, float], limit: dict) -> dict:
 def run(args: argparse.Namespace) -> dict:
     samples = getattr(args, "samples", 1000)
     stress_seconds = getattr(args, "stress_seconds", 30.0)
+    strategies = getattr(args, "stress_strategies", ",".join(STRESS_STRATEGIES)).split(",")
     serial, workers2 = ExecutorConfig(1), ExecutorConfig(CORES)
     ray2 = ExecutorConfig(CORES, ray="local")
     started = time.perf_counter()  # each mode's fixed start-up, once a command: apart
@@ -218,7 +226,10 @@ def run(args: argparse.Namespace) -> dict:
     jobs = _generation_jobs(samples, variants)
     names = [f"{spec} (seed {seed})" for spec, seed, *_ in jobs]
     # SUMO networks are built once per variant and cached: built here, before any timing
-    run_jobs(sample_set_bytes, _generation_jobs(20, variants), names, serial)
+    sumo = [i for i, (spec, *_) in enumerate(jobs) if spec.source == "sumo"]
+    if sumo:
+        small = _generation_jobs(20, variants)
+        run_jobs(sample_set_bytes, [small[i] for i in sumo], [names[i] for i in sumo], serial)
     machine = machine_parallel_speedup()
     modes = (("serial", serial), ("workers2", workers2), ("ray2", ray2))
     generation, outputs, limits, cores_used = {}, {}, {}, {"generation": {}, "stress": {}}
@@ -230,7 +241,7 @@ def run(args: argparse.Namespace) -> dict:
         cores_used["generation"][label] = round(cores, 3)
         if label == "serial":
             limits["generation"] = _limits(job_seconds, cores)
-    sweep = _stress_jobs(stress_seconds)
+    sweep = _stress_jobs(stress_seconds, strategies)
     stress, runs = {}, {}
     for label, cfg in modes:
         wall, cores, job_seconds, runs[label] = _measured(
@@ -260,6 +271,7 @@ def run(args: argparse.Namespace) -> dict:
         **_mode_figures("generation", generation, limits["generation"]),
         "generation_identical_bytes": outputs["workers2"] == outputs["serial"] == outputs["ray2"],
         "stress_runs": len(sweep.jobs),
+        "stress_strategies": strategies,
         "stress_seconds_per_scenario": stress_seconds,
         **_mode_figures("stress", stress, limits["stress"]),
         "stress_runs_identical": same_runs,

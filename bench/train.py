@@ -33,11 +33,12 @@ Measured in one run, on torch's current threads:
   emulation's, which a step that does part of its work in fp32 beats (3.8x the "peak" on a
   2-core AVX2 EPYC): they bound only native precisions;
 - the accuracy guard ``bf16_val_nll_rel_diff``: the held-out NLL of bf16 training against
-  fp32's after the same 40 steps, NLL_bf16 / NLL_fp32 - 1 for each of ``VALIDATION_SEEDS``
-  (data and weights; ``bf16_val_nll_rel_diffs``) and the magnitude of their mean (target:
-  within 2 %). The NLL falls steeply over those steps, so one seed's figure is as much the
-  drift between two trajectories as precision (bf16 comes out ahead about as often as behind);
-  the mean over seeds is what a systematic loss of accuracy would move.
+  fp32's after the same ``BenchConfig.validation_steps`` (40) steps, NLL_bf16 / NLL_fp32 - 1
+  for each of ``VALIDATION_SEEDS`` (data and weights; ``bf16_val_nll_rel_diffs``) and the
+  magnitude of their mean (target: within 2 %). The NLL falls steeply over those steps, so one
+  seed's figure is as much the drift between two trajectories as precision (bf16 comes out
+  ahead about as often as behind); the mean over seeds is what a systematic loss of accuracy
+  would move.
 
 The trainers start from the same weights, see the same batches of the same synthetic scenes and
 take turns (each trainer's timed steps add up to about the same wall time), so load from other
@@ -76,9 +77,8 @@ BATCH_SIZE = 128
 """Scenes per step: the paper's batch size (``TrainConfig.batch_size``)."""
 LEARNING_RATE = 0.001
 PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}
-VALIDATION_STEPS = 40
 VALIDATION_LR = 0.003
-"""The accuracy guard's schedule: enough Adam steps to move the NLL well below its start."""
+"""The accuracy guard's learning rate (its steps: ``BenchConfig.validation_steps``)."""
 VALIDATION_SEEDS = (0, 1, 2)
 """Seeds of the accuracy guard's data and weights."""
 
@@ -96,6 +96,10 @@ class BenchConfig:
     dt: float = 0.1
     warmup_steps: int = 2
     seed: int = 0
+    validation_steps: int = 40
+    """The accuracy guard's Adam steps: enough to move the NLL well below its start."""
+    validation_scenes: int = 512
+    """The accuracy guard's held-out scenes."""
 
 
 def synthetic_scenes(config: BenchConfig, model: ModelConfig) -> Scenes:
@@ -289,18 +293,23 @@ def conv_seconds_per_step(
 
 
 def measure(
-    seconds: float = 20.0, threads: int | None = None, compiled: bool = True, device: str = "cpu"
+    seconds: float = 20.0,
+    threads: int | None = None,
+    compiled: bool = True,
+    device: str = "cpu",
+    bench: BenchConfig | None = None,
 ) -> dict:
     """The figures of the module docstring; ``threads`` sets torch's intra-op threads for the
     run (None keeps the current setting); ``compiled``: measure the compiled trainers too;
-    ``device``: where every trainer, the reference and the GEMM peak run."""
+    ``device``: where every trainer, the reference and the GEMM peak run; ``bench``: the data
+    and schedule (default ``BenchConfig()``)."""
     if torch.device(device).type == "cuda" and not torch.cuda.is_available():
         raise SimloopError(f"--device {device}: torch sees no CUDA device here")
     previous_threads = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(threads)
     try:
-        return _measure(seconds, compiled, device)
+        return _measure(seconds, compiled, device, bench or BenchConfig())
     finally:
         torch.set_num_threads(previous_threads)
 
@@ -353,15 +362,17 @@ def _reference_trainer(model: SocialSTGCNN, batches: list[Scenes], floor: float)
 def validation_gap(
     config: ModelConfig, bench: BenchConfig, batches: list[Scenes], device: str = "cpu"
 ) -> float:
-    """NLL_bf16 / NLL_fp32 - 1 on held-out scenes after the same ``VALIDATION_STEPS`` steps
-    (Adam, from the same weights, on the same batches), each model evaluated in its precision."""
-    held_out = synthetic_scenes(replace(bench, n_scenes=512, seed=bench.seed + 1), config)
+    """NLL_bf16 / NLL_fp32 - 1 on ``bench.validation_scenes`` held-out scenes after the same
+    ``bench.validation_steps`` steps (Adam, from the same weights, on the same batches), each
+    model evaluated in its precision."""
+    held_out = replace(bench, n_scenes=bench.validation_scenes, seed=bench.seed + 1)
+    held_out = synthetic_scenes(held_out, config)
     held_out = held_out.to(device)
     nll = {}
     for name, dtype in PRECISIONS.items():
         model = SocialSTGCNN(config, seed=bench.seed, device=device)
         optimizer = torch.optim.Adam(model.parameters(), lr=VALIDATION_LR)
-        for i in range(VALIDATION_STEPS):
+        for i in range(bench.validation_steps):
             optimizer.zero_grad()
             with autocast(dtype, model.device):
                 loss = model.loss(batches[i % len(batches)])
@@ -372,10 +383,10 @@ def validation_gap(
     return nll["bf16"] / nll["fp32"] - 1
 
 
-def _measure(seconds: float, compiled: bool, device: str) -> dict:
+def _measure(seconds: float, compiled: bool, device: str, bench: BenchConfig) -> dict:
     logging.getLogger("torch._dynamo").setLevel(logging.ERROR)  # graph-break notes, not faults
     load_before = os.getloadavg()[0]
-    bench, config = BenchConfig(), ModelConfig()
+    config = ModelConfig()
     peaks_before = {name: gemm_gflops(dtype, device=device) for name, dtype in PRECISIONS.items()}
     convs = SocialSTGCNN(config, seed=bench.seed, device=device)
     conv_before = {

@@ -1,8 +1,13 @@
 """Test-wide settings: one torch thread, so timings and results do not depend on how busy the
 two cores are (simulator worker processes run beside the tests)."""
 
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
 import pytest
 import torch
+from filelock import FileLock
 
 torch.set_num_threads(1)
 
@@ -30,3 +35,27 @@ def local_ray():
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
     yield ray
     ray.shutdown()
+
+
+@pytest.fixture(scope="session")
+def built_once(request, tmp_path_factory) -> Callable[[str, Callable[[Path], None]], Path]:
+    """``built_once(name, build)``: the folder ``name`` that ``build(folder)`` filled, built by
+    the first test of the whole session that asks for it (under a file lock, whichever xdist
+    worker it runs on) and reused by every later one. Expensive results that several tests
+    compare with (a serial baseline run) are made once; the tests copy what they change."""
+    base = tmp_path_factory.getbasetemp()
+    root = base.parent if hasattr(request.config, "workerinput") else base
+    root = root / "built-once"
+    root.mkdir(exist_ok=True)
+
+    def get(name: str, build: Callable[[Path], None]) -> Path:
+        folder, done = root / name, root / f"{name}.done"
+        with FileLock(str(root / f"{name}.lock")):
+            if not done.exists():
+                shutil.rmtree(folder, ignore_errors=True)
+                folder.mkdir()
+                build(folder)
+                done.touch()
+        return folder
+
+    return get

@@ -11,7 +11,9 @@ from tests.conftest import RAY
 
 @RAY
 def test_scale_measures_every_mode_with_the_same_results_and_projects_from_them(local_ray):
-    figures = scale.run(argparse.Namespace(samples=30, variants=2, stress_seconds=13.0))
+    options = {"samples": 30, "variants": 2, "stress_seconds": 13.0, "stress_strategies": "vanilla"}
+    figures = scale.run(argparse.Namespace(**options))
+    assert figures["stress_runs"] == 2 and figures["stress_strategies"] == ["vanilla"]
     assert figures["generation_identical_bytes"] is True
     assert figures["stress_runs_identical"] is True
     for what in ("generation", "stress"):

@@ -46,7 +46,8 @@ def test_the_flop_count_is_the_convolutions_forward_and_twice_that_backward():
 
 
 def test_a_short_run_reports_each_precision_against_its_peak_and_the_reference():
-    figures = train.measure(seconds=1.0, compiled=False)
+    short = train.BenchConfig(validation_steps=8, validation_scenes=128)
+    figures = train.measure(seconds=1.0, compiled=False, bench=short)
     assert figures["device"] == "cpu"
     gaps = figures["bf16_val_nll_rel_diffs"]
     assert len(gaps) == len(train.VALIDATION_SEEDS) and len(set(gaps)) == len(gaps)

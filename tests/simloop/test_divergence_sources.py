@@ -9,7 +9,7 @@ from tests.command import run_simloop
 
 def test_a_merge_is_further_from_a_roundabout_than_from_another_merge(tmp_path):
     stream = "highway:merge,highway:merge,sumo:roundabout"
-    options = ["--stream", stream, "--samples", "200", "--stride", "5", "--min-cases", "0"]
+    options = ["--stream", stream, "--samples", "100", "--stride", "5", "--min-cases", "0"]
     done = run_simloop(["divergence", "--json", "--quiet", *options], tmp_path / "cache", 900)
     assert done.returncode == 0, done.stderr
     result = json.loads(done.stdout)

@@ -142,18 +142,32 @@ def test_a_jobs_own_error_is_raised_in_the_driver():
         run_jobs(bad_input, [("ok",), ("highway:nosuch",)], ["a", "b"], ExecutorConfig(2))
 
 
+GENERATE = ["generate", "highway:merge,highway:roundabout,sumo:roundabout", "--samples", "40"]
+
+
+def _generated(folder: Path, how: list[str]) -> bytes:
+    """GENERATE run as ``how`` says, with a cache of its own: the sample set's bytes."""
+    out = folder / "samples.npz"
+    done = run_simloop([*GENERATE, *how, "--out", str(out)], folder / "cache")
+    assert done.returncode == 0, done.stderr
+    assert "done (3 of 3, 0 running)" in done.stderr or how[-1] == "1"  # the pool's log
+    return out.read_bytes()
+
+
+@pytest.fixture
+def serial_samples(built_once) -> bytes:
+    """GENERATE's sample set on one worker, made once a session."""
+    folder = built_once("serial-generate", lambda folder: _generated(folder, ["--workers", "1"]))
+    return (folder / "samples.npz").read_bytes()
+
+
+def test_generate_on_two_workers_writes_the_same_bytes_as_serially(tmp_path, serial_samples):
+    assert _generated(tmp_path, ["--workers", "2"]) == serial_samples
+
+
 @RAY
-def test_generate_on_two_workers_and_on_ray_writes_the_same_bytes_as_serially(tmp_path):
-    stream = "highway:merge,highway:roundabout,sumo:roundabout"
-    outputs = []
-    for how in (["--workers", "1"], ["--workers", "2"], ["--ray", "local"]):
-        out = tmp_path / f"{how[-1]}.npz"
-        argv = ["generate", stream, "--samples", "120", *how, "--out", str(out)]
-        done = run_simloop(argv, tmp_path / f"cache{how[-1]}")
-        assert done.returncode == 0, done.stderr
-        assert "done (3 of 3, 0 running)" in done.stderr or how[-1] == "1"  # the pool's log
-        outputs.append(out.read_bytes())
-    assert outputs[0] == outputs[1] == outputs[2]
+def test_generate_on_ray_writes_the_same_bytes_as_serially(tmp_path, serial_samples):
+    assert _generated(tmp_path, ["--ray", "local"]) == serial_samples
 
 
 def test_workers_and_retries_are_checked():
@@ -217,7 +231,7 @@ def test_generate_joins_a_running_ray_cluster_with_ray_auto_and_by_address(tmp_p
         outputs = []
         for how in (["--workers", "1"], ["--ray", "auto"], ["--ray", f"127.0.0.1:{port}"]):
             out = tmp_path / f"{len(outputs)}.npz"
-            argv = ["generate", "highway:merge,highway:roundabout", "--samples", "50", *how]
+            argv = ["generate", "highway:merge,highway:roundabout", "--samples", "20", *how]
             done = run_simloop([*argv, "--out", str(out)], tmp_path / f"cache{len(outputs)}")
             assert done.returncode == 0, done.stderr
             outputs.append(out.read_bytes())

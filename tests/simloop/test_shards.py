@@ -4,6 +4,10 @@ what is missing or changed; ``data inspect`` and the learner read the folder lik
 
 import hashlib
 import json
+import shutil
+from pathlib import Path
+
+import pytest
 
 from scenarios import shards
 from scenarios.samples import SampleSet
@@ -14,39 +18,63 @@ STREAM = ["highway:merge,sumo:roundabout", "--endless", "random", "--scenarios",
 SMALL = ["--samples", "60"]
 
 
-def generate(tmp_path, out, *extra):
-    done = run_simloop(["generate", *STREAM, *SMALL, "--out", str(out), *extra], tmp_path / "c")
-    return done
+def generate(tmp_path, out, *extra, cache="c"):
+    """``generate`` of STREAM into ``out``, with the cache ``tmp_path / cache``."""
+    return run_simloop(["generate", *STREAM, *SMALL, "--out", str(out), *extra], tmp_path / cache)
 
 
-@RAY
-def test_a_shard_folder_holds_each_variant_and_its_manifest_the_same_on_any_executor(tmp_path):
-    outs = {}
-    for how in (["--workers", "1"], ["--workers", "2"], ["--ray", "local"]):
-        outs[how[-1]] = out = tmp_path / how[-1]
-        done = generate(tmp_path, out, *how)
-        assert done.returncode == 0, done.stderr
-        assert "3 shards (3 built, 0 kept from before)" in done.stdout
-    manifest = json.loads((outs["1"] / shards.MANIFEST).read_text())
+def _generate_serially(folder: Path) -> None:
+    done = generate(folder, folder / "shards", "--workers", "1")
+    assert done.returncode == 0, done.stderr
+    assert "3 shards (3 built, 0 kept from before)" in done.stdout
+
+
+@pytest.fixture
+def serial_shards(built_once, tmp_path) -> Path:
+    """STREAM's shard folder generated on one worker (once a session), copied for this test:
+    ``tmp_path / "shards"``, and its cache ``tmp_path / "c"``."""
+    shutil.copytree(built_once("serial-shards", _generate_serially), tmp_path, dirs_exist_ok=True)
+    return tmp_path / "shards"
+
+
+def test_a_shard_folder_holds_each_variant_and_its_manifest(serial_shards):
+    manifest = json.loads((serial_shards / shards.MANIFEST).read_text())
     assert manifest["complete"] and manifest["variants"] == 3
     files = [entry["file"] for entry in manifest["shards"]]
     assert [name.split("-", 1)[0] for name in files] == ["00000", "00001", "00002"]
+    assert sorted(p.name for p in serial_shards.iterdir()) == sorted([*files, shards.MANIFEST])
     for entry in manifest["shards"]:
-        data = (outs["1"] / entry["file"]).read_bytes()
+        data = (serial_shards / entry["file"]).read_bytes()
         assert hashlib.sha256(data).hexdigest() == entry["sha256"]
         samples = SampleSet.from_bytes(data, entry["file"])
         assert len(samples) == entry["samples"] == 60
         assert samples.specs[0].startswith(entry["spec"])
         assert entry["parameters"] and entry["seed"] > 0
-    for how in ("2", "local"):
-        assert sorted(p.name for p in outs[how].iterdir()) == sorted([*files, shards.MANIFEST])
-        for name in [*files, shards.MANIFEST]:
-            assert (outs[how] / name).read_bytes() == (outs["1"] / name).read_bytes(), name
 
 
-def test_resume_builds_only_the_missing_or_changed_shards(tmp_path):
-    out = tmp_path / "shards"
-    assert generate(tmp_path, out, "--workers", "1").returncode == 0
+def assert_same_shards(tmp_path, serial: Path, how: list[str]) -> None:
+    """STREAM generated as ``how`` says, with a cache of its own (the samples are made, not
+    read), is the serial shard folder byte for byte."""
+    out = tmp_path / how[-1]
+    done = generate(tmp_path, out, *how, cache=f"cache-{how[-1]}")
+    assert done.returncode == 0, done.stderr
+    assert "3 shards (3 built, 0 kept from before)" in done.stdout
+    assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in serial.iterdir())
+    for path in serial.iterdir():
+        assert (out / path.name).read_bytes() == path.read_bytes(), path.name
+
+
+def test_a_shard_folder_is_the_same_on_two_workers(tmp_path, serial_shards):
+    assert_same_shards(tmp_path, serial_shards, ["--workers", "2"])
+
+
+@RAY
+def test_a_shard_folder_is_the_same_on_ray(tmp_path, serial_shards):
+    assert_same_shards(tmp_path, serial_shards, ["--ray", "local"])
+
+
+def test_resume_builds_only_the_missing_or_changed_shards(tmp_path, serial_shards):
+    out = serial_shards
     manifest = json.loads((out / shards.MANIFEST).read_text())
     first, second, third = (out / entry["file"] for entry in manifest["shards"])
     whole = {path.name: path.read_bytes() for path in (first, second, third)}
@@ -68,9 +96,8 @@ def test_resume_builds_only_the_missing_or_changed_shards(tmp_path):
     )
 
 
-def test_data_inspect_and_train_read_a_shard_folder(tmp_path):
-    out = tmp_path / "shards"
-    assert generate(tmp_path, out).returncode == 0
+def test_data_inspect_and_train_read_a_shard_folder(tmp_path, serial_shards):
+    out = serial_shards
     inspected = run_simloop(["data", "inspect", str(out), "--json"], tmp_path / "c")
     assert inspected.returncode == 0, inspected.stderr
     summary = json.loads(inspected.stdout)

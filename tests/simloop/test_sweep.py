@@ -4,11 +4,15 @@ cache, and Ctrl-C keeps the runs that finished."""
 
 import json
 import os
+import shutil
 import signal
 import time
+from pathlib import Path
 
 import psutil
+import pytest
 
+from scenarios.spec import SOURCES
 from simloop.cli import main
 from simloop.interrupts import stop_line
 from simloop.metrics import reproducible
@@ -28,34 +32,58 @@ def run_metrics(out, runs) -> dict:
     return {run: reproducible(json.loads((out / run / "metrics.json").read_text())) for run in runs}
 
 
+def _stress_serially(folder: Path) -> None:
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setitem(SOURCES, "fake", "tests.scenarios.fake_source")
+        patch.setenv("SIMLOOP_CACHE", str(folder / "cache"))
+        assert main([*STRESS, "--out", str(folder / "stress"), "--workers", "1"]) == 0
+
+
+@pytest.fixture
+def serial_stress(built_once) -> Path:
+    """STRESS run once a session on one worker (``stress``: its output folder, ``cache``: the
+    cache that holds its finished runs), for the tests that compare with it or run it again."""
+    return built_once("serial-stress", _stress_serially)
+
+
+def assert_serial_results(serial: Path, out: Path) -> None:
+    """The runs and the summary of the sweep in ``out`` are those of the serial one."""
+    assert run_metrics(out, RUNS) == run_metrics(serial / "stress", RUNS)
+    assert (out / "stress.json").read_bytes() == (serial / "stress" / "stress.json").read_bytes()
+
+
+def test_stress_on_two_workers_gives_the_serial_runs_results(tmp_path, serial_stress):
+    assert run_metrics(serial_stress / "stress", RUNS)["abrupt/dgsm"]["train_steps"] > 0
+    out = tmp_path / "stress"  # the fake fixture's own, empty cache: the runs run, not read
+    assert main([*STRESS, "--out", str(out), "--workers", "2"]) == 0
+    assert_serial_results(serial_stress, out)
+
+
 @RAY
-def test_stress_on_two_workers_and_on_ray_gives_the_serial_runs_results(tmp_path, local_ray):
-    outs = {}
-    for how in (["--workers", "1"], ["--workers", "2"], ["--ray", "local"]):
-        outs[how[-1]] = out = tmp_path / how[-1]
-        assert main([*STRESS, "--out", str(out), *how]) == 0
-    serial = run_metrics(outs["1"], RUNS)
-    assert serial["abrupt/dgsm"]["train_steps"] > 0
-    for how in ("2", "local"):
-        assert run_metrics(outs[how], RUNS) == serial, how
-        stress = (outs[how] / "stress.json").read_bytes()
-        assert stress == (outs["1"] / "stress.json").read_bytes()
+def test_stress_on_ray_gives_the_serial_runs_results(tmp_path, serial_stress, local_ray):
+    out = tmp_path / "stress"
+    assert main([*STRESS, "--out", str(out), "--ray", "local"]) == 0
+    assert_serial_results(serial_stress, out)
 
 
-def test_experiments_on_two_workers_give_the_serial_runs_results(tmp_path):
+def test_experiments_on_two_workers_give_the_serial_runs_results(tmp_path, monkeypatch):
     strategies = ["vanilla", "gsm", "dgsm"]
     outs = {}
     for workers in ("1", "2"):
         outs[workers] = out = tmp_path / workers
+        monkeypatch.setenv("SIMLOOP_CACHE", str(tmp_path / f"cache-{workers}"))  # runs each
         argv = ["experiment", "compare", "--stream", STREAM, "--out", str(out), *TINY]
         assert main([*argv, "--strategies", ",".join(strategies), "--workers", workers]) == 0
     serial = run_metrics(outs["1"], strategies)
     assert run_metrics(outs["2"], strategies) == serial
 
 
-def test_a_sweep_run_again_takes_its_finished_runs_from_the_cache(tmp_path, capsys):
+def test_a_sweep_run_again_takes_its_finished_runs_from_the_cache(
+    tmp_path, monkeypatch, serial_stress, capsys
+):
+    shutil.copytree(serial_stress, tmp_path, dirs_exist_ok=True)
     out = tmp_path / "stress"
-    assert main([*STRESS, "--out", str(out)]) == 0
+    monkeypatch.setenv("SIMLOOP_CACHE", str(tmp_path / "cache"))
     first = (out / "stress.json").read_bytes()
     capsys.readouterr()
     assert main([*STRESS, "--out", str(out)]) == 0  # the same sweep: no --overwrite needed
