@@ -29,7 +29,6 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
-import qpsolvers
 import torch
 from torch import nn
 
@@ -78,6 +77,8 @@ def solve_gem_dual(gram: np.ndarray, past_dot_current: np.ndarray, config: GemCo
     linear_unit = past_dot_current / scale
     hessian = 0.5 * (gram_unit + gram_unit.T) + config.eps * np.eye(t)
     lower = np.full(t, config.margin)
+    import qpsolvers  # here, not at import: 0.3 s of every command's start-up otherwise
+
     try:
         v = qpsolvers.solve_qp(hessian, linear_unit, lb=lower, solver=config.solver)
     except (qpsolvers.QPError, ValueError, ArithmeticError) as error:

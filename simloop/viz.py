@@ -43,12 +43,14 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import importlib.util
 import ipaddress
 import os
 import socket
 import sys
 import threading
 import time
+import types
 import urllib.parse
 import uuid
 import warnings
@@ -59,13 +61,28 @@ from typing import Any, TypeVar
 
 import numpy as np
 import pyarrow as pa
-import rerun as rr
-import rerun.blueprint as rrb
-from rerun.error_utils import catch_and_log_exceptions
 
 from scenarios.tracks import FRAME_SECONDS
 from simloop import agent_columns as columns
 from simloop.errors import SimloopError
+
+
+def _lazy_module(name: str) -> types.ModuleType:
+    """The module ``name``, imported on the first use of one of its attributes (the recipe of
+    ``importlib.util.LazyLoader``): a command that logs nothing does not pay rerun's 0.6 s."""
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.find_spec(name)
+    if spec is None or spec.loader is None:
+        raise ModuleNotFoundError(f"no module named {name!r}", name=name)
+    spec.loader = importlib.util.LazyLoader(spec.loader)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+rr = _lazy_module("rerun")
 
 MODES = ("off", "save", "spawn", "connect", "serve")
 """off: nothing; save: DIR/recording.rrd; spawn: a native viewer (falls back to save without a
@@ -317,14 +334,14 @@ def has_display(environ: Mapping[str, str] | None = None) -> bool:
     return bool(env.get("DISPLAY") or env.get("WAYLAND_DISPLAY"))
 
 
-def default_blueprint(config: VizConfig) -> rrb.Blueprint:
+def default_blueprint(config: VizConfig) -> rr.blueprint.Blueprint:
     """The default layout: two 2-D tabs, the view that follows the ego (``world`` translated by
     minus the ego's position, ``ego_view_half_width`` either side) and the whole ``map``, both
     with ``world/cv`` hidden, above the legend; beside them a column of ``metrics`` time series
     and the events."""
     baselines = dict(config.baselines)
     series = [
-        rrb.TimeSeriesView(
+        rr.blueprint.TimeSeriesView(
             origin="metrics",
             contents=[f"metrics/{group}/**"]
             + ([f"metrics/{baselines[group]}/**"] if group in baselines else []),
@@ -332,30 +349,36 @@ def default_blueprint(config: VizConfig) -> rrb.Blueprint:
         )
         for group in config.metric_groups
     ]
-    hide_cv = {"world/cv": rrb.EntityBehavior(visible=False)}
+    hide_cv = {"world/cv": rr.blueprint.EntityBehavior(visible=False)}
     half = config.ego_view_half_width
-    ego = rrb.Spatial2DView(
+    ego = rr.blueprint.Spatial2DView(
         origin="/",
         contents=["+ /world/**"],
         name="around the ego",
         overrides=hide_cv,
-        visual_bounds=rrb.VisualBounds2D(x_range=[-half, half], y_range=[-half / 2, half / 2]),
+        visual_bounds=rr.blueprint.VisualBounds2D(
+            x_range=[-half, half], y_range=[-half / 2, half / 2]
+        ),
     )
-    world = rrb.Spatial2DView(origin="world", name="map", overrides=hide_cv)
-    legend = rrb.Spatial2DView(
+    world = rr.blueprint.Spatial2DView(origin="world", name="map", overrides=hide_cv)
+    legend = rr.blueprint.Spatial2DView(
         origin="legend",
         name="legend",
-        visual_bounds=rrb.VisualBounds2D(
+        visual_bounds=rr.blueprint.VisualBounds2D(
             x_range=[-3.0, LEGEND_LINE[1] * len(config.style.classes())], y_range=[-2.0, 2.0]
         ),
     )
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Vertical(rrb.Tabs(ego, world, active_tab=0), legend, row_shares=[9, 1]),
-            rrb.Vertical(*series, rrb.TextLogView(origin="events", name="events")),
+    return rr.blueprint.Blueprint(
+        rr.blueprint.Horizontal(
+            rr.blueprint.Vertical(
+                rr.blueprint.Tabs(ego, world, active_tab=0), legend, row_shares=[9, 1]
+            ),
+            rr.blueprint.Vertical(
+                *series, rr.blueprint.TextLogView(origin="events", name="events")
+            ),
             column_shares=[3, 2],
         ),
-        rrb.TimePanel(timeline="tick"),
+        rr.blueprint.TimePanel(timeline="tick"),
     )
 
 
@@ -420,7 +443,9 @@ def _guarded(method: _Method, name: str | None = None) -> _Method:
             return
         started = time.perf_counter()
         try:
-            with catch_and_log_exceptions(context=f"simloop.viz.{where}", strict=True):
+            with rr.error_utils.catch_and_log_exceptions(
+                context=f"simloop.viz.{where}", strict=True
+            ):
                 method(self, *args, **kwargs)
         except SimloopError:
             raise
@@ -463,7 +488,7 @@ class RerunSink:
         started = time.perf_counter()
         stream = None
         try:
-            with catch_and_log_exceptions(context="simloop.viz.open", strict=True):
+            with rr.error_utils.catch_and_log_exceptions(context="simloop.viz.open", strict=True):
                 stream = rr.RecordingStream(
                     config.application_id,
                     recording_id=recording_id_for(config.application_id, config.seed),
@@ -484,7 +509,7 @@ class RerunSink:
         """True while the sink records (not off, not closed, no fault met)."""
         return self._stream is not None
 
-    def _open(self, stream: rr.RecordingStream, blueprint: rrb.Blueprint) -> None:
+    def _open(self, stream: rr.RecordingStream, blueprint: rr.blueprint.Blueprint) -> None:
         """Attach the stream to the sink of ``self.mode``."""
         config = self.config
         if self.mode == "spawn":

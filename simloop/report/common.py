@@ -25,12 +25,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from matplotlib.axes import Axes
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 
 from scenarios.cache import write_atomic
 from simloop.errors import SimloopError
+
+if typing.TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.colors import Colormap
+    from matplotlib.figure import Figure
 
 REPORT_FILE = "report.md"
 METRICS_FILE = "metrics.json"
@@ -382,9 +384,20 @@ def ckld_pairs_text(
 
 def new_figure(style: ReportStyle, width: float, height: float) -> Figure:
     """A new figure of ``width`` x ``height`` inches on its own Agg canvas."""
+    # matplotlib is imported when a report draws: not in the start-up of every command
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
     figure = Figure(figsize=(width, height), dpi=style.dpi, layout="constrained")
     FigureCanvasAgg(figure)
     return figure
+
+
+def colormap(name: str) -> Colormap:
+    """matplotlib's colormap ``name``."""
+    import matplotlib
+
+    return matplotlib.colormaps[name]
 
 
 def two_panel_figure(

@@ -21,11 +21,9 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import matplotlib
 import numpy as np
-from matplotlib.axes import Axes
-from matplotlib.figure import Figure
 
 from simloop.errors import SimloopError
 from simloop.report.common import (
@@ -36,6 +34,7 @@ from simloop.report.common import (
     UNITS_NOTE,
     LineFit,
     ReportStyle,
+    colormap,
     fit_line,
     format_table,
     in_order,
@@ -62,6 +61,10 @@ from simloop.report.offline import (
     last_row,
     run_label,
 )
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 MEMORY_PNG = "memory.png"
 COMPARE_PNG = "compare.png"
@@ -206,7 +209,7 @@ def _forgetting_panel(
     ax: Axes, rows: Sequence[PairForgetting], key: str, style: ReportStyle
 ) -> None:
     """One panel (``key`` = forgetting_ade or forgetting_fde): points and a line per strategy."""
-    colours = matplotlib.colormaps[style.palette]
+    colours = colormap(style.palette)
     for number, strategy in enumerate(in_order(r.strategy for r in rows)):
         colour = colours(number % colours.N)
         mine = [r for r in rows if r.strategy == strategy and r.weighted_ckld is not None]
@@ -547,7 +550,7 @@ def cost_ratios(runs: Sequence[Mapping]) -> tuple[float | None, float | None]:
 
 def _error_bars(ax, runs: Sequence[dict], everyone: Sequence[str], style: ReportStyle) -> None:
     """Grouped bars of the average errors (m) of one stream's runs, one colour per strategy."""
-    colours = matplotlib.colormaps[style.palette]
+    colours = colormap(style.palette)
     width = 0.8 / len(runs)
     groups = np.arange(len(AVERAGE_KEYS))
     for number, run in enumerate(runs):
@@ -581,7 +584,7 @@ def _compare_figure(runs: Sequence[dict], style: ReportStyle) -> Figure:
     streams = _streams(runs)
     figure = new_figure(style, 2.2 * style.figure_width, style.panel_height * len(streams))
     grid = figure.subplots(len(streams), 3, squeeze=False, width_ratios=[2, 1, 1])
-    colours = matplotlib.colormaps[style.palette]
+    colours = colormap(style.palette)
     everyone = in_order(r["strategy"] for r in runs)
     for (errors_ax, time_ax, memory_ax), stream in zip(grid, streams, strict=True):
         mine = [r for r in runs if tuple(r["scenarios"]) == stream]

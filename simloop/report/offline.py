@@ -17,10 +17,9 @@ from __future__ import annotations
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import matplotlib
 import numpy as np
-from matplotlib.figure import Figure
 
 from dgsm.trainer import PER_SCENARIO, Matrix, OfflineMetrics
 from simloop.errors import SimloopError
@@ -34,6 +33,7 @@ from simloop.report.common import (
     check_required_keys,
     check_typed,
     ckld_pairs_text,
+    colormap,
     format_table,
     is_number,
     label_points,
@@ -48,6 +48,9 @@ from simloop.report.common import (
     typed_hints,
     write_markdown,
 )
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 ERROR_MATRIX_PNG = "error_matrix.png"
 FORGETTING_PNG = "forgetting_vs_wckld.png"
@@ -198,11 +201,11 @@ def _error_matrix_figure(metrics: Mapping, style: ReportStyle) -> Figure:
     n = len(names)
     side = n * style.heatmap_cell + 2.0
     figure = new_figure(style, max(style.figure_width, 2 * side + 1.0), max(3.0, side))
-    colormap = matplotlib.colormaps[style.colormap].with_extremes(bad="white")
+    shading = colormap(style.colormap).with_extremes(bad="white")
     ticks = [_scenario_tick(i, name, style) for i, name in enumerate(names)]
     for ax, key in zip(figure.subplots(1, 2), ("ade", "fde"), strict=True):
         values = _lower_matrix(metrics[key])
-        image = ax.imshow(np.ma.masked_invalid(values), cmap=colormap)
+        image = ax.imshow(np.ma.masked_invalid(values), cmap=shading)
         _annotate_heatmap(ax, values, image, style)
         ax.set_xticks(range(n), ticks, fontsize=7, rotation=30, ha="right", rotation_mode="anchor")
         ax.set_yticks(range(n), ticks, fontsize=7)

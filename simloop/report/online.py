@@ -27,11 +27,9 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import matplotlib
 import numpy as np
-from matplotlib.axes import Axes
-from matplotlib.figure import Figure
 
 from dgsm.metrics import backward_transfer
 from dgsm.metrics import forgetting as metrics_forgetting
@@ -47,6 +45,7 @@ from simloop.report.common import (
     check_required_keys,
     check_typed,
     ckld_pairs_text,
+    colormap,
     format_table,
     in_order,
     markdown_image,
@@ -59,6 +58,10 @@ from simloop.report.common import (
     stream_label,
     write_markdown,
 )
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 FORGETTING_CURVE_PNG = "forgetting_curve.png"
 ONLINE_ADE_PNG = "online_ade.png"
@@ -301,7 +304,7 @@ def stress_summary(metrics: dict) -> StressFigures:
 
 def scenario_colours(names: Sequence[str], style: ReportStyle) -> dict[str, tuple]:
     """One palette colour per scenario, in order of first appearance."""
-    colours = matplotlib.colormaps[style.palette]
+    colours = colormap(style.palette)
     return {name: colours(k % colours.N) for k, name in enumerate(names)}
 
 

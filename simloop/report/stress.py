@@ -17,10 +17,9 @@ from __future__ import annotations
 import json
 from collections.abc import Iterable, Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import matplotlib
 import numpy as np
-from matplotlib.figure import Figure
 
 from scenarios.cache import write_atomic
 from scenarios.tracks import FRAME_SECONDS
@@ -29,6 +28,7 @@ from simloop.report.common import (
     DEFAULT_STYLE,
     REPORT_FILE,
     ReportStyle,
+    colormap,
     format_table,
     in_order,
     markdown_image,
@@ -51,6 +51,10 @@ from simloop.report.online import (
     spans,
     stress_summary,
 )
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
 
 STRESS_JSON = "stress.json"
 STRESS_BARS_PNG = "stress_forgetting.png"
@@ -102,7 +106,7 @@ def stress_curve_figure(
     if _same_segments(runs):
         names = online_names(runs[0])
         shade_spans(ax, spans(runs[0]), scenario_colours(names, style), style)
-    colours = matplotlib.colormaps[style.palette]
+    colours = colormap(style.palette)
     baselines = []
     for number, (strategy, run) in enumerate(by_strategy.items()):
         names = online_names(run)
@@ -144,7 +148,7 @@ def _stress_bars(
     a run has no value)."""
     perturbations = list(figures)
     strategies = in_order(s for by_strategy in figures.values() for s in by_strategy)
-    colours = matplotlib.colormaps[style.palette]
+    colours = colormap(style.palette)
     groups = np.arange(len(perturbations))
     width = 0.8 / len(strategies)
     for number, strategy in enumerate(strategies):

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import qpsolvers
 import quadprog
 import torch
 from torch import nn
@@ -102,7 +103,7 @@ def test_qp_failure_falls_back_to_agem_and_is_counted(monkeypatch, failure):
             return lb * 0.0 + 1e6 * (np.arange(len(lb)) == 0) - 1e6 * (np.arange(len(lb)) == 1)
         return None
 
-    monkeypatch.setattr(gem.qpsolvers, "solve_qp", broken_solver)
+    monkeypatch.setattr(qpsolvers, "solve_qp", broken_solver)
     g, G = conflicting_gradients("random", seed=2)
     counters = ProjectionCounters()
     out = project_gradient(g, G, counters=counters)
@@ -208,7 +209,7 @@ def test_counters_add_up_over_calls_and_failures(monkeypatch):
         project_gradient(g, G, counters=counters)
     project_gradient(G[0], G[:1], counters=counters)  # agrees with its only constraint
     assert counters == ProjectionCounters(calls=3, projections=2, qp_failures=0)
-    monkeypatch.setattr(gem.qpsolvers, "solve_qp", lambda P, q, lb, solver: None)
+    monkeypatch.setattr(qpsolvers, "solve_qp", lambda P, q, lb, solver: None)
     for _ in range(2):
         project_gradient(g, G, counters=counters)
     assert counters == ProjectionCounters(calls=5, projections=4, qp_failures=2)
@@ -274,10 +275,10 @@ def test_an_unusable_dual_solution_is_a_qp_failure_naming_the_solver(monkeypatch
             "breaks a constraint": np.array([0.5, 0.5]),
         }[answer]
 
-    monkeypatch.setattr(gem.qpsolvers, "solve_qp", solver)
+    monkeypatch.setattr(qpsolvers, "solve_qp", solver)
     with pytest.raises(gem.QPFailure, match=message):
         gem.solve_gem_dual(np.eye(2), np.array([-1.0, 1.0]), GemConfig())
-    monkeypatch.setattr(gem.qpsolvers, "solve_qp", lambda P, q, lb, solver: np.array([1.0, 0.5]))
+    monkeypatch.setattr(qpsolvers, "solve_qp", lambda P, q, lb, solver: np.array([1.0, 0.5]))
     np.testing.assert_allclose(
         gem.solve_gem_dual(np.eye(2), np.array([-1.0, 1.0]), GemConfig()), [1.0, 0.5]
     )

@@ -13,6 +13,7 @@ from tests.command import start_simloop, sumo_workers
 def test_a_stopped_sumo_worker_is_killed_after_the_timeout_restarted_and_counted(tmp_path):
     out = tmp_path / "run"
     args = ["run", "--stream", "sumo:merge", "--seconds-per-scenario", "120"]
+    args += ["--predictor", "cv"]  # the simulator's fault, not the learner, is under test
     log = tmp_path / "stderr.txt"
     process = start_simloop(
         [*args, "--sim-timeout", "3", "--out", str(out)], tmp_path / "cache", stderr=log.open("w")

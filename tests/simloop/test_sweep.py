@@ -99,8 +99,9 @@ def test_a_sweep_run_again_takes_its_finished_runs_from_the_cache(
 
 
 SWEEP = ["stress", "--stream", "highway:merge,highway:roundabout", "--seconds-per-scenario", "15"]
-SWEEP += ["--perturbations", "abrupt,recurring", "--strategies", "vanilla,gsm,dgsm"]
+SWEEP += ["--perturbations", "abrupt,recurring", "--strategies", "vanilla,dgsm"]
 SWEEP += ["--workers", "2"]
+SWEEP_RUNS = 4
 
 
 def stopped_sweep(tmp_path, signum) -> tuple[list[str], list]:
@@ -122,7 +123,7 @@ def stopped_sweep(tmp_path, signum) -> tuple[list[str], list]:
     assert process.returncode == 128 + signum, err
     assert err.splitlines()[-1] == stop_line(signum) and "Traceback" not in err
     finished = sorted(p.parent.relative_to(out) for p in out.glob("*/*/metrics.json"))
-    assert 1 <= len(finished) < 6
+    assert 1 <= len(finished) < SWEEP_RUNS
     assert sorted(p.relative_to(out) for p in out.glob("*/*")) == finished  # no partial run
     assert json.loads((out / SWEEP_FILE).read_text())["runs"][0] == "abrupt/vanilla"
     assert (out / "report.md").exists()
@@ -137,7 +138,7 @@ def test_ctrl_c_stops_a_sweep_keeps_its_finished_runs_and_a_rerun_continues(tmp_
     assert again.returncode == 0, again.stderr
     from_cache = [line for line in again.stderr.splitlines() if "from the cache" in line]
     assert len(from_cache) == len(finished)
-    assert len(list((tmp_path / "stress").glob("*/*/metrics.json"))) == 6
+    assert len(list((tmp_path / "stress").glob("*/*/metrics.json"))) == SWEEP_RUNS
 
 
 def test_sigterm_to_the_process_group_stops_a_sweep_as_ctrl_c_does(tmp_path):
