@@ -457,16 +457,33 @@ class OnlineLearner:
         return state
 
 
+_fits_on_every_core = [True]
+"""Whether ``_all_cpu_threads`` raises torch's threads (False inside ``fits_on_torch_threads``)."""
+
+
 @contextmanager
 def _all_cpu_threads() -> Iterator[None]:
     """Torch on every core for a while: fitting MDNs blocks the loop, so the simulator that the
     per-tick work leaves a core to (``--threads``) is idle meanwhile."""
     previous = torch.get_num_threads()
-    torch.set_num_threads(max(previous, os.cpu_count() or 1))
+    if _fits_on_every_core[-1]:
+        torch.set_num_threads(max(previous, os.cpu_count() or 1))
     try:
         yield
     finally:
         torch.set_num_threads(previous)
+
+
+@contextmanager
+def fits_on_torch_threads() -> Iterator[None]:
+    """Inside, the MDN fits of an online run keep torch's thread count instead of taking every
+    core: for the jobs of a sweep, which fill the cores with jobs (a fit on every core in each
+    of N jobs at once runs N x the cores' threads, slower than one job after another)."""
+    _fits_on_every_core.append(False)
+    try:
+        yield
+    finally:
+        _fits_on_every_core.pop()
 
 
 def _window_arrays(arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:

@@ -34,6 +34,7 @@ from typing import Any
 import psutil
 import torch
 
+from dgsm.online import fits_on_torch_threads
 from scenarios.spec import SOURCES
 from scenarios.stream import BuildMany, SampleJob, sample_set_bytes
 from scenarios.sumo.stream import caller_hidden
@@ -44,9 +45,10 @@ from simloop.progress import ProgressBar
 Log = Callable[[str], None]
 OnResult = Callable[[int, Any], None]
 JOB_THREADS = 1
-"""torch threads of every job, wherever it runs: a job's floating-point results depend on how
-many threads share its matrix products, so a fixed count gives the same bytes serially, on
-local workers and on Ray; a sweep fills the cores with jobs instead."""
+"""torch threads of every job, wherever it runs, its online runs' MDN fits included: a job's
+floating-point results depend on how many threads share its matrix products, so a fixed count
+gives the same bytes serially, on local workers and on Ray; a sweep fills the cores with jobs
+instead."""
 RAY_EXTRA = "pip install -e '.[ray]'"
 JOB_MODULES = ("scenarios.stream", "simloop.sweep", "simloop.stress", "simloop.learn")
 """Where the commands' job functions live: sample sets, stress runs, experiment runs."""
@@ -102,7 +104,7 @@ def run_jobs(
     if cfg.serial or (cfg.ray is None and len(jobs) == 1):  # one job gains nothing from a process
         results = []
         for index, job in enumerate(jobs):
-            with _torch_threads(JOB_THREADS):
+            with _job_threads():
                 results.append(fn(*job))
             if on_result:
                 on_result(index, results[-1])
@@ -129,11 +131,13 @@ def sample_set_builder(cfg: ExecutorConfig, log: Log | None = None) -> BuildMany
 
 
 @contextlib.contextmanager
-def _torch_threads(threads: int) -> Iterator[None]:
+def _job_threads() -> Iterator[None]:
+    """A job's torch threads, ``JOB_THREADS``, also while an online run fits its MDNs."""
     previous = torch.get_num_threads()
-    torch.set_num_threads(threads)
+    torch.set_num_threads(JOB_THREADS)
     try:
-        yield
+        with fits_on_torch_threads():
+            yield
     finally:
         torch.set_num_threads(previous)
 
@@ -141,8 +145,7 @@ def _torch_threads(threads: int) -> Iterator[None]:
 def _outcome(fn: Callable[..., Any], job: tuple) -> tuple[str, Any, list]:
     """Run one job in a worker: ("ok", result) or ("error", exception), with the warnings it
     raised (the driver warns them, each once)."""
-    torch.set_num_threads(JOB_THREADS)
-    with warnings.catch_warnings(record=True) as caught:
+    with warnings.catch_warnings(record=True) as caught, _job_threads():
         warnings.simplefilter("always")
         try:
             result = ("ok", fn(*job))

@@ -12,11 +12,13 @@ from pathlib import Path
 
 import psutil
 import pytest
+import torch
 
+from dgsm import online
 from scenarios.errors import ScenarioError
 from simloop.cli import main
 from simloop.errors import SimloopError
-from simloop.executor import ExecutorConfig, run_jobs
+from simloop.executor import JOB_THREADS, ExecutorConfig, run_jobs
 from tests.command import run_simloop
 from tests.conftest import RAY
 
@@ -51,6 +53,12 @@ def bad_input(name: str) -> str:
     return name
 
 
+def fit_threads() -> int:
+    """torch's threads while an online run would fit its MDNs (``dgsm.online``)."""
+    with online._all_cpu_threads():
+        return torch.get_num_threads()
+
+
 def big_result(size: int) -> bytes:
     """More bytes than a pipe buffers: the worker is still sending when the driver receives."""
     return bytes(size)
@@ -82,7 +90,7 @@ def test_a_stop_while_an_outcome_arrives_cancels_every_worker(monkeypatch, capfd
 
 POOL_AFTER_JOBS = """
 import multiprocessing, os
-from simloop.executor import ExecutorConfig, run_jobs
+from simloop.executor import JOB_THREADS, ExecutorConfig, run_jobs
 from tests.simloop.test_executor import pid_and_value
 run_jobs(pid_and_value, [(1,), (2,)], "ab", ExecutorConfig(2))
 with multiprocessing.get_context("forkserver").Pool(2) as pool:  # exit: SIGTERM to each worker
@@ -168,6 +176,16 @@ def test_generate_on_two_workers_writes_the_same_bytes_as_serially(tmp_path, ser
 @RAY
 def test_generate_on_ray_writes_the_same_bytes_as_serially(tmp_path, serial_samples):
     assert _generated(tmp_path, ["--ray", "local"]) == serial_samples
+
+
+def test_a_jobs_mdn_fits_keep_the_jobs_one_thread_serially_and_on_workers(monkeypatch):
+    """A sweep fills the cores with jobs: a job that fitted on every core would run N x the
+    cores' threads at once; serially the same count keeps the same bytes."""
+    monkeypatch.setattr(os, "cpu_count", lambda: 4)
+    assert fit_threads() == max(torch.get_num_threads(), 4)  # a lone online run: every core
+    for workers in (1, 2):
+        results = run_jobs(fit_threads, [(), ()], ["a", "b"], ExecutorConfig(workers))
+        assert results == [JOB_THREADS, JOB_THREADS], workers
 
 
 def test_workers_and_retries_are_checked():
