@@ -139,8 +139,8 @@ def _measured(work) -> tuple[float, float, list[float], object]:
 def _limits(job_seconds: list[float], cores_used: float) -> dict:
     """What bounds the speedup on ``CORES`` slots of jobs that took ``job_seconds`` serially
     while the machine used ``cores_used`` cores: the best schedule of those jobs, and the cores
-    the serial run left idle (a SUMO job runs its simulator in a process beside the windowing,
-    a D-GSM run fits its MDNs on every core)."""
+    the serial run left idle (a SUMO job runs its simulator in a process beside the windowing;
+    a job's D-GSM fits keep its one thread, ``simloop.executor.JOB_THREADS``)."""
     total = sum(job_seconds)
     schedule = total / max(total / CORES, max(job_seconds))
     cores = CORES / max(cores_used, 1.0)
