@@ -280,8 +280,8 @@ def connect_ray(cfg: ExecutorConfig):
         return ray
     quiet = {"include_dashboard": False, "log_to_driver": False, "logging_level": "ERROR"}
     try:
-        if cfg.ray == "local":
-            ray.init(num_cpus=cfg.processes, **quiet)
+        if cfg.ray == "local":  # a new one, even beside a cluster that `ray start` runs
+            ray.init(address="local", num_cpus=cfg.processes, **quiet)
         else:
             ray.init(address=cfg.ray, **quiet)
     except (ConnectionError, RuntimeError, ValueError) as exc:

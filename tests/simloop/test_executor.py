@@ -236,6 +236,8 @@ def test_ray_auto_without_a_cluster_is_one_line(tmp_path, monkeypatch, capsys):
 
 @RAY
 def test_generate_joins_a_running_ray_cluster_with_ray_auto_and_by_address(tmp_path):
+    """``--ray auto`` and ``--ray ADDRESS`` join the cluster that ``ray start`` runs, and
+    ``--ray local`` beside it starts a Ray of its own (not refused as joining with CPUs)."""
     ray_cli = Path(sys.executable).with_name("ray")
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
@@ -247,12 +249,13 @@ def test_generate_joins_a_running_ray_cluster_with_ray_auto_and_by_address(tmp_p
     assert started.returncode == 0, started.stderr
     try:
         outputs = []
-        for how in (["--workers", "1"], ["--ray", "auto"], ["--ray", f"127.0.0.1:{port}"]):
+        ways = (["--ray", "auto"], ["--ray", f"127.0.0.1:{port}"], ["--ray", "local"])
+        for how in (["--workers", "1"], *ways):
             out = tmp_path / f"{len(outputs)}.npz"
             argv = ["generate", "highway:merge,highway:roundabout", "--samples", "20", *how]
             done = run_simloop([*argv, "--out", str(out)], tmp_path / f"cache{len(outputs)}")
             assert done.returncode == 0, done.stderr
             outputs.append(out.read_bytes())
-        assert outputs[0] == outputs[1] == outputs[2]
+        assert outputs[1:] == [outputs[0]] * 3
     finally:
         subprocess.run([str(ray_cli), "stop", "--force"], capture_output=True, timeout=120)
