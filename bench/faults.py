@@ -22,6 +22,7 @@ machine does not allow one.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
 import signal
 import subprocess
@@ -335,22 +336,29 @@ def _sigterm_train(folder: Path) -> Trial:
     )
 
 
-def _sigterm_stress_group(folder: Path) -> Trial:
-    """``stress`` on two workers, SIGTERM to the process group once a run has finished."""
-    out = folder / "stress"
-    argv = ["stress", "--stream", "highway:merge,highway:roundabout", "--workers", "2"]
-    argv += ["--perturbations", "abrupt,recurring", "--strategies", "vanilla,gsm"]
-    return Trial(
-        [*argv, "--seconds-per-scenario", "15", "--quiet", "--out", str(out)],
-        folder / "cache",
-        status=143,
-        stderr="interrupted",
-        complete=[out / SWEEP_FILE],
-        interrupt=(0.0,),
-        ready=lambda: any(out.glob("*/*/metrics.json")),
-        signum=signal.SIGTERM,
-        group=True,
-    )
+def _sigterm_stress_group(where: tuple[str, ...]) -> Callable[[Path], Trial]:
+    """``stress`` on ``where`` (two workers, a local Ray), SIGTERM to the process group once a
+    run has finished."""
+
+    def setup(folder: Path) -> Trial:
+        if "--ray" in where and importlib.util.find_spec("ray") is None:
+            raise _Skip("Ray is not installed")
+        out = folder / "stress"
+        argv = ["stress", "--stream", "highway:merge,highway:roundabout", *where]
+        argv += ["--perturbations", "abrupt,recurring", "--strategies", "vanilla,gsm"]
+        return Trial(
+            [*argv, "--seconds-per-scenario", "15", "--quiet", "--out", str(out)],
+            folder / "cache",
+            status=143,
+            stderr="interrupted",
+            complete=[out / SWEEP_FILE],
+            interrupt=(0.0,),
+            ready=lambda: any(out.glob("*/*/metrics.json")),
+            signum=signal.SIGTERM,
+            group=True,
+        )
+
+    return setup
 
 
 def _long_stream(folder: Path) -> Trial:
@@ -456,7 +464,8 @@ def cases() -> list[Case]:
         Case("signal/sighup-run", _signal_run((0.0,), signal.SIGHUP)),
         Case("signal/sigterm-demo-overwrite", _signal_run((0.0,), signal.SIGTERM, "demo")),
         Case("signal/sigterm-train", _sigterm_train),
-        Case("signal/sigterm-stress-workers", _sigterm_stress_group),
+        Case("signal/sigterm-stress-workers", _sigterm_stress_group(("--workers", "2"))),
+        Case("signal/sigterm-stress-ray", _sigterm_stress_group(("--ray", "local"))),
         Case("simulator/stopped-sumo-worker", _stopped_worker),
     ]
     return found
@@ -516,7 +525,7 @@ def run_case(case: Case, folder: Path) -> dict:
         "outcome": outcome,
         "status": process.returncode,
         "seconds": round(time.monotonic() - started, 1),
-        "stderr": lines[-1][:200] if lines else "",
+        "stderr": "\n".join(lines if outcome != "clean" else lines[-1:])[-2000:],
     }
 
 

@@ -39,7 +39,7 @@ from scenarios.spec import SOURCES
 from scenarios.stream import BuildMany, SampleJob, sample_set_bytes
 from scenarios.sumo.stream import caller_hidden
 from simloop.errors import SimloopError
-from simloop.interrupts import ignore_stop_signals
+from simloop.interrupts import ignore_stop_signals, kept_stop_handlers
 from simloop.progress import ProgressBar
 
 Log = Callable[[str], None]
@@ -280,10 +280,11 @@ def connect_ray(cfg: ExecutorConfig):
         return ray
     quiet = {"include_dashboard": False, "log_to_driver": False, "logging_level": "ERROR"}
     try:
-        if cfg.ray == "local":  # a new one, even beside a cluster that `ray start` runs
-            ray.init(address="local", num_cpus=cfg.processes, **quiet)
-        else:
-            ray.init(address=cfg.ray, **quiet)
+        with kept_stop_handlers():
+            if cfg.ray == "local":  # a new one, even beside a cluster that `ray start` runs
+                ray.init(address="local", num_cpus=cfg.processes, **quiet)
+            else:
+                ray.init(address=cfg.ray, **quiet)
     except (ConnectionError, RuntimeError, ValueError) as exc:
         reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise SimloopError(

@@ -96,6 +96,22 @@ def ignore_stop_signals(signals: tuple[int, ...] = STOP_SIGNALS) -> None:
 
 
 @contextlib.contextmanager
+def kept_stop_handlers() -> Iterator[None]:
+    """The stop signals' handlers as they were before the block, set again after it, also at
+    the C level: for a library that installs its own while it starts (``ray.init`` sets a
+    SIGTERM handler that exits at once and, in its core worker, one that prints a C stack and
+    aborts), so that SIGTERM still stops the command as Ctrl-C does. Main thread only."""
+    main = threading.current_thread() is threading.main_thread()
+    before = {signum: signal.getsignal(signum) for signum in STOP_SIGNALS} if main else {}
+    try:
+        yield
+    finally:
+        for signum, handler in before.items():
+            if handler is not None:  # None: not set from Python, nothing to put back
+                signal.signal(signum, handler)
+
+
+@contextlib.contextmanager
 def held_interrupts(second_exits: bool = False) -> Iterator[list[int]]:
     """Hold the stop signals for the block: each one is recorded in the yielded list instead of
     raising KeyboardInterrupt inside the block, and the caller decides what to do once it is

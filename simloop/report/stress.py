@@ -155,7 +155,7 @@ def _stress_bars(
         values = [figures[p].get(strategy, {}).get(key) for p in perturbations]
         bars = ax.bar(
             groups + (number - (len(strategies) - 1) / 2) * width,
-            [np.nan if v is None else v for v in values],
+            [0.0 if v is None else v for v in values],  # NaN bars collapse the layout
             width,
             color=colours(number % colours.N),
             label=strategy,

@@ -1,6 +1,7 @@
 """Online and stress reports as a user reads them: files, numbers, plots, forgetting and BWT."""
 
 import json
+import warnings
 
 import numpy as np
 import pytest
@@ -342,6 +343,22 @@ def test_stress_report_compares_strategies_per_perturbation(tmp_path):
     assert rows[("recurring", "vanilla")][2] == f"{2.6 - 1.8:+.3f}"
     assert rows[("recurring", "dgsm")][2] == f"{2.4 - 1.8:+.3f}"
     assert rows[("recurring", "dgsm")][9:] == ["3.22x", "2", "no"]
+
+
+def test_a_sweep_stopped_before_any_forgetting_was_measured_still_draws_its_bars(tmp_path):
+    """A sweep stopped early: every strategy's forgetting and BWT are n/a. The bars panel is
+    drawn without a layout warning (NaN bars collapsed its axes: a "simloop: warning:" line
+    before "interrupted")."""
+    runs = {
+        "abrupt": {
+            strategy: make_online_metrics(curve=(), strategy=strategy, online_curve=False)
+            for strategy in ("vanilla", "gsm")
+        }
+    }
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        report = write_stress_report(runs, tmp_path / "stress")
+    assert_readable_png(report.parent / "stress_forgetting.png")
 
 
 def test_bad_metrics_name_the_run_and_field_and_write_nothing(tmp_path):

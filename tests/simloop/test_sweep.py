@@ -100,18 +100,17 @@ def test_a_sweep_run_again_takes_its_finished_runs_from_the_cache(
 
 SWEEP = ["stress", "--stream", "highway:merge,highway:roundabout", "--seconds-per-scenario", "15"]
 SWEEP += ["--perturbations", "abrupt,recurring", "--strategies", "vanilla,dgsm"]
-SWEEP += ["--workers", "2"]
 SWEEP_RUNS = 4
 
 
-def stopped_sweep(tmp_path, signum) -> tuple[list[str], list]:
-    """SWEEP into ``tmp_path / "stress"``, stopped by ``signum`` sent to its whole process group
-    (as a terminal's Ctrl-C, ``docker stop`` or systemd send it) once a run has finished: the
-    driver cancels the jobs (its workers leave the signal to it), no traceback follows the one
-    line, only whole finished runs are kept and no process of the sweep is left. Its argv and
-    the finished runs."""
+def stopped_sweep(tmp_path, signum, where=("--workers", "2")) -> tuple[list[str], list]:
+    """SWEEP on ``where`` (2 workers, or a Ray) into ``tmp_path / "stress"``, stopped by
+    ``signum`` sent to its whole process group (as a terminal's Ctrl-C, ``docker stop`` or
+    systemd send it) once a run has finished: the driver cancels the jobs (its workers leave
+    the signal to it), no traceback follows the one line, only whole finished runs are kept
+    and no process of the sweep (nor of its Ray) is left. Its argv and the finished runs."""
     out, cache = tmp_path / "stress", tmp_path / "cache"
-    argv = [*SWEEP, "--out", str(out)]
+    argv = [*SWEEP, *where, "--out", str(out)]
     process = start_simloop(argv, cache, start_new_session=True)
     deadline = time.monotonic() + 300
     while not list(out.glob("*/*/metrics.json")) and time.monotonic() < deadline:
@@ -143,3 +142,10 @@ def test_ctrl_c_stops_a_sweep_keeps_its_finished_runs_and_a_rerun_continues(tmp_
 
 def test_sigterm_to_the_process_group_stops_a_sweep_as_ctrl_c_does(tmp_path):
     stopped_sweep(tmp_path, signal.SIGTERM)
+
+
+@RAY
+def test_sigterm_stops_a_sweep_on_ray_as_ctrl_c_does(tmp_path):
+    """``ray.init`` puts in a SIGTERM handler of its own (and its core worker one that prints
+    a C stack and aborts, exit -6): the driver keeps its own."""
+    stopped_sweep(tmp_path, signal.SIGTERM, ("--ray", "local"))
