@@ -7,14 +7,21 @@ interrupted``, ``... by SIGTERM``), exit status 128 + the signal's number, no tr
 inside an import, the KeyboardInterrupt would leave a half-imported module (numpy's, for one)
 that a library's own fallback then trips over with an unrelated error. A second signal ends the
 start-up at once. Once the command has returned, they are ignored while the interpreter shuts
-down.
+down. Output to a terminal that has gone (after the hang-up that sent SIGHUP) is dropped, not an
+error: the results are still written and the status is 129.
 """
 
 import os
 import signal
 import sys
 
-from simloop.interrupts import STOP_SIGNALS, held_interrupts, report_stop, stop_on_signals
+from simloop.interrupts import (
+    STOP_SIGNALS,
+    held_interrupts,
+    report_stop,
+    stop_on_signals,
+    survive_terminal_loss,
+)
 
 QUIET_RUST_LOG = "off"
 """``RUST_LOG`` unless the user sets it: rerun's own logger prints a multi-line, coloured error
@@ -26,6 +33,7 @@ def main() -> int:
     """Import and run ``simloop.cli.main`` on the command line."""
     os.environ.setdefault("RUST_LOG", QUIET_RUST_LOG)
     stop_on_signals()
+    survive_terminal_loss()
     with held_interrupts(second_exits=True) as pressed:
         from simloop import cli
     if pressed:

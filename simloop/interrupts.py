@@ -13,6 +13,7 @@ anything else is imported.
 """
 
 import contextlib
+import errno
 import os
 import signal
 import sys
@@ -86,6 +87,45 @@ def report_stop() -> int:
     status = stop_status()
     _received.clear()
     return status
+
+
+class _TerminalOutput:
+    """A terminal's output stream (stdout or stderr) that outlives the terminal: once a write or
+    flush fails with EIO (the terminal hung up, as when a closed window or ssh session sends
+    SIGHUP), its descriptor is pointed at /dev/null and the write is done again there, so the
+    command finishes writing its results and exits with its status instead of an OSError."""
+
+    def __init__(self, stream) -> None:
+        self._stream = stream
+
+    def _survive(self, action, *args):
+        try:
+            return action(*args)
+        except OSError as exc:
+            if exc.errno != errno.EIO:
+                raise
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, self._stream.fileno())
+            os.close(devnull)
+            return action(*args)
+
+    def write(self, text: str) -> int:
+        return self._survive(self._stream.write, text)
+
+    def flush(self) -> None:
+        self._survive(self._stream.flush)
+
+    def __getattr__(self, name: str):
+        return getattr(self._stream, name)
+
+
+def survive_terminal_loss() -> None:
+    """Make ``sys.stdout`` and ``sys.stderr``, where they are terminals, ``_TerminalOutput``s."""
+    for name in ("stdout", "stderr"):
+        stream = getattr(sys, name)
+        with contextlib.suppress(AttributeError, OSError, ValueError):
+            if os.isatty(stream.fileno()):
+                setattr(sys, name, _TerminalOutput(stream))
 
 
 def ignore_stop_signals(signals: tuple[int, ...] = STOP_SIGNALS) -> None:

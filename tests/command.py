@@ -43,11 +43,14 @@ def start_simloop(args: list[str], cache: Path, **popen: object) -> subprocess.P
     background job (CI) ignores SIGINT, one under ``nohup`` SIGHUP, and children inherit that."""
     options = {"stdout": subprocess.DEVNULL, "stderr": subprocess.PIPE, "text": True} | popen
     return subprocess.Popen(
-        [*simloop_command(), *args], env=command_env(cache), preexec_fn=_default_signals, **options
+        [*simloop_command(), *args],
+        env=command_env(cache),
+        preexec_fn=default_stop_signals,
+        **options,
     )
 
 
-def _default_signals() -> None:
+def default_stop_signals() -> None:
     for signum in STOP_SIGNALS:
         signal.signal(signum, signal.SIG_DFL)
 

@@ -7,10 +7,15 @@ A full or read-only disk is a small tmpfs mounted for the test: that needs root 
 stop root); elsewhere those cases are skipped with the reason."""
 
 import contextlib
+import fcntl
 import json
+import os
+import pty
+import select
 import signal
 import subprocess
 import sys
+import termios
 import time
 from pathlib import Path
 
@@ -21,7 +26,13 @@ from dgsm.trainer import CHECKPOINT
 from simloop.errors import INTERRUPTED, SHOWN_CHARACTERS, shown
 from simloop.interrupts import stop_line
 from simloop.outfolder import PREVIOUS, RUN_MARKER
-from tests.command import run_simloop, start_simloop
+from tests.command import (
+    command_env,
+    default_stop_signals,
+    run_simloop,
+    simloop_command,
+    start_simloop,
+)
 
 GENERATE = ["generate", "highway:merge", "--samples", "20", "--no-cache", "--quiet"]
 
@@ -212,6 +223,46 @@ def assert_whole_online_run(out: Path) -> None:
         [str(rerun), "rrd", "verify", str(out / "recording.rrd")], capture_output=True, text=True
     )
     assert verify.returncode == 0, verify.stderr
+
+
+def _on_a_terminal() -> None:
+    """In the child: a session of its own with the pseudo-terminal on fd 0 as its terminal, the
+    stop signals at their defaults."""
+    default_stop_signals()
+    os.setsid()
+    fcntl.ioctl(0, termios.TIOCSCTTY, 0)
+
+
+def test_a_run_whose_terminal_goes_away_keeps_its_results_and_exits_129(tmp_path):
+    """The window or ssh session closed: the kernel sends SIGHUP and every later write to the
+    terminal fails (EIO). The run still writes its results (the progress and the stop line are
+    lost with the terminal) and exits 129, not 1 with a traceback no one sees."""
+    out = tmp_path / "run"
+    argv = ["run", "--stream", "highway:merge", "--seconds-per-scenario", "600", "--out", str(out)]
+    master, terminal = pty.openpty()
+    process = subprocess.Popen(
+        [*simloop_command(), *argv],
+        stdin=terminal,
+        stdout=terminal,
+        stderr=terminal,
+        env=command_env(tmp_path / "cache"),
+        preexec_fn=_on_a_terminal,
+    )
+    os.close(terminal)
+    try:
+        shown = b""
+        deadline = time.monotonic() + 300
+        while not recorded(out / "recording.rrd"):
+            assert process.poll() is None and time.monotonic() < deadline, shown
+            if select.select([master], [], [], 0.05)[0]:
+                shown += os.read(master, 1 << 16)  # a terminal that is read: not blocked
+        assert b"highway:merge" in shown  # the progress went to the terminal
+        os.close(master)  # the terminal hangs up
+        assert process.wait(timeout=300) == 128 + signal.SIGHUP
+    finally:
+        process.kill()
+    assert json.loads((out / "metrics.json").read_text())["interrupted"]
+    assert_whole_online_run(out)
 
 
 def test_sigterm_during_train_keeps_its_checkpoint_and_resume_finishes_it(tmp_path):
