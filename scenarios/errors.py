@@ -43,8 +43,14 @@ _OS_REASONS = {
 
 
 def os_reason(exc: OSError) -> str:
-    """Why an OSError happened, in the words of an error line ("read-only file system")."""
-    return _OS_REASONS.get(exc.errno, exc.strerror or type(exc).__name__)
+    """Why an OSError happened, in the words of an error line ("read-only file system"); one
+    raised with a message but no errno (``OSError("...")``): its name and message."""
+    if exc.errno in _OS_REASONS:
+        return _OS_REASONS[exc.errno]
+    if exc.strerror:
+        return exc.strerror
+    message = shown(" ".join(str(exc).split()))
+    return f"{type(exc).__name__}: {message}" if message else type(exc).__name__
 
 
 class SimulatorError(ScenarioError):

@@ -8,6 +8,7 @@ message); a broken ``--init-from`` checkpoint stands in as the bad file a comman
 
 from __future__ import annotations
 
+import errno
 import json
 from collections.abc import Callable
 from pathlib import Path
@@ -16,6 +17,7 @@ import pytest
 
 from scenarios import spec as spec_module
 from simloop.cli import main
+from simloop.errors import os_error_line
 from tests.scenarios import fake_source
 from tests.scenarios.interaction_fixtures import read_lines, rewrite_line, write_v10
 
@@ -182,3 +184,14 @@ def test_a_simulator_that_never_runs_fails_the_command_with_status_1(tmp_path, c
         "nothing, last: RuntimeError: the simulator's own failure"
     ]
     assert json.loads((out / "metrics.json").read_text())["faults"]["simulator_restarts"] == 6
+
+
+def test_an_os_error_line_says_why_even_without_an_errno():
+    """A disk error is named in words; one raised with a message only (a library's
+    ``OSError("...")``) keeps its message, where the line said just "OSError"."""
+    read_only = OSError(errno.EROFS, "Read-only file system", "/c/x")
+    line = os_error_line(read_only, {"cache": Path("/c")})
+    assert line == "simloop: error: cache /c/x: read-only file system"
+    line = os_error_line(OSError("handle is\nclosed"), {})
+    assert line == "simloop: error: OSError: handle is closed"
+    assert os_error_line(TimeoutError(), {}) == "simloop: error: TimeoutError"

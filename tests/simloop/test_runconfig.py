@@ -7,6 +7,7 @@ import pytest
 
 from scenarios import spec as spec_module
 from simloop.cli import main
+from simloop.errors import shown
 
 TINY = ["--epochs", "1", "--samples", "60", "--batch-size", "16", "--memory-cl", "20"]
 TINY += ["--min-cases", "0", "--mdn-epochs", "2", "--quiet"]
@@ -66,5 +67,8 @@ def test_a_key_that_is_no_option_is_one_line_naming_file_and_key(tmp_path, capsy
     path.write_text('stream = "fake:lanes"\nlrr = 1\n')
     assert main(["train", "--config", str(path)]) == 2
     err = capsys.readouterr().err
-    assert err.startswith(f"simloop: error: {path}: 'lrr' is no option of simloop train; valid: ")
+    # the path as every error line echoes one: cut in the middle past 80 characters, as a long
+    # base temp folder (pytest-of-root/pytest-102/popen-gw0/...) makes it
+    expected = f"simloop: error: {shown(path)}: 'lrr' is no option of simloop train; valid: "
+    assert err.startswith(expected)
     assert err.count("\n") == 1
