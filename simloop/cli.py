@@ -80,7 +80,7 @@ from simloop.learn import (
     run_experiment,
     train_stream,
 )
-from simloop.loop import LoopConfig, run_online
+from simloop.loop import TRAIN_AGENTS, LoopConfig, run_online
 from simloop.outfolder import claim_output
 from simloop.progress import ProgressBar, progress_factory
 from simloop.runconfig import add_config_options
@@ -439,7 +439,14 @@ def _add_overwrite_option(parser: argparse.ArgumentParser) -> None:
 
 
 _LOOP_OPTIONS = (
-    ("--train-every", _positive_int, LoopConfig, "train_every", "ticks per optimiser step"),
+    ("--train-every", _positive_int, LoopConfig, "train_every", "ticks per training tick"),
+    (
+        "--updates-per-tick",
+        _positive_int,
+        LoopConfig,
+        "updates_per_tick",
+        "optimiser steps at each training tick",
+    ),
     ("--batch-size", _positive_int, OnlineConfig, "batch_size", "scenes per step"),
     (
         "--warmup-windows",
@@ -495,6 +502,15 @@ def _add_run_options(parser: argparse.ArgumentParser, out_required: bool = True)
     _add_learner_options(parser, ONLINE_TRAINING, strategy=True)
     for flag, kind, config, name, text in _LOOP_OPTIONS:
         _config_option(parser, flag, config, name, text, type=kind)
+    _config_option(
+        parser,
+        "--train-agents",
+        LoopConfig,
+        "train_agents",
+        "all: train on every agent of the simulation whose future is known; perceived: on the "
+        "ego's scene only (what is predicted and scored is the ego's scene either way)",
+        choices=TRAIN_AGENTS,
+    )
     parser.add_argument(
         "--threads",
         type=_positive_int,
@@ -1150,6 +1166,8 @@ def _online_configs(args: argparse.Namespace) -> tuple[LoopConfig, TrainConfig, 
     loop_cfg = LoopConfig(
         perception_radius=args.perception_radius,
         train_every=args.train_every,
+        updates_per_tick=args.updates_per_tick,
+        train_agents=args.train_agents,
         eval_every=args.eval_every,
         seconds_per_scenario=args.seconds_per_scenario,
         duration=args.duration,

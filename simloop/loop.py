@@ -8,9 +8,12 @@ Every tick (one frame, 0.1 s):
      in one batched forward pass (one scene: the ego's neighbourhood);
   4. score the prediction made ``fut_frames`` ticks ago against what happened (prequential
      ADE/FDE), and constant velocity (CV) on the same agents and future, and turn that window
-     into a training sample (or a held-out one);
-  5. every ``train_every`` ticks, one optimiser step of the learner;
-  6. every ``eval_every`` ticks and on each scenario's last tick, test on the held-out windows
+     into a held-out sample (or, with ``train_agents="perceived"``, a training one);
+  5. with ``train_agents="all"`` (the default), turn the window that has just ended of every
+     agent of the simulation into training scenes (``traffic_scenes``): the simulator knows
+     every agent's future, not only the perceived ones';
+  6. every ``train_every`` ticks, ``updates_per_tick`` optimiser steps of the learner;
+  7. every ``eval_every`` ticks and on each scenario's last tick, test on the held-out windows
      of every scenario seen so far (model and CV).
 Held-out windows come from blocks counted from each scenario's start, the second block of every
 ``holdout_every`` (so each scenario is tested from its second block on). A block is
@@ -66,6 +69,10 @@ def ticks_of(seconds: float) -> int:
     return max(1, int(round(seconds / FRAME_SECONDS)))
 
 
+TRAIN_AGENTS = ("all", "perceived")
+"""Whose windows the online learner trains on (``LoopConfig.train_agents``)."""
+
+
 @dataclass(frozen=True)
 class LoopConfig:
     """Tunables of the online loop; times in seconds of simulated time, counts in ticks."""
@@ -74,6 +81,12 @@ class LoopConfig:
     obs_frames: int = 20
     fut_frames: int = 40
     train_every: int = 2
+    updates_per_tick: int = 1
+    """Optimiser steps at each training tick (every ``train_every`` ticks)."""
+    train_agents: str = "all"
+    """``all``: the learner trains on scenes of every agent of the simulation whose window has
+    just ended (``traffic_scenes``); ``perceived``: on the perceived scene only. What is
+    predicted, scored, held out and shown is the perceived scene either way."""
     eval_every: int = 100
     """Ticks between held-out evaluations; each scenario's last tick is evaluated too."""
     seconds_per_scenario: float = 60.0
@@ -100,8 +113,13 @@ class LoopConfig:
             )
         if self.duration is not None and not self.duration > 0:
             raise SimloopError(f"--duration {self.duration}: must be positive")
+        if self.train_agents not in TRAIN_AGENTS:
+            raise SimloopError(
+                f"--train-agents {self.train_agents!r}: one of {', '.join(TRAIN_AGENTS)}"
+            )
         for name in (
             "train_every",
+            "updates_per_tick",
             "eval_every",
             "block_ticks",
             "min_holdout_windows",
@@ -385,6 +403,29 @@ def due_futures(
             yield made, item, complete, window
 
 
+def traffic_scenes(
+    windows: np.ndarray, obs_frames: int, radius: float, max_agents: int, min_agents: int
+) -> list[np.ndarray]:
+    """The complete windows of the traffic [k, T, 2] as scenes to train on, each [A, T, 2]: the
+    first agent not yet in a scene and the others not yet in one within ``radius`` of it at the
+    last observed frame, nearest first, at most ``max_agents`` (as the ego would perceive them
+    from there). Every agent is in one scene at most; scenes of fewer than ``min_agents`` are
+    left out."""
+    at = windows[:, obs_frames - 1]
+    free = np.ones(len(windows), dtype=bool)
+    scenes = []
+    for first in range(len(windows)):
+        if not free[first]:
+            continue
+        distance = np.hypot(*(at - at[first]).T)
+        near = np.flatnonzero(free & (distance <= radius))
+        near = near[np.argsort(distance[near], kind="stable")][:max_agents]
+        free[near] = False
+        if len(near) >= min_agents:
+            scenes.append(windows[near])
+    return scenes
+
+
 @dataclass
 class LoopResult:
     """What a run measured; ``as_metrics`` gives metrics.json."""
@@ -571,8 +612,12 @@ class OnlineLoop:
         )
         self.sink.log_tick(tick, sim_time, agents, seen.observed, prediction_frame)
         self._resolve(pending, history, score)
+        if cfg.train_agents == "all":
+            self._learn_traffic(seen.traffic, score)
         if tick % cfg.train_every == 0:
-            if self.learner.train_step() is not None:
+            for _ in range(cfg.updates_per_tick):
+                if self.learner.train_step() is None:
+                    break
                 score.train_steps += 1
         if (tick % cfg.eval_every == 0 and tick) or last:
             self._evaluate(name)
@@ -603,18 +648,37 @@ class OnlineLoop:
             score.agents += int(complete.sum())
             self.sink.log_ground_truth(made, made * FRAME_SECONDS, item.track_ids[complete], future)
             if complete.sum() >= cfg.min_agents:
-                first = made - cfg.obs_frames + 1 - self.segment_start
-                kinds = {
-                    (offset // self.block) % cfg.holdout_every == 1
-                    for offset in (first, tick - self.segment_start)
-                }
-                if len(kinds) > 1:
+                holdout = self._held_out()
+                if holdout is None or not (holdout or cfg.train_agents == "perceived"):
                     continue
-                holdout = kinds.pop()
                 positions = window[complete].astype(np.float32)
                 self.learner.add_window(positions, np.ones(len(positions), dtype=bool), holdout)
                 score.holdout += int(holdout)
                 score.windows += int(not holdout)
+
+    def _held_out(self) -> bool | None:
+        """Whether the window that ends at this tick lies in a held-out block (True), a
+        training block (False) or touches both (None: used for neither)."""
+        first = self.tick - self.cfg.window + 1 - self.segment_start
+        kinds = {
+            (offset // self.block) % self.cfg.holdout_every == 1
+            for offset in (first, self.tick - self.segment_start)
+        }
+        return kinds.pop() if len(kinds) == 1 else None
+
+    def _learn_traffic(self, traffic: np.ndarray, score: ScenarioScore) -> None:
+        """``train_agents="all"``: the windows of the traffic that end now, as training scenes
+        (``traffic_scenes``), where this tick's window lies in a training block."""
+        if self._held_out() is not False:
+            return
+        cfg, online = self.cfg, self.learner.online
+        scenes = traffic_scenes(
+            traffic, cfg.obs_frames, cfg.perception_radius, online.max_agents, cfg.min_agents
+        )
+        for scene in scenes:
+            positions = scene.astype(np.float32)
+            self.learner.add_window(positions, np.ones(len(positions), dtype=bool), False)
+        score.windows += len(scenes)
 
     def _evaluate(self, name: str) -> None:
         """A point of the forgetting curve: held-out ADE (m) of the model and of CV on every

@@ -44,7 +44,8 @@ class OnlineScore(TypedDict):
     train_steps: int
     """Optimiser steps taken while in the scenario, count."""
     windows: int
-    """Windows turned into training samples, count."""
+    """Training scenes added (``--train-agents all``: of every simulated agent whose window
+    ended in a training block; ``perceived``: the ego's scored scene), count."""
     holdout_windows: int
     """Windows held out for evaluation, count."""
     sim_seconds: float

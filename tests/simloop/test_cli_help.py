@@ -94,6 +94,8 @@ ONLINE = _learner(ONLINE_TRAINING) | {
     "duration": (LoopConfig, "duration"),
     "seconds_per_scenario": (LoopConfig, "seconds_per_scenario"),
     "train_every": (LoopConfig, "train_every"),
+    "updates_per_tick": (LoopConfig, "updates_per_tick"),
+    "train_agents": (LoopConfig, "train_agents"),
     "perception_radius": (LoopConfig, "perception_radius"),
     "eval_every": (LoopConfig, "eval_every"),
     "batch_size": (OnlineConfig, "batch_size"),

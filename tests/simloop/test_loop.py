@@ -71,6 +71,31 @@ def test_run_writes_metrics_report_and_a_valid_recording(tmp_path, capsys):
     assert "open the recording with" in printed and "recording.rrd" in printed
 
 
+def online_scores(out: Path, *extra: str) -> dict:
+    """``run`` of fake:lanes into ``out`` with ``extra`` options: its online figures."""
+    assert run(out, "fake:lanes", *extra) == 0
+    return json.loads((out / "metrics.json").read_text())["online"]["fake:lanes"]
+
+
+def test_the_learner_trains_on_every_simulated_agent_but_scores_the_perceived_ones(tmp_path):
+    """``--train-agents all`` (the default) adds the traffic beyond the ego's 15 m to what is
+    learnt from; what is predicted, scored and held out stays the perceived scene (30 s: the
+    traffic's windows are complete from the second training block on)."""
+    radius = ("--perception-radius", "15", "--seconds-per-scenario", "30")
+    perceived = online_scores(tmp_path / "perceived", *radius, "--train-agents", "perceived")
+    every = online_scores(tmp_path / "all", *radius)
+    assert every["windows"] > 2 * perceived["windows"] > 0
+    for key in ("predictions", "scored_agents", "holdout_windows", "cv_ade", "cv_fde"):
+        assert every[key] == perceived[key], key
+    assert every["ade"] != perceived["ade"]
+
+
+def test_each_training_tick_takes_updates_per_tick_optimiser_steps(tmp_path):
+    one = online_scores(tmp_path / "one")["train_steps"]
+    assert online_scores(tmp_path / "three", "--updates-per-tick", "3")["train_steps"] == 3 * one
+    assert one > 0
+
+
 AGENT_KINDS = ("history", "prediction", "prediction/uncertainty", "ground_truth")
 
 
@@ -154,10 +179,20 @@ def test_the_second_scenario_trains_under_memory_of_the_first(tmp_path, monkeypa
 
 
 def _window_end_frames(windows: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """The source frame of each window's last frame, found from its first agent's position."""
-    last = windows[:, 0, -1].astype(float)
-    near = np.abs(last[:, None, :] - rows[None, :, 1:]).max(axis=2) < 1e-3
-    frames = [np.unique(rows[hit, 0]) for hit in near]
+    """The source frame of each window's last frame, found from its first agent's positions:
+    the frames where it was at its last position and, a window earlier, at its first (with
+    every agent trained on, another vehicle passes the same spot at another frame)."""
+
+    def frames_at(positions: np.ndarray) -> list[set]:
+        near = np.abs(positions[:, None, :] - rows[None, :, 1:]).max(axis=2) < 1e-3
+        return [set(rows[hit, 0].tolist()) for hit in near]
+
+    window = windows.shape[2]
+    starts = frames_at(windows[:, 0, 0].astype(float))
+    frames = [
+        sorted(f for f in ends if f - window + 1 in first)
+        for ends, first in zip(frames_at(windows[:, 0, -1].astype(float)), starts, strict=True)
+    ]
     assert all(len(f) == 1 for f in frames), "a window position matches no or several frames"
     return np.array([f[0] for f in frames], dtype=np.int64)
 

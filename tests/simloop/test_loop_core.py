@@ -43,6 +43,7 @@ from simloop.loop import (
     loop_metrics,
     run_online,
     ticks_of,
+    traffic_scenes,
 )
 from simloop.viz import VizConfig
 from tests.scenarios.fake_source import car_tracks
@@ -318,6 +319,25 @@ def window_frames(positions: np.ndarray) -> np.ndarray:
     return positions[0, :, 0].round().astype(int)
 
 
+def test_traffic_scenes_put_each_agent_in_one_scene_with_its_neighbours_within_the_radius():
+    """Agents at x = 0, 5, 10, 200, 205 and 400 m at the last observed frame (later frames
+    elsewhere: only that one counts), their windows as the scenes' rows, nearest first."""
+    xs = np.array([10.0, 0.0, 5.0, 205.0, 200.0, 400.0])
+    windows = np.zeros((6, 60, 2))
+    windows[:, :20, 0] = xs[:, None]
+    windows[:, 20:, 0] = 1000.0 - xs[:, None]
+
+    def scene_xs(**limits):
+        scenes = traffic_scenes(windows, 20, radius=50.0, **limits)
+        return [scene[:, 19, 0].tolist() for scene in scenes]
+
+    assert scene_xs(max_agents=16, min_agents=2) == [[10.0, 5.0, 0.0], [205.0, 200.0]]
+    # at most 2 a scene: 0 joins no scene (alone within 50 m of what is left), nor does 400
+    assert scene_xs(max_agents=2, min_agents=2) == [[10.0, 5.0], [205.0, 200.0]]
+    assert scene_xs(max_agents=2, min_agents=1) == [[10.0, 5.0], [0.0], [205.0, 200.0], [400.0]]
+    assert traffic_scenes(windows[:0], 20, 50.0, 16, 2) == []
+
+
 def test_ticks_round_seconds_to_whole_frames_and_never_give_zero():
     assert [ticks_of(s) for s in (15, 0.26, 0.24, 0.01, 60)] == [150, 3, 2, 1, 600]
 
@@ -344,6 +364,8 @@ def test_block_lengths_follow_the_scenario_length():
         ("seconds_per_scenario", 0.0, "--seconds-per-scenario 0.0: must be positive"),
         ("duration", 0.0, "--duration 0.0: must be positive"),
         ("train_every", 0, "--train-every must be at least 1"),
+        ("updates_per_tick", 0, "--updates-per-tick must be at least 1"),
+        ("train_agents", "ego", "--train-agents 'ego': one of all, perceived"),
         ("eval_every", 0, "--eval-every must be at least 1"),
         ("block_ticks", 0, "--block-ticks must be at least 1"),
         ("min_holdout_windows", 0, "--min-holdout-windows must be at least 1"),
