@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing
+import multiprocessing.util
+import os
 import sys
+import tempfile
 import weakref
 from collections.abc import Callable, Iterator
 from multiprocessing.connection import Connection
@@ -42,9 +45,34 @@ def _stop_worker(process: BaseProcess, conn: Connection) -> None:
     process.join()
 
 
+SOCKET_PATH_MAX = 107
+"""Longest path of a Unix socket (Linux: 108 bytes with the closing NUL)."""
+SOCKET_FALLBACK_FOLDER = "/tmp"
+"""Where multiprocessing's folder goes when the one below TMPDIR would be too long."""
+
+
+def _short_socket_folder() -> None:
+    """multiprocessing's forkserver listens on a Unix socket in its temporary folder
+    (``pymp-XXXXXXXX``, made once a process below TMPDIR). Below a long TMPDIR (a test's, a
+    batch job's) the socket's path passes ``SOCKET_PATH_MAX`` and every worker start failed
+    with "AF_UNIX path too long": that folder is then made in ``SOCKET_FALLBACK_FOLDER``."""
+    socket = os.path.join(tempfile.gettempdir(), "pymp-XXXXXXXX", "listener-XXXXXXXX")
+    if len(os.fsencode(socket)) <= SOCKET_PATH_MAX:
+        return
+    if not os.access(SOCKET_FALLBACK_FOLDER, os.W_OK | os.X_OK):
+        return
+    saved = tempfile.tempdir
+    tempfile.tempdir = SOCKET_FALLBACK_FOLDER
+    try:
+        multiprocessing.util.get_temp_dir()  # made now, kept for the process's life
+    finally:
+        tempfile.tempdir = saved
+
+
 @contextlib.contextmanager
 def caller_hidden() -> Iterator[None]:
-    """Start processes without re-importing the caller's script in them.
+    """Start processes without re-importing the caller's script in them (and with
+    multiprocessing's socket folder short enough for a socket, ``_short_socket_folder``).
 
     multiprocessing's spawn and forkserver import the parent's ``__main__`` module in the new
     process (the forkserver on its first start) when it names a file or module; a script without
@@ -53,6 +81,7 @@ def caller_hidden() -> Iterator[None]:
     (their target lives in ``scenarios.sumo.worker``), so for the start the main module names
     neither.
     """
+    _short_socket_folder()
     main = sys.modules["__main__"].__dict__
     saved = {name: main[name] for name in ("__file__", "__spec__") if name in main}
     main.pop("__file__", None)

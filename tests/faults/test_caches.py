@@ -37,7 +37,9 @@ def test_a_cache_that_is_a_file_is_a_warning_and_the_job_goes_on(tmp_path):
 
 @pytest.mark.parametrize("spec", ["highway:merge", "sumo:merge"])
 def test_a_read_only_cache_is_a_warning_and_the_job_goes_on_uncached(tmp_path, spec):
-    scratch = tmp_path / "tmp"  # the command's temporary folder: its scratch folders go there
+    # the command's temporary folder: its scratch folders go there. Longer than a Unix socket's
+    # path may be: the SUMO worker's forkserver failed with "AF_UNIX path too long" below it.
+    scratch = tmp_path / f"tmp-{'x' * 100}"
     scratch.mkdir()
     with tmpfs(tmp_path / "cache", "ro") as cache:
         out = tmp_path / "w.npz"
