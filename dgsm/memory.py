@@ -87,6 +87,71 @@ class MemoryPlan:
     reason: str = ""
 
 
+@dataclass(frozen=True)
+class DivergenceRequest:
+    """What measuring the divergence for an allocation takes: the cases of the current scenario
+    and of each past one (``names`` and ``case_sets`` current first), the config and the seed.
+    Plain data, so that another process can measure it (``measure_request``)."""
+
+    names: tuple[str, ...]
+    case_sets: tuple[div.DivergenceCases, ...]
+    config: div.DivergenceConfig
+    seed: int
+
+
+@dataclass(frozen=True)
+class DivergenceMeasurement:
+    """What an allocation needs of a measured divergence (see ``MemoryPlan`` for the fields;
+    ``warnings``: the DivergenceWarnings the measurement raised, as text)."""
+
+    weighted_ckld: list[float]
+    weighted_interval: list[list[float]]
+    to_past: list[float]
+    from_past: list[float]
+    heldout_nll: float
+    reliable: bool
+    reason: str
+    warnings: list[str]
+
+
+def divergence_request(
+    repository: ScenarioRepository,
+    current: str,
+    current_cases: div.DivergenceCases,
+    div_cfg: div.DivergenceConfig,
+    seed: int,
+) -> DivergenceRequest:
+    """The measurement of ``current`` (its cases given) against every other stored scenario."""
+    past = [r for r, name in enumerate(repository.names) if name != current]
+    return DivergenceRequest(
+        (current, *(repository.names[r] for r in past)),
+        (current_cases, *(div.DivergenceCases(**repository.cases(r)) for r in past)),
+        div_cfg,
+        seed,
+    )
+
+
+def measure_request(
+    request: DivergenceRequest, estimates: div.EstimateCache
+) -> DivergenceMeasurement:
+    """Measure a request, with the MDNs from ``estimates`` (only changed cases are refitted).
+    The result depends on the request alone: an estimate's seed derives from its cases."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", div.DivergenceWarning)
+        fitted = estimates.estimates(request.names, request.case_sets, request.config)
+        report = div.measure_divergence(fitted[0], fitted[1:], request.config, request.seed)
+    return DivergenceMeasurement(
+        report.weighted.mean.round(5).tolist(),
+        report.weighted.intervals(),
+        report.to_past.mean.round(5).tolist(),
+        report.from_past.mean.round(5).tolist(),
+        report.heldout_nll[0],
+        report.reliable,
+        report.reason,
+        [str(warning.message) for warning in caught],
+    )
+
+
 def plan_memory(
     strategy: Strategy,
     repository: ScenarioRepository,
@@ -104,33 +169,43 @@ def plan_memory(
     The MDNs come from ``estimates`` (a fresh cache when None: the same result, since an
     estimate's seed derives from its cases), so only changed cases are refitted, all together.
     """
-    if estimates is None:
-        estimates = div.EstimateCache(derived_seed(cfg.seed, seeds.ESTIMATES))
+    measurement = None
+    past = any(name != current for name in repository.names)
+    if past and strategy.uses_divergence and current_cases is not None:
+        if estimates is None:
+            estimates = div.EstimateCache(derived_seed(cfg.seed, seeds.ESTIMATES))
+        request = divergence_request(repository, current, current_cases, div_cfg, seed)
+        measurement = measure_request(request, estimates)
+    return plan_from(strategy, repository, current, measurement, cfg, log)
+
+
+def plan_from(
+    strategy: Strategy,
+    repository: ScenarioRepository,
+    current: str,
+    measurement: DivergenceMeasurement | None,
+    cfg: TrainConfig,
+    log: Callable[[str], None] | None = None,
+) -> MemoryPlan:
+    """The allocation to every stored scenario but ``current``: from ``measurement`` when it is
+    reliable, else (or when None: not measured yet) D-GSM's equal-split fallback."""
     log = log or (lambda message: None)
     past = [r for r, name in enumerate(repository.names) if name != current]
     plan = MemoryPlan(past, [], fallback=bool(past) and strategy.uses_divergence)
     if plan.fallback:
         plan.reason = "divergence not measured yet"
     measured = None
-    if past and strategy.uses_divergence and current_cases is not None:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", div.DivergenceWarning)
-            fitted = estimates.estimates(
-                [current, *(repository.names[r] for r in past)],
-                [current_cases, *(div.DivergenceCases(**repository.cases(r)) for r in past)],
-                div_cfg,
-            )
-            report = div.measure_divergence(fitted[0], fitted[1:], div_cfg, seed)
-        for warning in caught:
-            log(f"    warning: {warning.message}")
-        plan.weighted_ckld = report.weighted.mean.round(5).tolist()
-        plan.weighted_interval = report.weighted.intervals()
-        plan.to_past = report.to_past.mean.round(5).tolist()
-        plan.from_past = report.from_past.mean.round(5).tolist()
-        plan.heldout_nll = report.heldout_nll[0]
-        plan.fallback = not report.reliable
+    if past and strategy.uses_divergence and measurement is not None:
+        for warning in measurement.warnings:
+            log(f"    warning: {warning}")
+        plan.weighted_ckld = measurement.weighted_ckld
+        plan.weighted_interval = measurement.weighted_interval
+        plan.to_past = measurement.to_past
+        plan.from_past = measurement.from_past
+        plan.heldout_nll = measurement.heldout_nll
+        plan.fallback = not measurement.reliable
         if plan.fallback:
-            plan.reason = report.reason
+            plan.reason = measurement.reason
             log(f"    {plan.reason}: equal memory allocation")
         else:
             plan.reason = ""

@@ -6,6 +6,11 @@ Differences from the offline runner, on purpose:
   has no cases yet) and re-allocated from the measured weighted CKLD as soon as the scenario
   holds ``min_cases`` divergence cases, then again every ``reallocate_every`` new windows;
   past scenarios' MDNs are cached and refitted only if they change;
+- a measurement asked for at tick t (``add_traffic`` is the learner's clock: once a tick) takes
+  effect at tick t + ``divergence_delay``, whoever measures it: a ``DivergencePlanner`` in this
+  process (``InlinePlanner``) or beside it, while the loop goes on; at that tick the learner
+  waits for it if it is not done (``plan_waits`` counts those ticks), so the run gives the same
+  bytes however long the fits take;
 - the divergence cases come from the traffic (``add_traffic``): every tick, every agent the
   simulation runs whose last window is complete is a case, not only the few the ego perceives
   and predicts (2-4 per tick in the demo's scenarios, which would need 25-50 simulated minutes
@@ -21,10 +26,12 @@ from __future__ import annotations
 
 import math
 import os
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -34,7 +41,14 @@ from dgsm import seeds
 from dgsm.data import Scenes
 from dgsm.errors import DgsmError
 from dgsm.gem import GemConfig, ProjectionCounters
-from dgsm.memory import MemoryPlan, plan_memory
+from dgsm.memory import (
+    DivergenceMeasurement,
+    DivergenceRequest,
+    MemoryPlan,
+    divergence_request,
+    measure_request,
+    plan_from,
+)
 from dgsm.metrics import agent_errors, constant_velocity
 from dgsm.model import Prediction
 from dgsm.predictor import (
@@ -68,6 +82,13 @@ class OnlineConfig:
     reallocate_every: int = 500
     max_agents: int = 16
     """Agents per window at most: the online loop predicts the ego's nearest this many."""
+    divergence_delay: int = 100
+    """Ticks from asking for a divergence measurement to the allocation it gives: the time a
+    planner beside the loop has for the MDN fits (0: measured and allocated at once). Measured
+    on ``simloop demo`` (2-core CPU, 2026-12-25; a measurement's fits take 20-40 s there):
+    0 -> loop 151 s, 3 waits of 115 s in all; 100 -> 132 s, 2 waits of 80 s; 300 -> 45 s but
+    no measurement in time for the 50-s scenarios it was asked in (it is dropped at the
+    change). 100 (10 simulated s) takes effect within the scenario it measures."""
 
     def __post_init__(self) -> None:
         for name in (
@@ -81,6 +102,8 @@ class OnlineConfig:
         ):
             if getattr(self, name) < 1:
                 raise DgsmError(f"online option {name.replace('_', '-')} must be at least 1")
+        if self.divergence_delay < 0:
+            raise DgsmError("online option divergence-delay must be at least 0")
 
 
 ONLINE_TRAINING = TrainConfig(
@@ -98,6 +121,11 @@ with the gradient clipped to 1, or 0.5) stayed at constant velocity; ``Projected
 projects Adam's own step, so GEM's guarantee holds for the step taken. fp32: online steps are
 small (32 windows), where bf16's casts cost more than its matrix units give (``simloop run``
 over highway merge and roundabout: realtime factor 6.2x in fp32, 5.2x in bf16)."""
+
+
+def planner_seed(cfg: TrainConfig) -> int:
+    """The seed of a run's divergence planner (its MDN fits derive theirs from it)."""
+    return derived_seed(cfg.seed, seeds.ESTIMATES)
 
 
 def online_predictor(cfg: TrainConfig, obs_frames: int, fut_frames: int) -> Predictor:
@@ -177,6 +205,53 @@ class _CaseReservoir:
         return div.DivergenceCases(self.condition[:n].copy(), self.future[:n].copy())
 
 
+class DivergencePlanner(Protocol):
+    """Measures the divergence requests of one online run, one at a time, in order."""
+
+    def submit(self, request: DivergenceRequest) -> None:
+        """Start measuring ``request`` (any earlier one is no longer wanted)."""
+
+    def warm(self, name: str, cases: div.DivergenceCases, config: div.DivergenceConfig) -> None:
+        """A scenario that later requests will hold as it is now: fit its MDNs ahead if that
+        costs the caller nothing (the results are the same either way)."""
+
+    def ready(self) -> bool:
+        """Whether the last submitted request's measurement is done."""
+
+    def result(self) -> DivergenceMeasurement:
+        """The last submitted request's measurement, waiting for it if needed."""
+
+    def close(self) -> None:
+        """Stop measuring; nothing is submitted after."""
+
+
+class InlinePlanner:
+    """Measures in this process, when the result is asked for, with torch on every core for the
+    fits (``_all_cpu_threads``) and the MDNs of unchanged cases cached."""
+
+    def __init__(self, seed: int) -> None:
+        self.estimates = div.EstimateCache(seed)
+        self._request: DivergenceRequest | None = None
+
+    def submit(self, request: DivergenceRequest) -> None:
+        self._request = request
+
+    def warm(self, name: str, cases: div.DivergenceCases, config: div.DivergenceConfig) -> None:
+        """Nothing: a fit here would hold up the loop as much now as later."""
+
+    def ready(self) -> bool:
+        return True
+
+    def result(self) -> DivergenceMeasurement:
+        if self._request is None:
+            raise DgsmError("divergence planner: no request submitted")
+        with _all_cpu_threads():
+            return measure_request(self._request, self.estimates)
+
+    def close(self) -> None:
+        self._request = None
+
+
 class OnlineLearner:
     """Model, strategy, repository and buffers of one online run (see the module docstring)."""
 
@@ -188,6 +263,7 @@ class OnlineLearner:
         fut_frames: int = 40,
         log: Callable[[str], None] | None = None,
         predictor: Predictor | None = None,
+        planner: DivergencePlanner | None = None,
     ) -> None:
         self.cfg, self.online = cfg, online
         self.obs_frames, self.fut_frames = obs_frames, fut_frames
@@ -217,8 +293,17 @@ class OnlineLearner:
             self.div_cfg.future_size,
             derived_seed(cfg.seed, seeds.TRAFFIC_RESERVOIR),
         )
+        self.planner = planner or InlinePlanner(planner_seed(cfg))
         self.windows_since_plan = 0
         self.measured = False
+        self.ticks = -1
+        """The current tick: ``add_traffic`` calls so far, less one."""
+        self.pending: tuple[int, int] | None = None
+        """(tick asked, plan seed) of the divergence measurement the planner is working on."""
+        self.plan_tick: int | None = None
+        """The tick the plan in effect was asked for (None: not from a measurement)."""
+        self.plan_waits = 0
+        self.plan_wait_seconds = 0.0
         self.train_steps = 0
         self.skipped_steps = 0
         self.last_loss = float("nan")
@@ -235,6 +320,10 @@ class OnlineLearner:
         self.current = name
         self.recent.clear()
         self.traffic.clear()
+        self.pending = None
+        self.plan_tick = None
+        self.measured = False
+        self.windows_since_plan = 0
         if name not in self.holdout:
             self.holdout[name] = _WindowBuffer(
                 self.online.holdout_windows,
@@ -243,7 +332,7 @@ class OnlineLearner:
                 derived_seed(self.cfg.seed, seeds.HOLDOUT_BUFFER, len(self.holdout)),
                 reservoir=True,
             )
-        self._replan(measure=False)
+        self._replan()
 
     def end_scenario(self) -> None:
         """Store the current scenario's training windows and cases in the repository (and,
@@ -257,14 +346,12 @@ class OnlineLearner:
             "mask": mask,
         }
         self.repository.add(self.current, samples, self._current_cases().as_arrays())
+        if self.strategy.uses_divergence:
+            stored = div.DivergenceCases(**self.repository.cases(self.current))
+            self.planner.warm(self.current, stored, self.div_cfg)
         if self.strategy.trains_on_past:
             self._keep_training_windows(_scenes(positions, mask, self.obs_frames, self.cfg.device))
         self.recent.clear()
-
-    @cached_property
-    def estimates(self) -> div.EstimateCache:
-        """Fitted MDNs of the past scenarios: a re-measurement refits only changed cases."""
-        return div.EstimateCache(derived_seed(self.cfg.seed, seeds.ESTIMATES))
 
     @cached_property
     def past_training(self) -> dict[str, Scenes]:
@@ -296,37 +383,59 @@ class OnlineLearner:
         return self.traffic.cases()
 
     def add_traffic(self, positions: np.ndarray) -> None:
-        """Divergence cases of one tick: one per agent of the traffic [n, T, 2] complete over a
-        window ending now, each with its nearest among them. Only strategies that measure the
+        """One tick (the learner's clock: a measurement asked for earlier may take effect now)
+        and its divergence cases: one per agent of the traffic [n, T, 2] complete over a window
+        ending now, each with its nearest among them. Only strategies that measure the
         divergence keep them."""
+        self.ticks += 1
+        self._apply_when_due()
         if not self.strategy.uses_divergence or len(positions) == 0:
             return
         mask = np.ones((1, len(positions)), dtype=bool)
         self.traffic.add(div.build_cases(positions[None], mask, self.div_cfg))
         self._reallocate_when_due()
 
-    def _replan(self, measure: bool) -> None:
-        """Allocate memory to the past scenarios; measure divergence only when asked."""
-        self.measured = measure
-        seen = self.recent.seen
-        with _all_cpu_threads():
-            self.plan = plan_memory(
-                self.strategy,
-                self.repository,
-                self.current or "",
-                self._current_cases() if measure else None,
-                self.cfg,
-                self.div_cfg,
-                derived_seed(self.cfg.seed, seeds.MEMORY_PLAN, self.scenario_index, seen),
-                self.log,
-                self.estimates,
-            )
+    def _replan(self, measurement: DivergenceMeasurement | None = None) -> None:
+        """Allocate memory to the past scenarios, from ``measurement`` when given."""
+        self.plan = plan_from(
+            self.strategy, self.repository, self.current or "", measurement, self.cfg, self.log
+        )
         self.memories = [
             _scenes(*_window_arrays(self.repository.memory(r, m)), self.obs_frames, self.cfg.device)
             for r, m in zip(self.plan.past, self.plan.allocation, strict=True)
             if m > 0
         ]
+
+    def _request_measurement(self) -> None:
+        """Ask the planner for the divergence of the current scenario's cases now; it takes
+        effect ``divergence_delay`` ticks later."""
+        seed = derived_seed(self.cfg.seed, seeds.MEMORY_PLAN, self.scenario_index, self.recent.seen)
+        request = divergence_request(
+            self.repository, self.current or "", self._current_cases(), self.div_cfg, seed
+        )
+        self.planner.submit(request)
+        self.pending = (self.ticks, seed)
+        self.measured = True
         self.windows_since_plan = 0
+        self._apply_when_due()
+
+    def _apply_when_due(self) -> None:
+        """Allocate from the pending measurement once ``divergence_delay`` ticks have passed
+        since it was asked for, waiting for the planner if it is not done."""
+        if self.pending is None or self.ticks < self.pending[0] + self.online.divergence_delay:
+            return
+        if not self.planner.ready():
+            self.plan_waits += 1
+            started = time.perf_counter()
+            measurement = self.planner.result()
+            self.plan_wait_seconds += time.perf_counter() - started
+        else:
+            measurement = self.planner.result()
+        self.plan_tick = self.pending[0]
+        self.pending = None
+        self._replan(measurement)
+        if not self.plan.fallback:
+            self.log(f"    memory re-allocated from the weighted CKLD: {self.plan.allocation}")
 
     def add_window(self, positions: np.ndarray, mask: np.ndarray, holdout: bool) -> None:
         """One finished window [A, T, 2] (focal first) of the current scenario, at most
@@ -344,18 +453,17 @@ class OnlineLearner:
         self._reallocate_when_due()
 
     def _reallocate_when_due(self) -> None:
-        """Measure the divergence and re-allocate memory as soon as the scenario holds
-        ``min_cases`` cases, then again every ``reallocate_every`` training windows."""
+        """Ask for a divergence measurement as soon as the scenario holds ``min_cases`` cases,
+        then again every ``reallocate_every`` training windows (never while one is pending)."""
         due = not self.measured or self.windows_since_plan >= self.online.reallocate_every
         if (
             self.strategy.uses_divergence
             and self.plan.past
             and due
+            and self.pending is None
             and self.traffic.seen >= self.div_cfg.min_cases
         ):
-            self._replan(measure=True)
-            if not self.plan.fallback:
-                self.log(f"    memory re-allocated from the weighted CKLD: {self.plan.allocation}")
+            self._request_measurement()
 
     def train_step(self) -> float | None:
         """One optimiser step on a seeded minibatch of recent windows; the loss or None."""
@@ -461,13 +569,25 @@ _fits_on_every_core = [True]
 """Whether ``_all_cpu_threads`` raises torch's threads (False inside ``fits_on_torch_threads``)."""
 
 
+def fits_take_every_core() -> bool:
+    """Whether an online run's MDN fits take every core (False inside ``fits_on_torch_threads``,
+    as in the jobs of a sweep, which fill the cores themselves)."""
+    return _fits_on_every_core[-1]
+
+
+def fit_threads() -> int:
+    """The torch threads an online run's MDN fits take: every core, or inside
+    ``fits_on_torch_threads`` the thread count torch has now."""
+    threads = torch.get_num_threads()
+    return max(threads, os.cpu_count() or 1) if fits_take_every_core() else threads
+
+
 @contextmanager
 def _all_cpu_threads() -> Iterator[None]:
-    """Torch on every core for a while: fitting MDNs blocks the loop, so the simulator that the
-    per-tick work leaves a core to (``--threads``) is idle meanwhile."""
+    """Torch on ``fit_threads()`` threads for a while: fits in the loop's process block it, so
+    the simulator that the per-tick work leaves a core to (``--threads``) is idle meanwhile."""
     previous = torch.get_num_threads()
-    if _fits_on_every_core[-1]:
-        torch.set_num_threads(max(previous, os.cpu_count() or 1))
+    torch.set_num_threads(fit_threads())
     try:
         yield
     finally:

@@ -159,6 +159,11 @@ def _positive_int(text: str) -> int:
     return _integer(text, 1)
 
 
+def _count(text: str) -> int:
+    """argparse type: an integer >= 0."""
+    return _integer(text, 0)
+
+
 def _positive_seconds(text: str) -> float:
     """argparse type: a finite number of seconds > 0."""
     try:
@@ -216,7 +221,7 @@ def _add_executor_options(parser: argparse.ArgumentParser) -> None:
         ExecutorConfig,
         "retries",
         "runs more of a job whose worker process died",
-        type=lambda text: _integer(text, 0),
+        type=_count,
     )
     parser.add_argument(
         "--ray",
@@ -462,6 +467,14 @@ _LOOP_OPTIONS = (
         OnlineConfig,
         "reallocate_every",
         "new windows between divergence re-measurements",
+    ),
+    (
+        "--divergence-delay",
+        _count,
+        OnlineConfig,
+        "divergence_delay",
+        "ticks from asking for a divergence measurement to the memory allocation it gives: "
+        "the MDN fits run beside the loop meanwhile (0: the loop waits for them)",
     ),
     (
         "--eval-every",
@@ -1178,6 +1191,7 @@ def _online_configs(args: argparse.Namespace) -> tuple[LoopConfig, TrainConfig, 
         batch_size=args.batch_size,
         warmup_windows=args.warmup_windows,
         reallocate_every=args.reallocate_every,
+        divergence_delay=args.divergence_delay,
     )
     torch.set_num_threads(args.threads)
     return loop_cfg, train_cfg, online_cfg

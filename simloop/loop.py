@@ -39,8 +39,16 @@ import psutil
 import torch
 
 from dgsm.metrics import constant_velocity
-from dgsm.online import OnlineConfig, OnlineLearner, online_predictor
+from dgsm.online import (
+    DivergencePlanner,
+    OnlineConfig,
+    OnlineLearner,
+    fits_take_every_core,
+    online_predictor,
+    planner_seed,
+)
 from dgsm.predictor import Predictor
+from dgsm.strategies import make_strategy
 from dgsm.trainer import CHECKPOINT, TrainConfig
 from scenarios.cache import write_atomic, write_json
 from scenarios.errors import ScenarioError, SimulatorError
@@ -48,6 +56,7 @@ from scenarios.seeds import derive_seed
 from scenarios.spec import Spec, get_source
 from scenarios.tracks import FRAME_SECONDS, Tracks
 from simloop import report
+from simloop.divergence_worker import WorkerPlanner
 from simloop.errors import SimloopError
 from simloop.interrupts import held_interrupts
 from simloop.metrics import (
@@ -454,6 +463,7 @@ class OnlineLoop:
         options: dict[str, str] | None = None,
         log: Log | None = None,
         predictor: Predictor | None = None,
+        planner: DivergencePlanner | None = None,
     ) -> None:
         self.variants = variants
         self.cfg = loop
@@ -462,7 +472,7 @@ class OnlineLoop:
         self.options = options or {}
         self.log = log or (lambda message: None)
         self.learner = OnlineLearner(
-            train, online, loop.obs_frames, loop.fut_frames, self.log, predictor
+            train, online, loop.obs_frames, loop.fut_frames, self.log, predictor, planner
         )
         self.result = LoopResult()
         self.tick = 0
@@ -541,6 +551,7 @@ class OnlineLoop:
                 "weighted_ckld_interval": self.learner.weighted_ckld_interval_per_past(),
                 "divergence_fallback": self.learner.plan.fallback,
                 "divergence_cases": self.learner.traffic.seen,
+                "allocation_tick": self.learner.plan_tick,
             }
             self.result.segments.append(segment)
 
@@ -723,6 +734,8 @@ class OnlineLoop:
             for past, m in memory.items()
         ]
         text = "memory " + ", ".join(parts)
+        if self.learner.plan_tick is not None:
+            text += f", measured on the traffic until tick {self.learner.plan_tick}"
         if plan.fallback:
             text += f": split equally, {plan.reason}"
         level = "WARN" if plan.fallback else "INFO"
@@ -779,10 +792,25 @@ def loop_metrics(loop: OnlineLoop, config: OnlineRunConfig) -> OnlineMetrics:
         "skipped_steps": learner.skipped_steps,
         "projections": learner.counters.projections,
         "qp_failures": learner.counters.qp_failures,
+        "divergence_timing": {
+            "in_worker": isinstance(learner.planner, WorkerPlanner),
+            "waits": learner.plan_waits,
+            "wait_seconds": round(learner.plan_wait_seconds, 2),
+            "worker_faults": getattr(learner.planner, "faults", 0),
+        },
         "interrupted": result.interrupted,
         "rss_mb": [round(v, 1) for v in result.rss_mb],
         "config": config,
     }
+
+
+def divergence_planner(train: TrainConfig) -> DivergencePlanner | None:
+    """A worker process for the MDN fits of a strategy that measures the divergence, so that
+    the loop goes on meanwhile; None (fits in the loop's process) for the other strategies and
+    where the fits keep the job's threads (a sweep's jobs, which take the cores already)."""
+    if not make_strategy(train.strategy).uses_divergence or not fits_take_every_core():
+        return None
+    return WorkerPlanner(planner_seed(train))
 
 
 def save_learner(out: Path, loop: OnlineLoop) -> None:
@@ -813,11 +841,15 @@ def run_online(
     out = Path(viz_cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     sink = RerunSink(viz_cfg, warn=warn)
-    loop = OnlineLoop(variants, loop_cfg, train_cfg, online_cfg, sink, options, log, predictor)
+    planner = divergence_planner(train_cfg)
+    loop = OnlineLoop(
+        variants, loop_cfg, train_cfg, online_cfg, sink, options, log, predictor, planner
+    )
     try:
         loop.run()
     finally:
         with held_interrupts() as pressed:  # a second Ctrl-C still gets the results written
+            loop.learner.planner.close()
             sink.close()
             save_learner(out, loop)
             config: OnlineRunConfig = {

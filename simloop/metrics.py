@@ -13,7 +13,7 @@ from __future__ import annotations
 from typing import Any, TypedDict
 
 MEASURED_KEYS = frozenset(
-    {"realtime_factor", "seconds", "rerun_seconds", "rerun_share", "rss_mb"}
+    {"realtime_factor", "seconds", "rerun_seconds", "rerun_share", "rss_mb", "divergence_timing"}
     | {"train_seconds", "seconds_per_epoch"}
 )
 """Top-level keys of an online or offline run's metrics that measure the machine (wall time,
@@ -84,6 +84,9 @@ class Segment(TypedDict):
     """True where the CKLD was unreliable and memory was split equally."""
     divergence_cases: int
     """Divergence cases (traffic windows) the learner has seen, count."""
+    allocation_tick: int | None
+    """The tick until which the traffic was measured for the allocation in effect at its end
+    (null: no measurement yet, memory split equally)."""
 
 
 class HoldoutPoint(TypedDict):
@@ -123,6 +126,20 @@ class Faults(TypedDict):
     """Simulator runs restarted after a fault, count."""
     sink_failures: int
     """Rerun logging calls that failed, count."""
+
+
+class DivergenceTiming(TypedDict):
+    """Where the divergence measurements ran and what they cost the loop (the machine's
+    figures: a measurement takes effect at the same tick however long it took)."""
+
+    in_worker: bool
+    """True where the MDN fits ran in a worker process beside the loop."""
+    waits: int
+    """Ticks at which the loop waited for a measurement that was due and not done, count."""
+    wait_seconds: float
+    """Wall-clock time of those waits, s."""
+    worker_faults: int
+    """Divergence workers that died (their measurement was made in the loop's process), count."""
 
 
 class OnlineRunConfig(TypedDict):
@@ -169,6 +186,8 @@ class OnlineMetrics(TypedDict):
     """Gradient projections, count."""
     qp_failures: int
     """Projections whose quadratic programme failed, count."""
+    divergence_timing: DivergenceTiming
+    """Where the divergence was measured and how long the loop waited for it."""
     interrupted: bool
     """True when the run was stopped early (Ctrl-C, SIGTERM or SIGHUP)."""
     rss_mb: list[float]

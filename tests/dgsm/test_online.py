@@ -40,6 +40,7 @@ def learner(strategy: str, online: dict, min_cases: int = 30, **train) -> Online
                     "holdout_windows": 4,
                     "recent_windows": 100,
                     "warmup_windows": 2,
+                    "divergence_delay": 0,
                 }
                 | online
             )
@@ -84,6 +85,76 @@ def test_reallocation_waits_for_min_cases_counted_per_agent(monkeypatch):
     assert measured == [30]
     assert model.plan.weighted_ckld == [1.0] and not model.plan.fallback
     assert model.plan.reason == ""
+
+
+def delayed_b(monkeypatch, delay: int) -> tuple[OnlineLearner, list, list]:
+    """A D-GSM learner with ``divergence_delay`` ticks: scenario a for 12 ticks (0-11), then b
+    for 9 ticks (12-20, 27 cases: none measured yet); the measurements' case counts, and
+    b's windows after those 9."""
+    measured = stub_divergence(monkeypatch, [1.0])
+    model = learner("dgsm", {"divergence_delay": delay})
+    model.begin_scenario("a")
+    feed(model, scene_windows(12, 3, 0.0, seed=0))
+    model.begin_scenario("b")
+    windows = scene_windows(20, 3, 0.0, seed=1)
+    feed(model, windows[:9])
+    return model, measured, windows[9:]
+
+
+def test_a_measurement_takes_effect_a_fixed_delay_after_it_was_asked_for(monkeypatch):
+    model, measured, windows = delayed_b(monkeypatch, delay=3)
+    feed(model, windows[:1])  # tick 21: 30 cases, the measurement is asked for
+    assert model.pending is not None and model.pending[0] == 21 == model.ticks
+    for _ in range(2):  # ticks 22 and 23: still the equal split of b's start
+        feed(model, windows[:1])
+        assert model.plan.fallback and model.plan.reason == "divergence not measured yet"
+    assert measured == []  # the inline planner measures when the result is due
+    feed(model, windows[1:2])  # tick 24 = 21 + 3
+    assert measured == [30]  # the cases of tick 21, not of the 39 there are at tick 24
+    assert model.plan.weighted_ckld == [1.0] and not model.plan.fallback
+    assert model.plan_tick == 21 and model.pending is None and model.plan_waits == 0
+
+
+def test_a_scenario_change_drops_the_measurement_it_had_asked_for(monkeypatch):
+    model, measured, windows = delayed_b(monkeypatch, delay=3)
+    feed(model, windows[:1])  # tick 21: asked for
+    model.begin_scenario("c")
+    feed(model, windows[1:4])  # ticks 22-24: c has 9 cases, b's measurement was dropped
+    assert measured == [] and model.pending is None and model.plan_tick is None
+    assert model.plan.fallback and model.plan.reason == "divergence not measured yet"
+
+
+class SlowPlanner:
+    """A planner that is never ready before its result is asked for; it records the calls."""
+
+    def __init__(self, inner):
+        self.inner, self.calls = inner, []
+
+    def submit(self, request):
+        self.calls.append("submit")
+        self.inner.submit(request)
+
+    def ready(self):
+        self.calls.append("ready")
+        return False
+
+    def result(self):
+        self.calls.append("result")
+        return self.inner.result()
+
+    def close(self):
+        self.inner.close()
+
+
+def test_a_measurement_not_done_at_its_tick_is_waited_for_there_and_counted(monkeypatch):
+    model, measured, windows = delayed_b(monkeypatch, delay=2)
+    model.planner = SlowPlanner(model.planner)
+    feed(model, windows[:2])  # ticks 21 (asked for) and 22
+    assert model.planner.calls == ["submit"] and model.plan.fallback
+    feed(model, windows[2:3])  # tick 23: due, not ready, waited for
+    assert model.planner.calls == ["submit", "ready", "result"]
+    assert model.plan_waits == 1 and model.plan_wait_seconds >= 0 and not model.plan.fallback
+    assert measured == [30] and model.plan_tick == 21
 
 
 def test_an_unreliable_divergence_says_why_memory_was_split_equally(monkeypatch):
@@ -340,12 +411,21 @@ def test_the_held_out_buffer_keeps_a_seeded_uniform_sample_of_holdout_windows():
     assert 10 <= early <= 30 and 10 <= late <= 30  # uniform: about 20 each, not the first 40
 
 
-@pytest.mark.parametrize("name", [f.name for f in dataclasses.fields(OnlineConfig)])
+COUNTS = [f.name for f in dataclasses.fields(OnlineConfig) if f.name != "divergence_delay"]
+
+
+@pytest.mark.parametrize("name", COUNTS)
 def test_every_online_count_must_be_at_least_one(name):
     with pytest.raises(DgsmError) as error:
         OnlineConfig(**{name: 0})
     assert str(error.value) == f"online option {name.replace('_', '-')} must be at least 1"
     OnlineConfig(**{name: 1})  # 1 is allowed
+
+
+def test_the_divergence_delay_may_be_zero_not_negative():
+    with pytest.raises(DgsmError, match="^online option divergence-delay must be at least 0$"):
+        OnlineConfig(divergence_delay=-1)
+    assert OnlineConfig(divergence_delay=0).divergence_delay == 0
 
 
 def test_an_unknown_predictor_is_named_with_the_valid_ones():

@@ -101,6 +101,7 @@ ONLINE = _learner(ONLINE_TRAINING) | {
     "batch_size": (OnlineConfig, "batch_size"),
     "warmup_windows": (OnlineConfig, "warmup_windows"),
     "reallocate_every": (OnlineConfig, "reallocate_every"),
+    "divergence_delay": (OnlineConfig, "divergence_delay"),
     "connect_url": (VizConfig, "connect_url"),
     "rerun_port": (VizConfig, "grpc_port"),
     "rerun_web_port": (VizConfig, "web_port"),

@@ -16,7 +16,7 @@ from simloop import viz
 from simloop.cli import main
 from simloop.errors import SimloopError
 from simloop.loop import LoopConfig
-from simloop.metrics import OnlineMetrics
+from simloop.metrics import OnlineMetrics, reproducible
 from tests.scenarios import fake_source
 from tests.simloop.test_report import png_links, section, table_rows
 from tests.simloop.test_viz import chunks_by_entity
@@ -32,6 +32,8 @@ FAST = [
     "--min-cases",
     "20",
     "--reallocate-every",
+    "20",
+    "--divergence-delay",
     "20",
     "--warmup-windows",
     "2",
@@ -176,6 +178,26 @@ def test_the_second_scenario_trains_under_memory_of_the_first(tmp_path, monkeypa
     curve = metrics["forgetting_curve"]
     assert [p["tick"] for p in curve if "fake:lanes" in p["ade"]] == [149, 160, 200, 240, 280, 299]
     assert [p["tick"] for p in curve if "fake:weave" in p["ade"]] == [299]
+
+
+@pytest.mark.determinism
+def test_a_dgsm_run_gives_the_same_results_with_its_fits_beside_the_loop_or_in_it(
+    tmp_path, monkeypatch
+):
+    argv = ["--strategy", "dgsm", "--rerun", "off"]
+    assert run(tmp_path / "worker", "fake:lanes,fake:weave", *argv) == 0
+    monkeypatch.setattr(loop_module, "divergence_planner", lambda train: None)
+    assert run(tmp_path / "inline", "fake:lanes,fake:weave", *argv) == 0
+    beside, inline = (
+        json.loads((tmp_path / name / "metrics.json").read_text()) for name in ("worker", "inline")
+    )
+    assert beside["divergence_timing"]["in_worker"] and not inline["divergence_timing"]["in_worker"]
+    assert beside["divergence_timing"]["worker_faults"] == 0
+    # measured on segment 2's traffic until some tick, in effect --divergence-delay (20) later
+    asked = beside["segments"][1]["allocation_tick"]
+    assert asked is not None and beside["segments"][1]["start_tick"] < asked
+    assert not beside["segments"][1]["divergence_fallback"]
+    assert reproducible(beside) == reproducible(inline)
 
 
 def _window_end_frames(windows: np.ndarray, rows: np.ndarray) -> np.ndarray:

@@ -169,8 +169,12 @@ SOURCE = ScriptSource()
 class ScriptedLearner:
     """Stands in for OnlineLearner: predicts CV + OFFSET * k sideways, records its inputs."""
 
-    def __init__(self, train, online, obs_frames, fut_frames, log, predictor) -> None:
+    def __init__(self, train, online, obs_frames, fut_frames, log, predictor, planner) -> None:
         self.online, self.fut_frames = online, fut_frames
+        self.planner = SimpleNamespace(close=lambda: None)
+        self.ticks = -1
+        self.plan_tick: int | None = None
+        self.plan_waits, self.plan_wait_seconds = 0, 0.0
         self.current: str | None = None
         self.events: list[tuple[str, str | None]] = []
         self.windows: list[tuple[str, np.ndarray, bool]] = []
@@ -187,6 +191,7 @@ class ScriptedLearner:
         self.current = name
         self.scenario_traffic = 0
         self.plan = SimpleNamespace(fallback=True, reason="divergence not measured yet")
+        self.plan_tick = None
 
     def end_scenario(self) -> None:
         self.events.append(("end", self.current))
@@ -209,10 +214,12 @@ class ScriptedLearner:
 
     def add_traffic(self, paths: np.ndarray) -> None:
         assert paths.shape[1:] == (60, 2) and np.isfinite(paths).all()
+        self.ticks += 1
         self.traffic.seen += len(paths)
         self.scenario_traffic += len(paths)
-        if self.plan.fallback and self.scenario_traffic >= 100:  # "measured" from 100 cases
-            self.plan = SimpleNamespace(fallback=False, reason="")
+        if self.plan.fallback and self.scenario_traffic >= 100:  # "measured" from 100 cases,
+            self.plan = SimpleNamespace(fallback=False, reason="")  # "asked for" 3 ticks ago
+            self.plan_tick = self.ticks - 3
 
     def predict(self, obs: np.ndarray) -> SimpleNamespace:
         assert obs.dtype == np.float32  # what the model's weights take
@@ -560,11 +567,12 @@ def test_one_run_of_two_scenarios_by_value():
         "weighted_ckld_interval": {},
         "divergence_fallback": False,
         "divergence_cases": 375,
+        "allocation_tick": 80,
     }
     assert second["start_tick"] == 150 and second["end_tick"] == 300 and second["index"] == 1
     assert second["memory"] == {"script:a": 16} and second["weighted_ckld"] == {"script:a": 1.5}
     assert second["weighted_ckld_interval"] == {"script:a": [1.2, 1.9]}
-    assert second["divergence_cases"] == 750
+    assert second["divergence_cases"] == 750 and second["allocation_tick"] == 230
 
     # training: one call every 4 ticks; it steps once two training windows arrived (tick 60 of
     # the first scenario, 210 of the second): 60-148 and 212-296
@@ -639,7 +647,13 @@ def test_one_run_of_two_scenarios_by_value():
         (0, 0.0, "scenario 1: script:a?label=a", "INFO"),
         (150, 15.0, "scenario 2: script:b?label=b", "INFO"),
         (150, 15.0, "memory script:a 16: split equally, divergence not measured yet", "WARN"),
-        (233, 23.3, "memory script:a 16 (weighted CKLD 1.5 nats, 1.2-1.9)", "INFO"),
+        (
+            233,
+            23.3,
+            "memory script:a 16 (weighted CKLD 1.5 nats, 1.2-1.9), measured on the traffic "
+            "until tick 230",
+            "INFO",
+        ),
     ]
     assert engine.logged[0] == f"social-stgcnn in {engine.train_cfg.precision} on cpu"
     assert engine.logged[1] == "[1] script:a?label=a (seed 11): 15 s, memory -"
