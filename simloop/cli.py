@@ -452,6 +452,13 @@ _LOOP_OPTIONS = (
         "updates_per_tick",
         "optimiser steps at each training tick",
     ),
+    (
+        "--gate-agents",
+        _positive_int,
+        LoopConfig,
+        "gate_agents",
+        "scored agents the CV gate's recent ADEs average over (exponential averages)",
+    ),
     ("--batch-size", _positive_int, OnlineConfig, "batch_size", "scenes per step"),
     (
         "--warmup-windows",
@@ -523,6 +530,16 @@ def _add_run_options(parser: argparse.ArgumentParser, out_required: bool = True)
         "all: train on every agent of the simulation whose future is known; perceived: on the "
         "ego's scene only (what is predicted and scored is the ego's scene either way)",
         choices=TRAIN_AGENTS,
+    )
+    _config_option(
+        parser,
+        "--cv-gate",
+        LoopConfig,
+        "cv_gate",
+        "deliver a blend of the model's and constant velocity's paths weighted by their recent "
+        "online ADEs in the scenario, so that a model that does not know the traffic yet gives "
+        "way to CV (gated_ade scores what was delivered; the model's own figures are unchanged)",
+        action=argparse.BooleanOptionalAction,
     )
     parser.add_argument(
         "--threads",
@@ -1181,6 +1198,8 @@ def _online_configs(args: argparse.Namespace) -> tuple[LoopConfig, TrainConfig, 
         train_every=args.train_every,
         updates_per_tick=args.updates_per_tick,
         train_agents=args.train_agents,
+        cv_gate=args.cv_gate,
+        gate_agents=args.gate_agents,
         eval_every=args.eval_every,
         seconds_per_scenario=args.seconds_per_scenario,
         duration=args.duration,

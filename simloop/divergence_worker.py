@@ -13,8 +13,10 @@ instead (the same result), ``faults`` counts it, and the next request starts a n
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import multiprocessing
 import signal
+import warnings
 import weakref
 from multiprocessing.connection import Connection
 from multiprocessing.process import BaseProcess
@@ -42,6 +44,7 @@ def _serve(conn: Connection, seed: int, threads: int) -> None:
     ignore_stop_signals((signal.SIGINT, signal.SIGHUP))
     torch.set_num_threads(threads)
     estimates = div.EstimateCache(seed)
+    held: list[str] = []  # warnings of the warm fits, told with the next measurement
     while True:
         try:
             ident, *message = conn.recv()
@@ -49,13 +52,19 @@ def _serve(conn: Connection, seed: int, threads: int) -> None:
             return
         if ident == "warm":
             name, cases, config = message
-            with contextlib.suppress(Exception):  # a request that needs it raises it again
-                estimates.estimates([name], [cases], config)
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always", div.DivergenceWarning)
+                with contextlib.suppress(Exception):  # a request that needs it raises it again
+                    estimates.estimates([name], [cases], config)
+            held += [str(warning.message) for warning in caught]
             continue
         try:
             measurement = measure_request(message[0], estimates)
         except Exception:  # noqa: BLE001 - made again in the driver, which reports it
             measurement = None
+        else:
+            measurement = dataclasses.replace(measurement, warnings=[*held, *measurement.warnings])
+            held = []
         try:
             conn.send((ident, measurement))
         except OSError:  # the driver closed the pipe: it wants no more

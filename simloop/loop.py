@@ -96,6 +96,14 @@ class LoopConfig:
     """``all``: the learner trains on scenes of every agent of the simulation whose window has
     just ended (``traffic_scenes``); ``perceived``: on the perceived scene only. What is
     predicted, scored, held out and shown is the perceived scene either way."""
+    cv_gate: bool = True
+    """Deliver a blend of the model's and constant velocity's paths weighted by their recent
+    online ADEs in the current scenario on the same agents (``CvGate``): after a change to
+    traffic the model does not know, what the ego is given moves to CV's until the model has
+    adapted. The model's own figures (``ade``, held-out, forgetting) are unchanged by it;
+    ``gated_ade`` scores what was delivered."""
+    gate_agents: int = 50
+    """Scored agents the gate's recent ADEs average over (exponential averages of that span)."""
     eval_every: int = 100
     """Ticks between held-out evaluations; each scenario's last tick is evaluated too."""
     seconds_per_scenario: float = 60.0
@@ -129,6 +137,7 @@ class LoopConfig:
         for name in (
             "train_every",
             "updates_per_tick",
+            "gate_agents",
             "eval_every",
             "block_ticks",
             "min_holdout_windows",
@@ -176,8 +185,11 @@ class ScenarioScore:
     fde_sum: float = 0.0
     cv_ade_sum: float = 0.0
     cv_fde_sum: float = 0.0
+    gated_ade_sum: float = 0.0
+    gated_fde_sum: float = 0.0
     agents: int = 0
     predictions: int = 0
+    cv_predictions: int = 0
     train_steps: int = 0
     windows: int = 0
     holdout: int = 0
@@ -191,7 +203,10 @@ class ScenarioScore:
             "fde": self.mean(self.fde_sum),
             "cv_ade": self.mean(self.cv_ade_sum),
             "cv_fde": self.mean(self.cv_fde_sum),
+            "gated_ade": self.mean(self.gated_ade_sum),
+            "gated_fde": self.mean(self.gated_fde_sum),
             "predictions": self.predictions,
+            "cv_predictions": self.cv_predictions,
             "scored_agents": self.agents,
             "train_steps": self.train_steps,
             "windows": self.windows,
@@ -204,14 +219,57 @@ class ScenarioScore:
         return round(total / self.agents, 4) if self.agents else None
 
 
+GATE_POWER = 4.0
+"""p of the CV gate's blend. Measured on highway merge, roundabout and intersection, 60 s each
+from a fresh model (seed 0, D-GSM; 2026-12-25), gated online ADE against the model's 1.805 /
+6.383 / 4.422 m and CV's 1.916 / 7.120 / 3.231 m: p = 2 1.792 / 6.439 / 3.467, p = 4 1.791 /
+6.531 / 3.434, a hard switch to the lower recent ADE 1.844 / 6.747 / 3.470. 4 is the nearest to
+CV's where the model is worse."""
+
+
+@dataclass
+class CvGate:
+    """What the loop delivers: the model's paths until agents of the current scenario have been
+    scored, then a blend of the model's and constant velocity's weighted by their recent online
+    ADEs on the same agents (exponential averages over about ``span`` scored agents, restarted
+    at each scenario; ``model_weight``): the lower a predictor's recent error, the larger its
+    share."""
+
+    span: int
+    model: float | None = None
+    cv: float | None = None
+
+    def restart(self) -> None:
+        """A new scenario: nothing is known of either predictor in it."""
+        self.model = self.cv = None
+
+    def add(self, model_ade: float, cv_ade: float, agents: int) -> None:
+        """One scored prediction: the ADE sums (m) of the model and of CV over its ``agents``."""
+        keep = (1.0 - 1.0 / self.span) ** agents
+        for name, total in (("model", model_ade), ("cv", cv_ade)):
+            mean, recent = total / agents, getattr(self, name)
+            setattr(self, name, mean if recent is None else keep * recent + (1 - keep) * mean)
+
+    @property
+    def model_weight(self) -> float:
+        """The model's share of the delivered paths: 1 until something is scored, then
+        ``cv^p / (model^p + cv^p)`` of the recent ADEs (p = ``GATE_POWER``)."""
+        if self.model is None:
+            return 1.0
+        model, cv = (max(value, 1e-6) ** GATE_POWER for value in (self.model, self.cv))
+        return cv / (model + cv)
+
+
 @dataclass
 class Pending:
-    """A prediction waiting for its future: the agents' ids, slots, mean and CV paths."""
+    """A prediction waiting for its future: the agents' ids, slots, mean and CV paths, and the
+    model's share of the delivered paths."""
 
     track_ids: np.ndarray
     slots: np.ndarray
     mean: np.ndarray
     cv: np.ndarray
+    model_weight: float = 1.0
 
 
 class History:
@@ -479,6 +537,8 @@ class OnlineLoop:
         self.segment_start = 0
         self.block = loop.block_ticks
         self._plan: object = None
+        self.gate = CvGate(loop.gate_agents)
+        self._model_led, self._weight = True, 1.0
         self._process = psutil.Process()
         self._started = time.perf_counter()
 
@@ -516,6 +576,8 @@ class OnlineLoop:
     def _scenario(self, index: int, spec: Spec, seed: int) -> None:
         name = f"{spec.source}:{spec.name}"
         self.learner.begin_scenario(name)
+        self.gate.restart()
+        self._model_led, self._weight = True, 1.0
         score = self.result.online.setdefault(name, ScenarioScore())
         params = spec.resolve(seed, self.options)
         budget = self.cfg.seconds_per_scenario
@@ -604,8 +666,10 @@ class OnlineLoop:
             predicted = self.learner.predict(obs)
             mean = predicted.mean[0].cpu().numpy()
             cv = constant_velocity(torch.from_numpy(obs[None]), cfg.fut_frames)[0].numpy()
-            pending.append((tick, Pending(ids[order], seen.slots[order], mean, cv)))
+            weight = self._gate_event(score)
+            pending.append((tick, Pending(ids[order], seen.slots[order], mean, cv, weight)))
             score.predictions += 1
+            score.cv_predictions += weight < 0.5
             prediction_frame = PredictionsFrame(
                 ids[order],
                 mean,
@@ -649,14 +713,18 @@ class OnlineLoop:
         cfg, tick = self.cfg, self.tick
         for made, item, complete, window in due_futures(pending, history, tick, cfg):
             future = window[complete, cfg.obs_frames :]
-            paths = np.stack([item.mean[complete], item.cv[complete]])
+            model, cv, w = item.mean[complete], item.cv[complete], item.model_weight
+            paths = np.stack([model, cv, w * model + (1 - w) * cv])
             errors = np.linalg.norm(paths - future, axis=-1)
             ade, fde = errors.mean(axis=2).sum(axis=1), errors[:, :, -1].sum(axis=1)
             score.ade_sum += float(ade[0])
             score.fde_sum += float(fde[0])
             score.cv_ade_sum += float(ade[1])
             score.cv_fde_sum += float(fde[1])
+            score.gated_ade_sum += float(ade[2])
+            score.gated_fde_sum += float(fde[2])
             score.agents += int(complete.sum())
+            self.gate.add(float(ade[0]), float(ade[1]), int(complete.sum()))
             self.sink.log_ground_truth(made, made * FRAME_SECONDS, item.track_ids[complete], future)
             if complete.sum() >= cfg.min_agents:
                 holdout = self._held_out()
@@ -666,6 +734,25 @@ class OnlineLoop:
                 self.learner.add_window(positions, np.ones(len(positions), dtype=bool), holdout)
                 score.holdout += int(holdout)
                 score.windows += int(not holdout)
+
+    def _gate_event(self, score: ScenarioScore) -> float:
+        """The model's share of this tick's delivered paths (``CvGate``; 1 with ``cv_gate``
+        off), with an event where CV's share passes a half or falls back below it."""
+        if not self.cfg.cv_gate:
+            return 1.0
+        gate = self.gate
+        weight = gate.model_weight
+        led = weight >= 0.5
+        if score.predictions and led != self._model_led:
+            recent = f"share {weight:.2f}; recent ADE {gate.model:.2f} m, CV's {gate.cv:.2f} m"
+            text, level = (
+                (f"prediction: mostly the model again ({recent})", "INFO")
+                if led
+                else (f"prediction: mostly constant velocity ({recent})", "WARN")
+            )
+            self.sink.log_event(self.tick, self.tick * FRAME_SECONDS, text, level)
+        self._model_led, self._weight = led, weight
+        return weight
 
     def _held_out(self) -> bool | None:
         """Whether the window that ends at this tick lies in a held-out block (True), a
@@ -748,6 +835,9 @@ class OnlineLoop:
             values[f"online_fde/{name}"] = score.fde_sum / score.agents
             values[f"online_cv_ade/{name}"] = score.cv_ade_sum / score.agents
             values[f"online_cv_fde/{name}"] = score.cv_fde_sum / score.agents
+            values[f"online_gated_ade/{name}"] = score.gated_ade_sum / score.agents
+        if self.cfg.cv_gate:
+            values["cv_gate"] = 1.0 - self._weight
         if math.isfinite(self.learner.last_loss):
             values["loss"] = self.learner.last_loss
         for past, m in self.learner.memory_per_past().items():

@@ -37,8 +37,15 @@ class OnlineScore(TypedDict):
     """Mean ADE of constant velocity on the same agents and futures, m."""
     cv_fde: float | None
     """Mean FDE of constant velocity, m."""
+    gated_ade: float | None
+    """Mean ADE of what was delivered: the CV gate's blend of the model's and CV's paths (the
+    model's alone with ``cv_gate`` off), m."""
+    gated_fde: float | None
+    """Mean FDE of what was delivered, m."""
     predictions: int
     """Ticks with a batched prediction, count."""
+    cv_predictions: int
+    """Of those, predictions in which CV's paths had the larger share, count."""
     scored_agents: int
     """Agents whose prediction was scored, count."""
     train_steps: int

@@ -10,7 +10,8 @@ allocated memory); ``online_summary`` is the run as plain text for the terminal.
 
 The metrics are a ``simloop.metrics.OnlineMetrics`` (its fields and units are there), which
 ``check_online_metrics`` checks in full. Keys read: ``online`` (per scenario ``ade``, ``fde``,
-``cv_ade``, ``cv_fde``, ``predictions``, ``scored_agents``, ``train_steps``, ``windows``,
+``cv_ade``, ``cv_fde``, ``gated_ade``, ``predictions``, ``cv_predictions``, ``scored_agents``,
+``train_steps``, ``windows``,
 ``holdout_windows``, ``sim_seconds``), ``segments`` (``scenario``, ``spec``, ``seed``,
 ``start_tick``, ``end_tick``, ``ticks``, ``memory``, ``weighted_ckld``,
 ``divergence_fallback``), ``forgetting_curve`` (``tick``, ``sim_time``, ``current``, ``ade``,
@@ -577,9 +578,11 @@ def _online_score_rows(
                 style.metres(score["ade"]),
                 style.metres(score["cv_ade"]),
                 style.versus(score["ade"], score["cv_ade"]),
+                style.metres(score["gated_ade"]),
                 style.metres(score["fde"]),
                 style.metres(score["cv_fde"]),
                 str(score["predictions"]),
+                str(score["cv_predictions"]),
                 str(score["scored_agents"]),
                 str(score["train_steps"]),
                 str(score["windows"]),
@@ -599,9 +602,11 @@ def _online_scores_section(metrics: Mapping, names: Sequence[str], style: Report
                 "online ADE (m)",
                 "online CV ADE (m)",
                 "ADE / CV",
+                "gated ADE (m)",
                 "online FDE (m)",
                 "online CV FDE (m)",
                 "predictions",
+                "CV-gated predictions",
                 "scored agents",
                 "train steps",
                 "training windows",
@@ -769,6 +774,7 @@ def online_summary(metrics: dict, style: ReportStyle = DEFAULT_STYLE) -> str:
             name,
             style.metres(score["ade"]),
             style.metres(score["cv_ade"]),
+            style.metres(score["gated_ade"]),
             style.metres(score["fde"]),
             style.metres(score["cv_fde"]),
             str(score["predictions"]),
@@ -784,6 +790,7 @@ def online_summary(metrics: dict, style: ReportStyle = DEFAULT_STYLE) -> str:
             "scenario",
             "ADE m",
             "CV ADE m",
+            "gated ADE m",
             "FDE m",
             "CV FDE m",
             "predictions",
@@ -801,8 +808,8 @@ def online_summary(metrics: dict, style: ReportStyle = DEFAULT_STYLE) -> str:
         f"simulator restarts, {faults['sink_failures']} sink failures; mean forgetting "
         f"{style.signed_metres(figures['mean_forgetting']) or 'n/a'} m, BWT "
         f"{style.signed_metres(figures['bwt']) or 'n/a'} m (negative = error grew); CV = "
-        "constant velocity on the same "
-        "windows, held-out = last evaluation"
+        "constant velocity on the same windows, gated = what was delivered (model and CV "
+        "blended by their recent errors), held-out = last evaluation"
     )
     title = (
         f"{online_label(metrics)} online: "

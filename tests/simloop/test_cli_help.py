@@ -102,6 +102,8 @@ ONLINE = _learner(ONLINE_TRAINING) | {
     "warmup_windows": (OnlineConfig, "warmup_windows"),
     "reallocate_every": (OnlineConfig, "reallocate_every"),
     "divergence_delay": (OnlineConfig, "divergence_delay"),
+    "cv_gate": (LoopConfig, "cv_gate"),
+    "gate_agents": (LoopConfig, "gate_agents"),
     "connect_url": (VizConfig, "connect_url"),
     "rerun_port": (VizConfig, "grpc_port"),
     "rerun_web_port": (VizConfig, "web_port"),

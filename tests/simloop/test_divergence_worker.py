@@ -63,3 +63,18 @@ def test_a_worker_that_dies_is_counted_and_its_measurement_made_here(worker):
     assert worker.result() == inline(request(1)) and worker.faults == 1
     worker.submit(request(2))  # a new worker takes the next request
     assert worker.result() == inline(request(2)) and worker.faults == 1
+
+
+def test_a_warm_fits_warnings_come_with_the_next_measurement_not_on_stderr(worker, capfd):
+    strict = dataclasses.replace(SMALL, min_cases=200)  # 120 cases each: unreliable
+    req = dataclasses.replace(request(0, shift=2.0), config=strict)
+    worker.warm("past", req.case_sets[1], strict)
+    worker.submit(req)
+    measured = worker.result()
+    assert measured.warnings == [
+        "divergence of past: 120 cases < min_cases=200; its CKLD is unreliable (paper, Appendix B)",
+        "divergence of current: 120 cases < min_cases=200; its CKLD is unreliable (paper, "
+        "Appendix B)",
+    ]
+    assert not measured.reliable and measured.weighted_ckld == inline(req).weighted_ckld
+    assert capfd.readouterr().err == ""

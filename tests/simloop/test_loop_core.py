@@ -36,6 +36,7 @@ from scenarios.spec import Param, ScenarioDef, parse_spec
 from scenarios.tracks import Tracks
 from simloop.errors import SimloopError
 from simloop.loop import (
+    CvGate,
     History,
     LoopConfig,
     OnlineLoop,
@@ -296,7 +297,7 @@ def script(monkeypatch):
     OPTIONS.clear()
 
 
-LOOP = dict(eval_every=40, train_every=4, seconds_per_scenario=15)
+LOOP = dict(eval_every=40, train_every=4, seconds_per_scenario=15, cv_gate=False)
 
 
 def run_loop(
@@ -413,6 +414,7 @@ def _message(**fields) -> str:
 
 def test_a_scenario_score_reports_means_per_scored_agent_rounded_to_a_tenth_of_a_mm():
     score = ScenarioScore(ade_sum=1.0, fde_sum=2.0, cv_ade_sum=0.5, cv_fde_sum=3.0, agents=3)
+    score.gated_ade_sum, score.gated_fde_sum, score.cv_predictions = 0.8, 2.5, 1
     score.predictions, score.train_steps, score.windows, score.holdout = 7, 4, 5, 2
     score.seconds = 14.26
     assert score.as_dict() == {
@@ -420,7 +422,10 @@ def test_a_scenario_score_reports_means_per_scored_agent_rounded_to_a_tenth_of_a
         "fde": 0.6667,
         "cv_ade": 0.1667,
         "cv_fde": 1.0,
+        "gated_ade": 0.2667,
+        "gated_fde": 0.8333,
         "predictions": 7,
+        "cv_predictions": 1,
         "scored_agents": 3,
         "train_steps": 4,
         "windows": 5,
@@ -899,3 +904,51 @@ def test_with_a_duration_each_later_scenario_says_how_long_is_left():
     starts = [line for line in engine.logged if line.startswith("[")]
     assert len(starts) == 3 and "left" not in starts[0]
     assert all(re.search(r", about \d+:\d\d:\d\d left$", line) for line in starts[1:])
+
+
+def test_the_cv_gate_gives_way_to_cv_once_the_model_is_worse_and_leaves_its_figures_alone():
+    # the scripted model errs OFFSET * k sideways more than CV: worse from the first score on
+    off, off_sink = run_loop()
+    engine, sink = run_loop(loop={"cv_gate": True})
+    gated = engine.result
+    for name in ("script:a", "script:b"):
+        plain, score = off.result.online[name].as_dict(), gated.online[name].as_dict()
+        # the model's own figures are the same with the gate as without it
+        own = ("gated_ade", "gated_fde", "cv_predictions")
+        assert [score[k] for k in score if k not in own] == [
+            plain[k] for k in plain if k not in own
+        ]
+        assert plain["gated_ade"] == plain["ade"] and plain["cv_predictions"] == 0
+        # the model's paths until its first prediction was scored (40 ticks after it), mostly
+        # CV's after
+        assert score["cv_predictions"] == score["predictions"] - 41
+        assert score["cv_ade"] < score["gated_ade"] < score["ade"]
+    assert gated.forgetting_curve == off.result.forgetting_curve
+    assert engine.learner.windows and len(engine.learner.windows) == len(off.learner.windows)
+    # CV takes over once per scenario, 41 ticks after its first prediction, and says why
+    turns = [e for e in sink.events if e[2].startswith("prediction:")]
+    assert [level for *_, level in turns] == ["WARN", "WARN"]
+    assert turns[1][0] - turns[0][0] == 150
+    pattern = (
+        r"prediction: mostly constant velocity \(share ([\d.]+); recent ADE ([\d.]+) m, "
+        r"CV's ([\d.]+) m\)"
+    )
+    for _, _, text, _ in turns:
+        share, model, cv = map(float, re.fullmatch(pattern, text).groups())
+        assert model > cv and share == pytest.approx(cv**4 / (cv**4 + model**4), abs=0.006)
+    gate = {tick: values["cv_gate"] for tick, _, values in sink.scalars if "cv_gate" in values}
+    first, second = turns[0][0], turns[1][0]
+    assert {v for t, v in gate.items() if t < first or 150 <= t < second} == {0.0}
+    assert all(0.5 < v < 1 for t, v in gate.items() if first < t < 150 or t > second)
+    assert not any("cv_gate" in values for _, _, values in off_sink.scalars)
+
+
+def test_the_gates_blend_weighs_each_predictor_by_its_recent_error():
+    gate = CvGate(span=2)
+    assert gate.model_weight == 1.0  # nothing scored: the model's paths
+    gate.add(model_ade=2.0, cv_ade=1.0, agents=1)  # the first score sets both averages
+    assert (gate.model, gate.cv) == (2.0, 1.0) and gate.model_weight == pytest.approx(1 / 17)
+    gate.add(model_ade=4.0, cv_ade=8.0, agents=2)  # 2 agents of mean 2 and 4 m: keep (1/2)^2
+    assert (gate.model, gate.cv) == (2.0 * 0.25 + 2.0 * 0.75, 1.0 * 0.25 + 4.0 * 0.75)
+    gate.restart()
+    assert gate.model is None and gate.model_weight == 1.0

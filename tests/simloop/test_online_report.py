@@ -77,6 +77,7 @@ def make_online_metrics(
                 },
                 divergence_fallback=index in fallback,
                 divergence_cases=40 * (index + 1),
+                allocation_tick=None if index in fallback else index * SEGMENT_TICKS + 50,
             )
         )
     names = list(dict.fromkeys([*stream, *([interrupted_in] if interrupted_in else [])]))
@@ -86,7 +87,10 @@ def make_online_metrics(
             fde=round(2.7 + 0.53 * k, 4),
             cv_ade=round(2.0 + 0.2 * k, 4),
             cv_fde=round(5.0 + 0.4 * k, 4),
+            gated_ade=round(1.05 + 0.3 * k, 4),
+            gated_fde=round(2.6 + 0.5 * k, 4),
             predictions=500 + 7 * k,
+            cv_predictions=40 + k,
             scored_agents=2000 + k,
             train_steps=60 + 3 * k,
             windows=400 + k,
@@ -131,6 +135,9 @@ def make_online_metrics(
         skipped_steps=3,
         projections=41,
         qp_failures=0,
+        divergence_timing=online_types.DivergenceTiming(
+            in_worker=True, waits=2, wait_seconds=12.5, worker_faults=0
+        ),
         interrupted=interrupted_in is not None,
         rss_mb=[310.5, 322.25],
         config=online_types.OnlineRunConfig(
@@ -215,15 +222,17 @@ def test_online_report_writes_plots_and_the_numbers(tmp_path):
     assert summary["mean last held-out ADE (m)"] == f"{(2.6 + 2.0 + 2.5) / 3:.3f}"
     assert summary["mean last held-out CV ADE (m)"] == f"{(2.25 + 2.95 + 3.15) / 3:.3f}"
     scores = table_rows(section(text, "Online error per scenario"))
-    assert [row[:9] for row in scores] == [
+    assert [row[:11] for row in scores] == [
         [
             name,
             f"{s['ade']:.3f}",
             f"{s['cv_ade']:.3f}",
             f"{s['ade'] / s['cv_ade']:.2f}x",
+            f"{s['gated_ade']:.3f}",
             f"{s['fde']:.3f}",
             f"{s['cv_fde']:.3f}",
             str(s["predictions"]),
+            str(s["cv_predictions"]),
             str(s["scored_agents"]),
             str(s["train_steps"]),
         ]
@@ -290,8 +299,8 @@ def test_online_summary_lists_scores_realtime_factor_faults_and_last_holdout():
     lines = online_summary(metrics).splitlines()
     assert lines[0] == "dgsm online: a → b → c"
     assert lines[1].split()[:5] == ["scenario", "ADE", "m", "CV", "ADE"]
-    a = ["a", "1.100", "2.000", "2.700", "5.000", "500", "60", "2.600", "2.250"]
-    c = ["c", "1.720", "2.400", "3.760", "5.800", "514", "66", "2.500", "3.150"]
+    a = ["a", "1.100", "2.000", "1.050", "2.700", "5.000", "500", "60", "2.600", "2.250"]
+    c = ["c", "1.720", "2.400", "1.650", "3.760", "5.800", "514", "66", "2.500", "3.150"]
     assert lines[3].split() == a and lines[5].split() == c
     assert "realtime factor 3.22x" in lines[-1]
     assert "2 simulator restarts, 1 sink failures" in lines[-1]
