@@ -26,7 +26,7 @@ import torch
 from dgsm import divergence as div
 from dgsm.memory import DivergenceMeasurement, DivergenceRequest, measure_request
 from dgsm.online import InlinePlanner, fit_threads
-from scenarios.sumo.stream import STOP_GRACE_S, caller_hidden
+from scenarios.sumo.stream import caller_hidden, stop_worker
 from simloop.errors import SimloopError
 from simloop.executor import WORKER_SIGNALS
 from simloop.interrupts import ignore_stop_signals
@@ -71,16 +71,6 @@ def _serve(conn: Connection, seed: int, threads: int) -> None:
             return
 
 
-def _stop(process: BaseProcess, conn: Connection) -> None:
-    conn.close()
-    if process.is_alive():
-        process.terminate()
-        process.join(STOP_GRACE_S)
-    if process.is_alive():
-        process.kill()
-    process.join()
-
-
 class WorkerPlanner:
     """A ``DivergencePlanner`` whose measurements run in one worker process (module docstring);
     ``faults`` counts the workers that died."""
@@ -108,7 +98,7 @@ class WorkerPlanner:
             process.start()
         child.close()
         self._conn, self._process = conn, process
-        self._stop_worker = weakref.finalize(self, _stop, process, conn)
+        self._stop_worker = weakref.finalize(self, stop_worker, process, conn)
         return conn
 
     def worker_pid(self) -> int | None:

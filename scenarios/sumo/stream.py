@@ -35,7 +35,9 @@ class WorkerFault(Exception):
     """A SUMO run that died or stopped answering; the stream restarts it."""
 
 
-def _stop_worker(process: BaseProcess, conn: Connection) -> None:
+def stop_worker(process: BaseProcess, conn: Connection) -> None:
+    """Close the pipe to a worker process and end it: SIGTERM, then SIGKILL after
+    ``STOP_GRACE_S``."""
     conn.close()
     if process.is_alive():
         process.terminate()
@@ -108,7 +110,7 @@ class Worker:
             self.process.start()
         child_end.close()
         self._timeout_s = timeout_s
-        self._stop = weakref.finalize(self, _stop_worker, self.process, self._conn)
+        self._stop = weakref.finalize(self, stop_worker, self.process, self._conn)
         self.lane_shapes: tuple[np.ndarray, ...] | None = None
         self._request_chunk()
 
