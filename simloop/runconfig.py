@@ -87,10 +87,11 @@ def expand(parser: argparse.ArgumentParser, argv: Sequence[str]) -> list[str]:
                 f"{', '.join(sorted(settings))}"
             )
         flag = action.option_strings[0]
-        if isinstance(action, argparse._StoreTrueAction):
+        if isinstance(action, argparse._StoreTrueAction | argparse.BooleanOptionalAction):
             if not isinstance(value, bool):
                 raise SimloopError(f"{shown(path)}: {key} = {value!r}: want true or false")
-            injected += [flag] if value else []
+            negated = action.option_strings[1:]  # --no-FLAG of a BooleanOptionalAction
+            injected += [flag] if value else negated
         elif isinstance(value, dict | list):
             raise SimloopError(f"{shown(path)}: {key}: want a single value, not a table or list")
         else:

@@ -184,7 +184,7 @@ def test_the_second_scenario_trains_under_memory_of_the_first(tmp_path, monkeypa
 def test_a_dgsm_run_gives_the_same_results_with_its_fits_beside_the_loop_or_in_it(
     tmp_path, monkeypatch
 ):
-    argv = ["--strategy", "dgsm", "--rerun", "off"]
+    argv = ["--strategy", "dgsm", "--rerun", "off", "--mdn-epochs", "4"]
     assert run(tmp_path / "worker", "fake:lanes,fake:weave", *argv) == 0
     monkeypatch.setattr(loop_module, "divergence_planner", lambda train: None)
     assert run(tmp_path / "inline", "fake:lanes,fake:weave", *argv) == 0
@@ -196,7 +196,7 @@ def test_a_dgsm_run_gives_the_same_results_with_its_fits_beside_the_loop_or_in_i
     # measured on segment 2's traffic until some tick, in effect --divergence-delay (20) later
     asked = beside["segments"][1]["allocation_tick"]
     assert asked is not None and beside["segments"][1]["start_tick"] < asked
-    assert not beside["segments"][1]["divergence_fallback"]
+    assert beside["segments"][1]["weighted_ckld"]["fake:lanes"] > 0
     assert reproducible(beside) == reproducible(inline)
 
 

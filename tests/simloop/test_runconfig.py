@@ -72,3 +72,17 @@ def test_a_key_that_is_no_option_is_one_line_naming_file_and_key(tmp_path, capsy
     expected = f"simloop: error: {shown(path)}: 'lrr' is no option of simloop train; valid: "
     assert err.startswith(expected)
     assert err.count("\n") == 1
+
+
+def test_an_on_off_option_reads_from_a_file_and_a_non_boolean_is_one_line(tmp_path, capsys):
+    run_file = tmp_path / "run.toml"
+    run_file.write_text("cv_gate = false\n", encoding="utf-8")
+    argv = ["run", "--stream", "fake:lanes", "--out", "o", "--config", str(run_file)]
+    assert "cv_gate = false" in dumped(capsys, argv).splitlines()
+    assert "cv_gate = true" in dumped(capsys, [*argv, "--cv-gate"]).splitlines()
+    run_file.write_text('cv_gate = "off"\n', encoding="utf-8")
+    assert main(argv) == 2
+    assert (
+        capsys.readouterr().err
+        == f"simloop: error: {shown(run_file)}: cv_gate = 'off': want true or false\n"
+    )
