@@ -223,8 +223,10 @@ GATE_POWER = 4.0
 """p of the CV gate's blend. Measured on highway merge, roundabout and intersection, 60 s each
 from a fresh model (seed 0, D-GSM; 2026-12-25), gated online ADE against the model's 1.805 /
 6.383 / 4.422 m and CV's 1.916 / 7.120 / 3.231 m: p = 2 1.792 / 6.439 / 3.467, p = 4 1.791 /
-6.531 / 3.434, a hard switch to the lower recent ADE 1.844 / 6.747 / 3.470. 4 is the nearest to
-CV's where the model is worse."""
+6.531 / 3.434, p = 8 1.793 / 6.598 / 3.428, a hard switch to the lower recent ADE 1.844 / 6.747
+/ 3.470; on ``simloop demo``, whose pretrained model leads CV everywhere (model 1.090 / 2.776 /
+0.727 m), p = 4 1.120 / 2.871 / 0.753, p = 8 1.103 / 2.811 / 0.753. 4 and 8 are within a
+few % of each other; 4 is the one the tests and the README measured first."""
 
 
 @dataclass
