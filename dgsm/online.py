@@ -314,8 +314,13 @@ class OnlineLearner:
         return self.obs_frames + self.fut_frames
 
     def begin_scenario(self, name: str) -> None:
-        """Consolidate the previous scenario and start ``name`` with the fallback allocation."""
+        """Consolidate the previous scenario (its MDNs then fitted ahead where the planner can,
+        ``DivergencePlanner.warm``) and start ``name`` with the fallback allocation."""
+        previous = self.current
         self.end_scenario()
+        if self.strategy.uses_divergence and previous in self.repository.names:
+            stored = div.DivergenceCases(**self.repository.cases(previous))
+            self.planner.warm(previous, stored, self.div_cfg)
         self.scenario_index += 1
         self.current = name
         self.recent.clear()
@@ -346,9 +351,6 @@ class OnlineLearner:
             "mask": mask,
         }
         self.repository.add(self.current, samples, self._current_cases().as_arrays())
-        if self.strategy.uses_divergence:
-            stored = div.DivergenceCases(**self.repository.cases(self.current))
-            self.planner.warm(self.current, stored, self.div_cfg)
         if self.strategy.trains_on_past:
             self._keep_training_windows(_scenes(positions, mask, self.obs_frames, self.cfg.device))
         self.recent.clear()
