@@ -298,8 +298,8 @@ class OnlineLearner:
         self.measured = False
         self.ticks = -1
         """The current tick: ``add_traffic`` calls so far, less one."""
-        self.pending: tuple[int, int] | None = None
-        """(tick asked, plan seed) of the divergence measurement the planner is working on."""
+        self.pending: int | None = None
+        """The tick the measurement the planner is working on was asked for."""
         self.plan_tick: int | None = None
         """The tick the plan in effect was asked for (None: not from a measurement)."""
         self.plan_waits = 0
@@ -416,7 +416,7 @@ class OnlineLearner:
             self.repository, self.current or "", self._current_cases(), self.div_cfg, seed
         )
         self.planner.submit(request)
-        self.pending = (self.ticks, seed)
+        self.pending = self.ticks
         self.measured = True
         self.windows_since_plan = 0
         self._apply_when_due()
@@ -424,17 +424,14 @@ class OnlineLearner:
     def _apply_when_due(self) -> None:
         """Allocate from the pending measurement once ``divergence_delay`` ticks have passed
         since it was asked for, waiting for the planner if it is not done."""
-        if self.pending is None or self.ticks < self.pending[0] + self.online.divergence_delay:
+        if self.pending is None or self.ticks < self.pending + self.online.divergence_delay:
             return
-        if not self.planner.ready():
+        waits, started = not self.planner.ready(), time.perf_counter()
+        measurement = self.planner.result()
+        if waits:
             self.plan_waits += 1
-            started = time.perf_counter()
-            measurement = self.planner.result()
             self.plan_wait_seconds += time.perf_counter() - started
-        else:
-            measurement = self.planner.result()
-        self.plan_tick = self.pending[0]
-        self.pending = None
+        self.plan_tick, self.pending = self.pending, None
         self._replan(measurement)
         if not self.plan.fallback:
             self.log(f"    memory re-allocated from the weighted CKLD: {self.plan.allocation}")

@@ -540,7 +540,7 @@ class OnlineLoop:
         self.block = loop.block_ticks
         self._plan: object = None
         self.gate = CvGate(loop.gate_agents)
-        self._model_led, self._weight = True, 1.0
+        self._weight = 1.0
         self._process = psutil.Process()
         self._started = time.perf_counter()
 
@@ -579,7 +579,7 @@ class OnlineLoop:
         name = f"{spec.source}:{spec.name}"
         self.learner.begin_scenario(name)
         self.gate.restart()
-        self._model_led, self._weight = True, 1.0
+        self._weight = 1.0
         score = self.result.online.setdefault(name, ScenarioScore())
         params = spec.resolve(seed, self.options)
         budget = self.cfg.seconds_per_scenario
@@ -745,7 +745,7 @@ class OnlineLoop:
         gate = self.gate
         weight = gate.model_weight
         led = weight >= 0.5
-        if score.predictions and led != self._model_led:
+        if score.predictions and led != (self._weight >= 0.5):
             recent = f"share {weight:.2f}; recent ADE {gate.model:.2f} m, CV's {gate.cv:.2f} m"
             text, level = (
                 (f"prediction: mostly the model again ({recent})", "INFO")
@@ -753,7 +753,7 @@ class OnlineLoop:
                 else (f"prediction: mostly constant velocity ({recent})", "WARN")
             )
             self.sink.log_event(self.tick, self.tick * FRAME_SECONDS, text, level)
-        self._model_led, self._weight = led, weight
+        self._weight = weight
         return weight
 
     def _held_out(self) -> bool | None:

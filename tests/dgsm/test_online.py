@@ -104,7 +104,7 @@ def delayed_b(monkeypatch, delay: int) -> tuple[OnlineLearner, list, list]:
 def test_a_measurement_takes_effect_a_fixed_delay_after_it_was_asked_for(monkeypatch):
     model, measured, windows = delayed_b(monkeypatch, delay=3)
     feed(model, windows[:1])  # tick 21: 30 cases, the measurement is asked for
-    assert model.pending is not None and model.pending[0] == 21 == model.ticks
+    assert model.pending == 21 == model.ticks
     for _ in range(2):  # ticks 22 and 23: still the equal split of b's start
         feed(model, windows[:1])
         assert model.plan.fallback and model.plan.reason == "divergence not measured yet"
