@@ -857,6 +857,7 @@ class OnlineLoop:
                 "scenario": name,
                 "ade": score.mean(score.ade_sum),
                 "cv_ade": score.mean(score.cv_ade_sum),
+                "gated_ade": score.mean(score.gated_ade_sum),
             }
         )
 

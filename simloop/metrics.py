@@ -124,6 +124,8 @@ class OnlinePoint(TypedDict):
     """Online ADE of the model in it so far, m."""
     cv_ade: float
     """Online ADE of constant velocity on the same agents so far, m."""
+    gated_ade: float
+    """Online ADE of what was delivered (the CV gate's blend) so far, m."""
 
 
 class Faults(TypedDict):

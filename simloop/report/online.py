@@ -353,6 +353,10 @@ CV_LINE = {"linestyle": "--", "linewidth": 1.0, "marker": "x", "markersize": 4}
 show a single measurement too)."""
 
 
+GATED_LINE = {"linestyle": ":", "linewidth": 1.5}
+"""How the online ADE of the delivered paths (the CV gate's blend) is drawn."""
+
+
 def _cv_legend_entry(ax) -> None:
     """One legend entry "CV" for the dashed reference lines (drawn in each scenario's colour)."""
     ax.plot([], [], color="grey", label="CV (dashed, per scenario)", **CV_LINE)
@@ -436,9 +440,13 @@ def online_ade_figure(metrics: Mapping, names: Sequence[str], style: ReportStyle
             label=None if name in labelled else style.short(name),
         )
         ax.plot(times, [p["cv_ade"] for p in curve[start:stop]], color=colour_of[name], **CV_LINE)
+        ax.plot(
+            times, [p["gated_ade"] for p in curve[start:stop]], color=colour_of[name], **GATED_LINE
+        )
         labelled.add(name)
     if curve:
         _cv_legend_entry(ax)
+        ax.plot([], [], color="grey", label="gated: delivered (dotted)", **GATED_LINE)
     _finish_timeline(
         ax, metrics, found, "online ADE so far, current scenario (m)", "Online (prequential) ADE"
     )

@@ -641,6 +641,7 @@ def test_one_run_of_two_scenarios_by_value():
         "scenario": "script:a",
         "ade": result.online["script:a"].as_dict()["ade"],
         "cv_ade": result.online["script:a"].as_dict()["cv_ade"],
+        "gated_ade": result.online["script:a"].as_dict()["gated_ade"],
     }
 
     # the sink: one map and one event per scenario, on its first tick

@@ -116,6 +116,7 @@ def make_online_metrics(
             scenario=stream[tick // SEGMENT_TICKS],
             ade=round(1.0 + 0.001 * tick, 4),
             cv_ade=round(2.0 + 0.0005 * tick, 4),
+            gated_ade=round(1.1 + 0.001 * tick, 4),
         )
         for tick in range(100, len(stream) * SEGMENT_TICKS, 100)
         if online_curve
