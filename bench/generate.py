@@ -10,7 +10,7 @@ import numpy as np
 import psutil
 
 from bench import raw_highway, raw_interaction, raw_sumo
-from scenarios.spec import get_source, parse_spec
+from scenarios.spec import open_spec, parse_spec
 from scenarios.stream import Stream, StreamItem, endless_variants
 from scenarios.tracks import Tracks
 from scenarios.windows import WindowConfig, make_samples
@@ -39,7 +39,7 @@ def soak_rss(seconds: float) -> dict:
     variants_done = 0
     while time.perf_counter() - started < seconds:
         spec, seed = next(variants)
-        run = get_source(spec.source).open(spec.name, spec.resolve(seed), seed, {}, 200)
+        run = open_spec(spec, spec.resolve(seed), seed, {}, 200)
         try:
             chunks = [next(run) for _ in range(5)]
         finally:

@@ -271,19 +271,93 @@ class Spec:
         query = "&".join(f"{k}={v}" for k, v in self.given)
         return f"{self.source}:{self.name}" + (f"?{query}" if query else "")
 
+    def mirrored(self) -> Spec:
+        """This spec with ``mirror`` toggled: the same traffic on the other side of the road."""
+        given = dict(self.given)
+        given[MIRROR.name] = 1 - int(given.get(MIRROR.name, MIRROR.default))
+        return Spec(self.source, self.name, tuple(given.items()))
+
     def resolve(self, seed: int, options: Mapping[str, str] | None = None) -> dict[str, Value]:
-        """All parameter values of this spec's variant for ``seed``: given ones, others drawn."""
+        """The source's parameter values of this spec's variant for ``seed``: given ones,
+        others drawn (what ``Source.open`` takes; the stream's own are ``stream_params``)."""
         definition = scenario_def(self.source, self.name, options or {})
         given = dict(self.given)
         rng = seeds.rng(seed, seeds.VARIATION)
         return {
-            p.name: given[p.name] if p.name in given else p.draw(rng) for p in definition.params
+            p.name: given[p.name] if p.name in given else p.draw(rng)
+            for p in definition.params
+            if p.name not in STREAM_NAMES
         }
+
+    def stream_params(self) -> dict[str, Value]:
+        """The ``STREAM_PARAMS`` of this spec: given ones, others at their defaults (none of
+        them varies by seed, so ``str(spec)``, in every cache key, tells them apart)."""
+        given = dict(self.given)
+        return {p.name: given.get(p.name, p.default) for p in STREAM_PARAMS}
+
+
+MIRROR = Param(
+    "mirror",
+    0,
+    "1: the scenario reflected across its x axis, traffic on the other side of the road "
+    "(right-hand becomes left-hand: roundabouts turn clockwise, ramps join from the left)",
+    low=0,
+    high=1,
+)
+STREAM_PARAMS = (MIRROR,)
+"""Parameters that every scenario of every source takes: the stream applies them to what the
+source gives (``open_spec``), so a source never sees them."""
+STREAM_NAMES = frozenset(param.name for param in STREAM_PARAMS)
+
+
+def scenario_defs(source: str, options: Mapping[str, str]) -> dict[str, ScenarioDef]:
+    """Every scenario of ``source`` with its parameters, ``STREAM_PARAMS`` included."""
+    return {
+        name: ScenarioDef(definition.name, definition.help, (*definition.params, *STREAM_PARAMS))
+        for name, definition in get_source(source).scenarios(options).items()
+    }
+
+
+def open_spec(
+    spec: Spec,
+    params: Mapping[str, Value],
+    seed: int,
+    options: Mapping[str, str],
+    chunk_frames: int,
+) -> Run:
+    """The source's Run of ``spec`` with ``params`` (``spec.resolve(seed)`` or a variant of
+    them), the spec's ``stream_params`` applied to every Tracks it yields."""
+    run = get_source(spec.source).open(spec.name, params, seed, options, chunk_frames)
+    return MirroredRun(run) if spec.stream_params()[MIRROR.name] else run
+
+
+class MirroredRun:
+    """A Run whose every Tracks is ``Tracks.mirrored``; faults and ``close`` are the run's."""
+
+    def __init__(self, run: Run) -> None:
+        self._run = run
+
+    @property
+    def faults(self) -> int:
+        return self._run.faults
+
+    @property
+    def last_fault(self) -> str | None:
+        return self._run.last_fault
+
+    def __iter__(self) -> MirroredRun:
+        return self
+
+    def __next__(self) -> Tracks:
+        return next(self._run).mirrored()
+
+    def close(self) -> None:
+        self._run.close()
 
 
 def scenario_def(source: str, name: str, options: Mapping[str, str]) -> ScenarioDef:
     """The definition of ``source:name``; ScenarioError listing valid names otherwise."""
-    defs = get_source(source).scenarios(options)
+    defs = scenario_defs(source, options)
     if name not in defs:
         raise ScenarioError(
             f"unknown scenario {source}:{name}; valid names: {', '.join(sorted(defs)) or '(none)'}"

@@ -31,7 +31,16 @@ from scenarios.cache import cache_root, uncached
 from scenarios.errors import ScenarioError
 from scenarios.samples import FORMAT_VERSION, SampleSet
 from scenarios.seeds import derive_seed
-from scenarios.spec import SOURCES, Spec, Value, get_source, parse_spec, scenario_def
+from scenarios.spec import (
+    SOURCES,
+    STREAM_NAMES,
+    Spec,
+    Value,
+    get_source,
+    open_spec,
+    parse_spec,
+    scenario_def,
+)
 from scenarios.tracks import Tracks
 from scenarios.windows import WindowConfig, make_samples, split_counts
 
@@ -154,6 +163,8 @@ def _drift(stream: Stream, seed: int, steps: int) -> Iterator[tuple[Spec, int]]:
     if (a.source, a.name) != (b.source, b.name):
         raise ScenarioError(f"drift needs two variants of one scenario, got {a} and {b}")
     start, end = a.resolve(seed_a), b.resolve(seed_b)
+    for name in {*dict(a.given), *dict(b.given)} & STREAM_NAMES:  # only where an end sets one
+        start[name], end[name] = a.stream_params()[name], b.stream_params()[name]
     definition = scenario_def(a.source, a.name, {})
     count = 0
     while True:
@@ -161,6 +172,8 @@ def _drift(stream: Stream, seed: int, steps: int) -> Iterator[tuple[Spec, int]]:
         t = phase / steps if phase <= steps else 2 - phase / steps
         values: dict[str, Value] = {}
         for param in definition.params:
+            if param.name not in start:
+                continue
             lo, hi = start[param.name], end[param.name]
             if param.kind is str:
                 values[param.name] = lo if t < 0.5 else hi
@@ -204,7 +217,7 @@ def build_samples(
     options = options or {}
     source = get_source(spec.source)
     params = spec.resolve(seed, options)
-    run = source.open(spec.name, params, seed, options, chunk_frames)
+    run = open_spec(spec, params, seed, options, chunk_frames)
     try:
         if source.simulated:
             recordings = [_simulate_enough(run, cfg, progress)]

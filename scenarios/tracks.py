@@ -142,6 +142,22 @@ class Tracks:
             map_lines=lines,
         )
 
+    def mirrored(self) -> Tracks:
+        """These tracks reflected across the x axis (y, vy, heading and the map negated): the
+        same traffic as it would drive on the other side of the road, a right-hand roundabout
+        turning clockwise, a merge joining from the left."""
+        columns = {name: getattr(self, name) for name in COLUMNS}
+        heading = np.mod(np.pi - self.heading, 2 * np.pi) - np.pi  # -heading in [-pi, pi)
+        columns.update(y=-self.y, vy=-self.vy, heading=heading)
+        return type(self)(
+            **columns,
+            scenario=self.scenario,
+            source=self.source,
+            recording=self.recording,
+            dt=self.dt,
+            map_lines=tuple(line * np.array([1.0, -1.0]) for line in self.map_lines),
+        )
+
     @classmethod
     def from_rows(cls, rows: dict[str, np.ndarray], **meta) -> Tracks:
         """Tracks from unsorted columns: sorts rows by (track_id, frame) first."""

@@ -44,7 +44,7 @@ from scenarios import shards
 from scenarios.cache import cache_folder, write_atomic
 from scenarios.errors import ScenarioError, SimulatorError
 from scenarios.samples import SPLITS, SampleSet
-from scenarios.spec import SOURCES, get_source
+from scenarios.spec import SOURCES, scenario_defs
 from scenarios.stream import (
     ENDLESS_MODES,
     MAX_ENDLESS_VARIANTS,
@@ -822,7 +822,7 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
     notes = {}
     for name in SOURCES:
         try:
-            defs = get_source(name).scenarios(_options(args))
+            defs = scenario_defs(name, _options(args))
         except ScenarioError as exc:
             notes[name] = str(exc)
             defs = {}

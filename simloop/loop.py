@@ -53,7 +53,7 @@ from dgsm.trainer import CHECKPOINT, TrainConfig
 from scenarios.cache import write_atomic, write_json
 from scenarios.errors import ScenarioError, SimulatorError
 from scenarios.seeds import derive_seed
-from scenarios.spec import Spec, get_source
+from scenarios.spec import Spec, open_spec
 from scenarios.tracks import FRAME_SECONDS, Tracks
 from simloop import report
 from simloop.divergence_worker import WorkerPlanner
@@ -355,10 +355,9 @@ def scenario_frames(
     (SimulatorError when it gave no frame at all). Only the simulator's faults are survived:
     bad data or a source that gives up (SimloopError, ScenarioError) propagate. Every fault,
     those a source survives inside its run included, goes to ``count_faults``."""
-    source = get_source(spec.source)
     run_seed, restarts, given = seed, 0, 0
     while True:
-        run = source.open(spec.name, params, run_seed, options, cfg.chunk_frames)
+        run = open_spec(spec, params, run_seed, options, cfg.chunk_frames)
         frames = _frames(run, spec)
         recording: object = _NEW_RUN
         survived = 0

@@ -7,7 +7,10 @@ Perturbations of a stream d1, d2, ..., dn:
 - ``most_divergent_next``: d1 first, then always the remaining scenario whose weighted CKLD to
   the current one is largest (measured on windows generated offline);
 - ``drift``: max(n, DRIFT_STEPS) steps of gradual drift from d1's variant to another variant
-  of d1 (its parameters for the next seed), numeric parameters interpolated.
+  of d1 (its parameters for the next seed), numeric parameters interpolated;
+- ``conflict``: d1, d1 mirrored, d2, d2 mirrored, ...: each scenario followed by the same
+  traffic (the same seed) on the other side of the road (``mirror``), which asks for the
+  opposite turns and lane changes from every position the first one taught.
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ from simloop.progress import ProgressBar
 from simloop.sweep import Sweep
 from simloop.viz import VizConfig
 
-PERTURBATIONS = ("abrupt", "recurring", "most_divergent_next", "drift")
+PERTURBATIONS = ("abrupt", "recurring", "most_divergent_next", "drift", "conflict")
 SERIAL_RERUN_MODES = ("spawn", "serve")
 """Rerun modes that show one run in one viewer, so a sweep with them runs one run at a time."""
 DRIFT_STEPS = 4
@@ -92,6 +95,8 @@ def perturbed_variants(
         steps = max(len(items), DRIFT_STEPS)
         drift = endless_variants(ends, "drift", seed, drift_steps=steps)
         return [next(drift) for _ in range(steps + 1)]
+    if name == "conflict":
+        return [pair for spec, seed in items for pair in ((spec, seed), (spec.mirrored(), seed))]
     raise SimloopError(f"unknown perturbation {name!r}; valid: {', '.join(PERTURBATIONS)}")
 
 

@@ -9,6 +9,7 @@ from scenarios.errors import ScenarioError
 from scenarios.spec import parse_spec
 from scenarios.stream import cached_samples, endless_variants, parse_stream
 from scenarios.windows import WindowConfig
+from tests.scenarios import fake_source as fake_module
 
 CFG = WindowConfig(samples_per_scenario=200)
 
@@ -166,3 +167,26 @@ def test_a_registered_source_is_usable_in_specs_and_bad_registrations_are_refuse
     ]:
         with pytest.raises(ScenarioError, match=message):
             spec_module.register_source(name, module)
+
+
+def test_mirror_reflects_what_the_source_gives_for_every_scenario(fake_source, monkeypatch):
+    spec, twin = parse_spec("fake:weave?rate=0.3"), parse_spec("fake:weave?rate=0.3&mirror=1")
+    assert spec.mirrored() == twin and twin.mirrored() == parse_spec("fake:weave?rate=0.3&mirror=0")
+    opened, source_open = [], fake_module.FakeSource.open  # (parameters given, run) per open
+
+    def open_run(self, scenario, params, *rest):
+        opened.append((sorted(params), source_open(self, scenario, params, *rest)))
+        return opened[-1][1]
+
+    monkeypatch.setattr(fake_module.FakeSource, "open", open_run)
+    runs = [spec_module.open_spec(s, s.resolve(4), 4, {}, 50) for s in (spec, twin)]
+    plain, mirrored = (next(run) for run in runs)
+    assert [names for names, _ in opened] == [["fail_after", "mode", "rate", "speed"]] * 2
+    assert len(plain) > 50 and (plain.y > 0).any()
+    np.testing.assert_array_equal(mirrored.x, plain.x)
+    np.testing.assert_array_equal(mirrored.y, -plain.y)  # the same seed, the same traffic
+    np.testing.assert_array_equal(mirrored.map_lines[1][:, 1], -plain.map_lines[1][:, 1])
+    runs[1].close()
+    assert opened[1][1].closed and not opened[0][1].closed  # the mirror closes its source's run
+    with pytest.raises(ScenarioError, match=r"^spec 'fake:lanes\?mirror=2': parameter mirror=2"):
+        parse_spec("fake:lanes?mirror=2")

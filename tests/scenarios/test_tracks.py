@@ -166,3 +166,29 @@ def test_from_rows_sorts_rows_the_constructor_would_refuse():
     np.testing.assert_array_equal(tracks.track_id, [0, 0, 1, 1])
     np.testing.assert_array_equal(tracks.frame, [0, 1, 0, 1])
     np.testing.assert_array_equal(tracks.x, [0.0, 1.0, 5.0, 6.0])
+
+
+def test_mirrored_tracks_are_the_same_traffic_on_the_other_side_of_the_road():
+    # a car turning left (counter-clockwise, heading rising) at y = 2, and the map's centre line
+    heading = np.array([0.0, 0.5, 1.0, -math.pi])
+    tracks = make_tracks(
+        np.zeros(4, dtype=int),
+        np.arange(4),
+        x=np.array([0.0, 1.0, 1.8, 2.3]),
+        y=np.array([2.0, 2.2, 2.7, 3.4]),
+        vx=np.cos(heading),
+        vy=np.sin(heading),
+        heading=heading,
+    )
+    tracks.map_lines = (np.array([[0.0, 1.0], [10.0, 1.5]]),)
+    mirrored = tracks.mirrored()
+    np.testing.assert_array_equal(mirrored.x, tracks.x)
+    np.testing.assert_array_equal(mirrored.vx, tracks.vx)
+    np.testing.assert_array_equal(mirrored.y, -tracks.y)
+    np.testing.assert_array_equal(mirrored.vy, -tracks.vy)
+    # it turns right (clockwise), heading kept in [-pi, pi)
+    np.testing.assert_allclose(mirrored.heading, [0.0, -0.5, -1.0, -math.pi])
+    np.testing.assert_array_equal(mirrored.map_lines[0], [[0.0, -1.0], [10.0, -1.5]])
+    twice = mirrored.mirrored()
+    for name in COLUMNS:
+        np.testing.assert_array_equal(getattr(twice, name), getattr(tracks, name))

@@ -137,6 +137,11 @@ def test_scenarios_lists_parameters_with_defaults_and_ranges(capsys):
     listing = json.loads(capsys.readouterr().out)
     rate = listing["sources"]["fake"]["lanes"]["params"]["rate"]
     assert rate["default"] == 0.08 and rate["low"] == 0.0 and rate["high"] == 1.0
+    every = [defs for by_name in listing["sources"].values() for defs in by_name.values()]
+    assert len(every) >= 10  # fake, highway and sumo scenarios (INTERACTION needs its root)
+    for defs in every:  # the stream's own parameter, on every scenario of every source
+        mirror = defs["params"]["mirror"]
+        assert (mirror["default"], mirror["low"], mirror["high"]) == (0, 0, 1)
 
 
 def test_a_stream_longer_than_a_file_name_is_read_as_specs(tmp_path, capsys):

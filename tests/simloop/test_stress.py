@@ -118,3 +118,12 @@ def test_stress_reports_forgetting_and_bwt_of_the_held_out_curve(tmp_path, monke
         section((out / "report.md").read_text(), "Figures per perturbation and strategy")
     )
     assert row[:4] == ["abrupt", "vanilla", "+1.250", "-0.875"]
+
+
+def test_conflict_follows_each_scenario_with_the_same_traffic_mirrored():
+    assert sequence("conflict", "fake:lanes,fake:weave?mirror=1") == [
+        ("fake:lanes", SEEDS[0]),
+        ("fake:lanes?mirror=1", SEEDS[0]),
+        ("fake:weave?mirror=1", SEEDS[1]),
+        ("fake:weave?mirror=0", SEEDS[1]),
+    ]
