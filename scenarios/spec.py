@@ -271,6 +271,11 @@ class Spec:
         query = "&".join(f"{k}={v}" for k, v in self.given)
         return f"{self.source}:{self.name}" + (f"?{query}" if query else "")
 
+    @property
+    def task(self) -> str:
+        """This scenario's name for the learner and the metrics (``task_of``)."""
+        return task_of(str(self))
+
     def mirrored(self) -> Spec:
         """This spec with ``mirror`` toggled: the same traffic on the other side of the road."""
         given = dict(self.given)
@@ -308,6 +313,19 @@ STREAM_PARAMS = (MIRROR,)
 """Parameters that every scenario of every source takes: the stream applies them to what the
 source gives (``open_spec``), so a source never sees them."""
 STREAM_NAMES = frozenset(param.name for param in STREAM_PARAMS)
+
+
+MIRRORED_SUFFIX = "-mirrored"
+
+
+def task_of(spec: str) -> str:
+    """The scenario a spec's text names, for the learner and the metrics: ``source:name``, with
+    ``MIRRORED_SUFFIX`` when mirrored (traffic on the other side of the road is another
+    scenario); the source's own parameters make variants of one scenario, not new ones."""
+    head, _, query = spec.strip().partition("?")
+    given = dict(parse_qsl(query, keep_blank_values=True))
+    mirrored = MIRROR.parse(given[MIRROR.name], spec) if MIRROR.name in given else MIRROR.default
+    return head + (MIRRORED_SUFFIX if mirrored else "")
 
 
 def scenario_defs(source: str, options: Mapping[str, str]) -> dict[str, ScenarioDef]:

@@ -44,7 +44,7 @@ from scenarios import shards
 from scenarios.cache import cache_folder, write_atomic
 from scenarios.errors import ScenarioError, SimulatorError
 from scenarios.samples import SPLITS, SampleSet
-from scenarios.spec import SOURCES, scenario_defs
+from scenarios.spec import SOURCES, scenario_defs, task_of
 from scenarios.stream import (
     ENDLESS_MODES,
     MAX_ENDLESS_VARIANTS,
@@ -949,7 +949,7 @@ def _generate_shards(args: argparse.Namespace) -> int:
     else:
         by_spec: dict[str, list[int]] = {}
         for entry in entries.values():
-            counts = by_spec.setdefault(entry["spec"].split("?", 1)[0], [0, 0])
+            counts = by_spec.setdefault(task_of(entry["spec"]), [0, 0])
             counts[0] += 1
             counts[1] += entry["samples"]
         for name, (count, samples) in sorted(by_spec.items()):

@@ -158,7 +158,7 @@ class PredictionEnv(gymnasium.Env):
         self._close_scenario()
         for spec, seed in self._variants:
             params = spec.resolve(seed, self.options)
-            self.scenario = f"{spec.source}:{spec.name}"
+            self.scenario = spec.task
             self._frames = scenario_frames(
                 spec, params, seed, self.options, self.cfg, self._count_faults, lambda _: None
             )

@@ -16,6 +16,7 @@ from dgsm.seeds import derived_seed
 from dgsm.trainer import ContinualRunner, OfflineMetrics, ScenarioData, TrainConfig
 from scenarios.cache import write_json
 from scenarios.samples import SampleSet
+from scenarios.spec import task_of
 from simloop import report
 from simloop.errors import SimloopError
 from simloop.executor import ExecutorConfig
@@ -25,9 +26,9 @@ Log = Callable[[str], None]
 
 
 def task_name(samples: SampleSet) -> str:
-    """The learner's name for the scenario of a one-scenario SampleSet: ``source:name``."""
+    """The learner's name for the scenario of a one-scenario SampleSet (``task_of`` its spec)."""
     spec = samples.specs[0]
-    return spec.split("?", 1)[0] if spec else samples.scenarios[0]
+    return task_of(spec) if spec else samples.scenarios[0]
 
 
 def scenario_data(samples: SampleSet, name: str, device: str = "cpu") -> ScenarioData:

@@ -575,7 +575,7 @@ class OnlineLoop:
         return self.cfg.duration is not None and self.result.sim_seconds >= self.cfg.duration
 
     def _scenario(self, index: int, spec: Spec, seed: int) -> None:
-        name = f"{spec.source}:{spec.name}"
+        name = spec.task
         self.learner.begin_scenario(name)
         self.gate.restart()
         self._weight = 1.0

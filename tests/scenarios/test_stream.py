@@ -172,6 +172,12 @@ def test_a_registered_source_is_usable_in_specs_and_bad_registrations_are_refuse
 def test_mirror_reflects_what_the_source_gives_for_every_scenario(fake_source, monkeypatch):
     spec, twin = parse_spec("fake:weave?rate=0.3"), parse_spec("fake:weave?rate=0.3&mirror=1")
     assert spec.mirrored() == twin and twin.mirrored() == parse_spec("fake:weave?rate=0.3&mirror=0")
+    # another scenario for the learner and the metrics, not a variant of the first
+    assert (spec.task, twin.task, twin.mirrored().task) == (
+        "fake:weave",
+        "fake:weave-mirrored",
+        "fake:weave",
+    )
     opened, source_open = [], fake_module.FakeSource.open  # (parameters given, run) per open
 
     def open_run(self, scenario, params, *rest):

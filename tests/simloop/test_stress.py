@@ -127,3 +127,14 @@ def test_conflict_follows_each_scenario_with_the_same_traffic_mirrored():
         ("fake:weave?mirror=1", SEEDS[1]),
         ("fake:weave?mirror=0", SEEDS[1]),
     ]
+
+
+def test_a_mirrored_scenario_is_learnt_and_scored_as_another_scenario(tmp_path):
+    out = tmp_path / "conflict"
+    stream = "fake:weave,fake:weave?mirror=1"
+    assert main(["run", "--stream", stream, "--strategy", "vanilla", "--out", str(out), *FAST]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert sorted(metrics["online"]) == ["fake:weave", "fake:weave-mirrored"]
+    assert [s["scenario"] for s in metrics["segments"]] == ["fake:weave", "fake:weave-mirrored"]
+    last = metrics["forgetting_curve"][-1]["ade"]
+    assert sorted(last) == ["fake:weave", "fake:weave-mirrored"]  # each has its held-out block
