@@ -1,13 +1,23 @@
 """Test-wide settings: one torch thread, so timings and results do not depend on how busy the
-two cores are (simulator worker processes run beside the tests)."""
+two cores are (simulator worker processes run beside the tests), and OpenMP threads that sleep
+while they wait (``OMP_WAIT_POLICY=PASSIVE``, for this process and every command a test starts,
+unless set already): the suite runs two workers and their commands' processes on two cores,
+where a waiting thread that spins takes the core another process needs. It changes no result
+(the same threads do the same work): measured, the whole suite 10 min 18 s -> 9 min 15 s with
+the same order (2-core AMD EPYC, 2026-12-25), and a tour block beside a busy core 50.7 ->
+26.7 s. A lone command does not gain (``simloop demo``: loop 85 s spinning, 90 s passive), so
+simloop itself leaves the policy to the user."""
 
+import os
 import shutil
 from collections.abc import Callable
 from pathlib import Path
 
 import pytest
-import torch
 from filelock import FileLock
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # read when torch's OpenMP loads
+import torch  # noqa: E402
 
 torch.set_num_threads(1)
 
