@@ -175,17 +175,19 @@ class VizConfig:
     metric_groups: tuple[str, ...] = (
         "online_ade",
         "holdout_ade",
+        "cv_gate",
         "loss",
         "memory",
         "weighted_ckld",
         "projections",
     )
     """One time-series view per group, ``metrics/<group>``, in the default blueprint."""
-    baselines: tuple[tuple[str, str], ...] = (
-        ("online_ade", "online_cv_ade"),
-        ("holdout_ade", "holdout_cv_ade"),
+    baselines: tuple[tuple[str, tuple[str, ...]], ...] = (
+        ("online_ade", ("online_cv_ade", "online_gated_ade")),
+        ("holdout_ade", ("holdout_cv_ade",)),
     )
-    """(group, baseline group): the baseline's series (constant velocity) share the view."""
+    """(group, companion groups): constant velocity's series (and, online, what the CV gate
+    delivered) share the group's view."""
     style: VizStyle = field(default_factory=VizStyle)
 
     def __post_init__(self) -> None:
@@ -334,6 +336,14 @@ def has_display(environ: Mapping[str, str] | None = None) -> bool:
     return bool(env.get("DISPLAY") or env.get("WAYLAND_DISPLAY"))
 
 
+VIEW_NAMES = {
+    "online_ade": "online_ade (and CV, gated)",
+    "holdout_ade": "holdout_ade (and CV)",
+    "cv_gate": "cv_gate (CV's share)",
+}
+"""Titles of the default blueprint's metric views where the group's name alone says too little."""
+
+
 def default_blueprint(config: VizConfig) -> rr.blueprint.Blueprint:
     """The default layout: two 2-D tabs, the view that follows the ego (``world`` translated by
     minus the ego's position, ``ego_view_half_width`` either side) and the whole ``map``, both
@@ -343,9 +353,8 @@ def default_blueprint(config: VizConfig) -> rr.blueprint.Blueprint:
     series = [
         rr.blueprint.TimeSeriesView(
             origin="metrics",
-            contents=[f"metrics/{group}/**"]
-            + ([f"metrics/{baselines[group]}/**"] if group in baselines else []),
-            name=f"{group} (and CV)" if group in baselines else group,
+            contents=[f"metrics/{name}/**" for name in (group, *baselines.get(group, ()))],
+            name=VIEW_NAMES.get(group, group),
         )
         for group in config.metric_groups
     ]

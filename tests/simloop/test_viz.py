@@ -689,10 +689,10 @@ def test_the_saved_blueprint_puts_the_world_map_beside_the_metric_series_with_cv
     assert one(column, "ContainerBlueprint:container_kind") == [3]  # ContainerKind.Vertical
     assert [views[v] for v in one(column, "ContainerBlueprint:contents")] == [
         (
-            "online_ade (and CV)",
+            "online_ade (and CV, gated)",
             "TimeSeries",
             "metrics",
-            ["metrics/online_ade/**", "metrics/online_cv_ade/**"],
+            ["metrics/online_ade/**", "metrics/online_cv_ade/**", "metrics/online_gated_ade/**"],
         ),
         (
             "holdout_ade (and CV)",
@@ -700,6 +700,7 @@ def test_the_saved_blueprint_puts_the_world_map_beside_the_metric_series_with_cv
             "metrics",
             ["metrics/holdout_ade/**", "metrics/holdout_cv_ade/**"],
         ),
+        ("cv_gate (CV's share)", "TimeSeries", "metrics", ["metrics/cv_gate/**"]),
         ("loss", "TimeSeries", "metrics", ["metrics/loss/**"]),
         ("memory", "TimeSeries", "metrics", ["metrics/memory/**"]),
         ("weighted_ckld", "TimeSeries", "metrics", ["metrics/weighted_ckld/**"]),
