@@ -108,7 +108,7 @@ class OnlineConfig:
 
 ONLINE_TRAINING = TrainConfig(
     epochs=1,
-    learning_rate=0.001,
+    learning_rate=0.01,
     optimizer="adam",
     clip_norm=1.0,
     model="cv-residual",
@@ -118,7 +118,11 @@ ONLINE_TRAINING = TrainConfig(
 from the paper's offline ones: a model that starts at constant velocity, and Adam, whose
 per-parameter step sizes move the mean residual within a few hundred steps where SGD (at 0.05
 with the gradient clipped to 1, or 0.5) stayed at constant velocity; ``ProjectedAdam``
-projects Adam's own step, so GEM's guarantee holds for the step taken. fp32: online steps are
+projects Adam's own step, so GEM's guarantee holds for the step taken. Adam at 0.01: from
+constant velocity, the few hundred steps of a scenario at 0.001 left the model at or above CV
+(the README's table: 2026-12-25, online ADE over CV 1.06 -> 0.97 on ``sumo:roundabout``, 0.96
+-> 0.76 on a dense one, 1.23 -> 1.10 on ``highway:intersection``); 0.03 diverged. Fine-tuning
+pretrained weights wants less (``simloop.demo``: SGD at 0.01). fp32: online steps are
 small (32 windows), where bf16's casts cost more than its matrix units give (``simloop run``
 over highway merge and roundabout: realtime factor 6.2x in fp32, 5.2x in bf16)."""
 
