@@ -847,13 +847,18 @@ class ScenarioEstimate:
     def problem(self, config: DivergenceConfig) -> str:
         """Why this estimate is not reliable, in a few words ("" when it is)."""
         if not self.enough_cases:
-            return f"{self.name}: {self.n_cases} divergence cases < min_cases={config.min_cases}"
+            return too_few_cases(self.name, self.n_cases, config)
         if not all(self.converged):
             return (
                 f"{self.name}: its MDN did not converge in {config.epochs} epochs "
                 f"({self.converged.count(False)} of {len(self.converged)} repeats)"
             )
         return ""
+
+
+def too_few_cases(name: str, n_cases: int, config: DivergenceConfig) -> str:
+    """Why the estimate of ``name`` from ``n_cases`` cases is not reliable, in a few words."""
+    return f"{name}: {n_cases} divergence cases < min_cases={config.min_cases}"
 
 
 def fit_scenarios(

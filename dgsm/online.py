@@ -5,7 +5,8 @@ Differences from the offline runner, on purpose:
 - memory is allocated at each scenario's start with the equal-split fallback (the new scenario
   has no cases yet) and re-allocated from the measured weighted CKLD as soon as the scenario
   holds ``min_cases`` divergence cases, then again every ``reallocate_every`` new windows;
-  past scenarios' MDNs are cached and refitted only if they change;
+  past scenarios' MDNs are cached and refitted only if they change; nothing is fitted while a
+  past scenario holds fewer than ``min_cases`` cases (no measurement with it can be reliable);
 - a measurement asked for at tick t (``add_traffic`` is the learner's clock: once a tick) takes
   effect at tick t + ``divergence_delay``, whoever measures it: a ``DivergencePlanner`` in this
   process (``InlinePlanner``) or beside it, while the loop goes on; at that tick the learner
@@ -322,7 +323,11 @@ class OnlineLearner:
         ``DivergencePlanner.warm``) and start ``name`` with the fallback allocation."""
         previous = self.current
         self.end_scenario()
-        if self.strategy.uses_divergence and previous in self.repository.names:
+        if (
+            self.strategy.uses_divergence
+            and previous in self.repository.names
+            and not self._short_of_cases([previous])
+        ):
             stored = div.DivergenceCases(**self.repository.cases(previous))
             self.planner.warm(previous, stored, self.div_cfg)
         self.scenario_index += 1
@@ -406,6 +411,9 @@ class OnlineLearner:
         self.plan = plan_from(
             self.strategy, self.repository, self.current or "", measurement, self.cfg, self.log
         )
+        short = self._short_of_cases(self._past_names()) if self.plan.fallback else []
+        if short and measurement is None:
+            self.plan.reason = "; ".join(short)
         self.memories = [
             _scenes(*_window_arrays(self.repository.memory(r, m)), self.obs_frames, self.cfg.device)
             for r, m in zip(self.plan.past, self.plan.allocation, strict=True)
@@ -457,7 +465,8 @@ class OnlineLearner:
 
     def _reallocate_when_due(self) -> None:
         """Ask for a divergence measurement as soon as the scenario holds ``min_cases`` cases,
-        then again every ``reallocate_every`` training windows (never while one is pending)."""
+        then again every ``reallocate_every`` training windows (never while one is pending, and
+        never while a past scenario holds too few cases for any measurement to be reliable)."""
         due = not self.measured or self.windows_since_plan >= self.online.reallocate_every
         if (
             self.strategy.uses_divergence
@@ -465,8 +474,23 @@ class OnlineLearner:
             and due
             and self.pending is None
             and self.traffic.seen >= self.div_cfg.min_cases
+            and not self._short_of_cases(self._past_names())
         ):
             self._request_measurement()
+
+    def _past_names(self) -> list[str]:
+        return [name for name in self.repository.names if name != self.current]
+
+    def _short_of_cases(self, names: list[str]) -> list[str]:
+        """Why each of ``names`` (stored scenarios) cannot have a reliable estimate: fewer than
+        ``min_cases`` divergence cases kept (``ScenarioEstimate.problem``'s words). A measurement
+        with one of them is unreliable whatever its MDNs give, so none is fitted."""
+        kept = {name: self.repository.kept(name, "cases") for name in names}
+        return [
+            div.too_few_cases(name, count, self.div_cfg)
+            for name, count in kept.items()
+            if count < self.div_cfg.min_cases
+        ]
 
     def train_step(self) -> float | None:
         """One optimiser step on a seeded minibatch of recent windows; the loss or None."""

@@ -87,6 +87,27 @@ def test_reallocation_waits_for_min_cases_counted_per_agent(monkeypatch):
     assert model.plan.reason == ""
 
 
+def test_nothing_is_fitted_while_a_past_scenario_holds_too_few_cases(monkeypatch):
+    """A past scenario stored with fewer than min_cases cases makes every measurement
+    unreliable: the learner neither warms its MDNs nor measures, and says why memory is split
+    equally. Once the past ones hold enough (a recurs: b is then the past), it measures."""
+    measured = stub_divergence(monkeypatch, [1.0])
+    model = learner("dgsm", {})
+    warmed = []
+    monkeypatch.setattr(model.planner, "warm", lambda name, *rest: warmed.append(name))
+    model.begin_scenario("a")
+    feed(model, scene_windows(9, 3, 0.0, seed=0))  # a: 27 cases < min_cases = 30
+    model.begin_scenario("b")
+    feed(model, scene_windows(20, 3, 0.0, seed=1))  # b: 60 cases
+    assert measured == [] and warmed == []
+    assert model.plan.fallback
+    assert model.plan.reason == "a: 27 divergence cases < min_cases=30"
+    model.begin_scenario("a")  # a recurs; its past is b, with 60 cases
+    assert warmed == ["b"]
+    feed(model, scene_windows(12, 3, 0.0, seed=2))
+    assert measured == [30] and not model.plan.fallback
+
+
 def delayed_b(monkeypatch, delay: int) -> tuple[OnlineLearner, list, list]:
     """A D-GSM learner with ``divergence_delay`` ticks: scenario a for 12 ticks (0-11), then b
     for 9 ticks (12-20, 27 cases: none measured yet); the measurements' case counts, and
