@@ -19,8 +19,13 @@ def test_the_determinism_tests_pass_on_each_cpu_code_path(capability):
     probe = [sys.executable, "-c", "import torch; print(torch.backends.cpu.get_cpu_capability())"]
     in_force = subprocess.run(probe, capture_output=True, text=True, env=env, check=True)
     assert in_force.stdout.strip() == capability.upper()  # torch took the code path asked for
+    marked = sorted(  # collect only the files that mark one: the whole suite takes 8 s more
+        str(path.relative_to(ROOT))
+        for path in (ROOT / "tests").rglob("test_*.py")
+        if "mark.determinism" in path.read_text()
+    )
     done = subprocess.run(
-        [sys.executable, "-m", "pytest", "-m", "determinism", "-p", "no:randomly", "tests"],
+        [sys.executable, "-m", "pytest", "-m", "determinism", "-p", "no:randomly", *marked],
         capture_output=True,
         text=True,
         cwd=ROOT,
