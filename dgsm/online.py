@@ -326,7 +326,7 @@ class OnlineLearner:
         if (
             self.strategy.uses_divergence
             and previous in self.repository.names
-            and not self._short_of_cases([previous])
+            and self.repository.kept(previous, "cases") >= self.div_cfg.min_cases
         ):
             stored = div.DivergenceCases(**self.repository.cases(previous))
             self.planner.warm(previous, stored, self.div_cfg)
@@ -411,7 +411,7 @@ class OnlineLearner:
         self.plan = plan_from(
             self.strategy, self.repository, self.current or "", measurement, self.cfg, self.log
         )
-        short = self._short_of_cases(self._past_names()) if self.plan.fallback else []
+        short = self._past_short_of_cases() if self.plan.fallback else []
         if short and measurement is None:
             self.plan.reason = "; ".join(short)
         self.memories = [
@@ -474,18 +474,15 @@ class OnlineLearner:
             and due
             and self.pending is None
             and self.traffic.seen >= self.div_cfg.min_cases
-            and not self._short_of_cases(self._past_names())
+            and not self._past_short_of_cases()
         ):
             self._request_measurement()
 
-    def _past_names(self) -> list[str]:
-        return [name for name in self.repository.names if name != self.current]
-
-    def _short_of_cases(self, names: list[str]) -> list[str]:
-        """Why each of ``names`` (stored scenarios) cannot have a reliable estimate: fewer than
-        ``min_cases`` divergence cases kept (``ScenarioEstimate.problem``'s words). A measurement
-        with one of them is unreliable whatever its MDNs give, so none is fitted."""
-        kept = {name: self.repository.kept(name, "cases") for name in names}
+    def _past_short_of_cases(self) -> list[str]:
+        """Why each past scenario of the plan that kept fewer than ``min_cases`` divergence
+        cases cannot have a reliable estimate (``ScenarioEstimate.problem``'s words). A
+        measurement with one of them is unreliable whatever its MDNs give, so none is fitted."""
+        kept = {self.repository.names[r]: self.repository.kept(r, "cases") for r in self.plan.past}
         return [
             div.too_few_cases(name, count, self.div_cfg)
             for name, count in kept.items()
